@@ -1,0 +1,5 @@
+import sys
+
+from slcapture.cli import main
+
+sys.exit(main())
