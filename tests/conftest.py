@@ -1,0 +1,42 @@
+"""Shared test fixtures.
+
+``simulate(scene, frames=1, seed=0)`` renders frames of a scene in
+``fixtures/scenes/`` with the simulator and returns ``(frames, calibration,
+simulator)``; results are cached for the whole test session so that several
+test modules can use the same rendered frames without paying for them twice.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+FIXTURES = REPO / "fixtures"
+SCENES = FIXTURES / "scenes"
+
+
+@pytest.fixture(scope="session")
+def fixtures_dir() -> Path:
+    return FIXTURES
+
+
+@pytest.fixture(scope="session")
+def simulate():
+    from drivers.sim import Simulator, load_scene
+
+    cache: dict[tuple[str, int, int], tuple] = {}
+
+    def _simulate(scene: str, frames: int = 1, seed: int = 0):
+        key = (scene, frames, seed)
+        if key not in cache:
+            path = Path(scene)
+            if not path.is_absolute() and not path.exists():
+                path = SCENES / (scene if scene.endswith(".json") else scene + ".json")
+            sim = Simulator(load_scene(path), seed=seed)
+            rendered = [sim.render(i) for i in range(frames)]
+            cache[key] = (rendered, sim.true_calibration(), sim)
+        return cache[key]
+
+    return _simulate
