@@ -1,0 +1,413 @@
+"""The recording and calibration formats: dicts ↔ dataclasses, with validation.
+
+Pure: no file access here (``drivers.storage`` reads and writes the files).
+Every error is a ``FormatError`` whose message names the file (``source``)
+and the field, e.g. ``recording.json: frames[3].ir: missing``. Keys this
+version does not know are kept (``extra``) and written back on rewrite, at
+the top level and per frame.
+
+Formats (DESIGN.md):
+
+- ``slcapture.recording/1``: ``format``, ``device`` (object), ``camera``
+  (object: ``width``, ``height``, ``fx``, ``fy``, ``cx``, ``cy``,
+  ``distortion`` {``model``, ``coeffs``}), ``depth_unit_m`` (> 0),
+  ``frames`` (list of ``index``, ``timestamp_s``, ``ir`` and/or ``depth``
+  (paths relative to the recording directory), ``emitter`` (bool),
+  optional ``reference_plane`` (plane JSON)).
+- ``slcapture.calibration/1``: ``format``, ``camera``, ``projector``
+  {``width``, ``height``, ``f``, ``cx``, ``cy``}, ``camera_to_projector``
+  {``rotation`` 3×3, ``translation_m`` 3}, ``pattern`` (file name relative to
+  the JSON), optional ``quality`` (object), optional ``pattern_scale``
+  (float: pattern value = PNG value × scale; written by ``save_calibration``
+  so that a save/load round trip returns the pattern up to the uint16
+  quantisation; absent means 1/65535).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import PurePosixPath
+from typing import Any
+
+import numpy as np
+
+from core.camera import CameraModel, Distortion
+from core.primitives import Plane, primitive_from_json
+from core.sensor import Calibration, Projector
+from core.transforms import RigidTransform
+
+__all__ = [
+    "CALIBRATION_FORMAT",
+    "DEFAULT_PATTERN_SCALE",
+    "RECORDING_FORMAT",
+    "FormatError",
+    "FrameEntry",
+    "RecordingMeta",
+    "calibration_from_dict",
+    "calibration_pattern_name",
+    "calibration_pattern_scale",
+    "calibration_to_dict",
+    "camera_from_dict",
+    "frame_entry_from_dict",
+    "frame_entry_to_dict",
+    "jsonable",
+    "recording_from_dict",
+    "recording_to_dict",
+]
+
+RECORDING_FORMAT = "slcapture.recording/1"
+CALIBRATION_FORMAT = "slcapture.calibration/1"
+#: pattern value per PNG count when a calibration does not say (full uint16 range = 1.0)
+DEFAULT_PATTERN_SCALE = 1.0 / 65535.0
+
+_RECORDING_KEYS = ("format", "device", "camera", "depth_unit_m", "frames")
+_FRAME_KEYS = ("index", "timestamp_s", "ir", "depth", "emitter", "reference_plane")
+_CALIBRATION_KEYS = (
+    "format", "camera", "projector", "camera_to_projector", "pattern", "quality", "pattern_scale",
+)
+_CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "distortion")
+
+
+class FormatError(Exception):
+    """A file does not follow its format. ``source`` is the file, ``field`` the JSON path."""
+
+    def __init__(self, message: str, *, source: str = "", field: str = "") -> None:
+        super().__init__(message)
+        self.source = source
+        self.field = field
+
+
+def _fail(source: str, field_path: str, what: str) -> FormatError:
+    where = f"{source}: {field_path}: " if field_path else f"{source}: "
+    return FormatError(f"{where}{what}", source=source, field=field_path)
+
+
+def _join(prefix: str, key: str) -> str:
+    return f"{prefix}.{key}" if prefix else key
+
+
+# -- typed getters ------------------------------------------------------------------------
+
+
+def _require(d: dict, key: str, source: str, prefix: str) -> Any:
+    if key not in d:
+        raise _fail(source, _join(prefix, key), "missing")
+    return d[key]
+
+
+def _object(value: Any, source: str, path: str) -> dict:
+    if not isinstance(value, dict):
+        raise _fail(source, path, f"expected an object, got {_typename(value)}")
+    return value
+
+
+def _typename(value: Any) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean",
+            type(None): "null"}.get(type(value), type(value).__name__)
+
+
+def _number(value: Any, source: str, path: str, *, positive: bool = False,
+            non_negative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise _fail(source, path, f"expected a number, got {_typename(value)}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise _fail(source, path, f"expected a finite number, got {value}")
+    if positive and v <= 0:
+        raise _fail(source, path, f"expected a positive number, got {value}")
+    if non_negative and v < 0:
+        raise _fail(source, path, f"expected a non-negative number, got {value}")
+    return v
+
+
+def _integer(value: Any, source: str, path: str, *, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not (
+        isinstance(value, int) or (isinstance(value, float) and value.is_integer())
+    ):
+        raise _fail(source, path, f"expected an integer, got {value!r}")
+    v = int(value)
+    if minimum is not None and v < minimum:
+        raise _fail(source, path, f"expected an integer >= {minimum}, got {v}")
+    return v
+
+
+def _boolean(value: Any, source: str, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise _fail(source, path, f"expected true or false, got {value!r}")
+    return value
+
+
+def _array(value: Any, shape: tuple[int, ...], source: str, path: str) -> np.ndarray:
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise _fail(source, path, f"expected numbers of shape {list(shape)}") from None
+    if arr.shape != shape:
+        raise _fail(source, path, f"expected shape {list(shape)}, got {list(arr.shape)}")
+    if not np.all(np.isfinite(arr)):
+        raise _fail(source, path, "expected finite numbers")
+    return arr
+
+
+def _relative_path(value: Any, source: str, path: str) -> str:
+    """A file name relative to the directory of ``source``; may not leave that directory."""
+    if not isinstance(value, str) or not value:
+        raise _fail(source, path, f"expected a relative file path, got {value!r}")
+    p = PurePosixPath(value)
+    if p.is_absolute() or ".." in p.parts or "\\" in value:
+        raise _fail(source, path, f"expected a path inside the directory, got {value!r}")
+    return value
+
+
+def _format(d: dict, expected: str, source: str) -> str:
+    fmt = _require(d, "format", source, "")
+    if fmt != expected:
+        raise _fail(
+            source, "format",
+            f"unsupported format {fmt!r}; this version reads {expected!r} only",
+        )
+    return fmt
+
+
+def jsonable(value: Any) -> Any:
+    """Numpy scalars/arrays and tuples → plain JSON types (recursively); other values unchanged."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+# -- camera -------------------------------------------------------------------------------
+
+
+def camera_from_dict(d: Any, source: str, field_path: str = "camera") -> CameraModel:
+    """The ``camera`` block → ``CameraModel``; ``distortion`` may be omitted (= none)."""
+    d = _object(d, source, field_path)
+    w = _integer(_require(d, "width", source, field_path), source, _join(field_path, "width"),
+                 minimum=1)
+    h = _integer(_require(d, "height", source, field_path), source,
+                 _join(field_path, "height"), minimum=1)
+    vals = {}
+    for key in ("fx", "fy", "cx", "cy"):
+        vals[key] = _number(_require(d, key, source, field_path), source, _join(field_path, key),
+                            positive=key in ("fx", "fy"))
+    dist = Distortion()
+    if "distortion" in d:
+        dpath = _join(field_path, "distortion")
+        dd = _object(d["distortion"], source, dpath)
+        model = _require(dd, "model", source, dpath)
+        coeffs = dd.get("coeffs", [])
+        if not isinstance(coeffs, list):
+            raise _fail(source, _join(dpath, "coeffs"), f"expected a list, got {_typename(coeffs)}")
+        cvals = [_number(c, source, f"{dpath}.coeffs[{i}]") for i, c in enumerate(coeffs)]
+        try:
+            dist = Distortion(model, tuple(cvals))
+        except ValueError as exc:
+            raise _fail(source, dpath, str(exc)) from None
+    return CameraModel(w, h, vals["fx"], vals["fy"], vals["cx"], vals["cy"], dist)
+
+
+# -- recording ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameEntry:
+    """One frame of ``recording.json``: image paths (relative), clocks and metadata.
+
+    ``extra`` holds every key this version does not know (e.g. ``sim_truth``
+    from the simulator), written back unchanged.
+    """
+
+    index: int
+    timestamp_s: float
+    ir: str | None
+    depth: str | None
+    emitter: bool
+    reference_plane: Plane | None = None
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RecordingMeta:
+    """The whole of ``recording.json``; ``extra`` holds unknown top-level keys."""
+
+    device: dict
+    camera: CameraModel
+    depth_unit_m: float
+    frames: tuple[FrameEntry, ...]
+    extra: dict = field(default_factory=dict)
+    format: str = RECORDING_FORMAT
+
+    @property
+    def duration_s(self) -> float:
+        """Time from the first to the last frame (0 for fewer than two frames)."""
+        if len(self.frames) < 2:
+            return 0.0
+        ts = [f.timestamp_s for f in self.frames]
+        return max(ts) - min(ts)
+
+
+def frame_entry_from_dict(d: Any, source: str, field_path: str) -> FrameEntry:
+    d = _object(d, source, field_path)
+    index = _integer(_require(d, "index", source, field_path), source,
+                     _join(field_path, "index"), minimum=0)
+    ts = _number(_require(d, "timestamp_s", source, field_path), source,
+                 _join(field_path, "timestamp_s"))
+    paths: dict[str, str | None] = {}
+    for key in ("ir", "depth"):
+        v = d.get(key)
+        paths[key] = None if v is None else _relative_path(v, source, _join(field_path, key))
+    if paths["ir"] is None and paths["depth"] is None:
+        raise _fail(source, _join(field_path, "ir"),
+                    "missing (a frame needs 'ir', 'depth' or both)")
+    emitter = _boolean(_require(d, "emitter", source, field_path), source,
+                       _join(field_path, "emitter"))
+    plane = None
+    if d.get("reference_plane") is not None:
+        ppath = _join(field_path, "reference_plane")
+        _object(d["reference_plane"], source, ppath)
+        try:
+            plane = primitive_from_json(d["reference_plane"], kind="plane")
+        except ValueError as exc:
+            raise _fail(source, ppath, str(exc)) from None
+    extra = {k: v for k, v in d.items() if k not in _FRAME_KEYS}
+    return FrameEntry(index, ts, paths["ir"], paths["depth"], emitter, plane, extra)
+
+
+def frame_entry_to_dict(entry: FrameEntry) -> dict:
+    out: dict[str, Any] = {"index": int(entry.index), "timestamp_s": float(entry.timestamp_s)}
+    if entry.ir is not None:
+        out["ir"] = entry.ir
+    if entry.depth is not None:
+        out["depth"] = entry.depth
+    out["emitter"] = bool(entry.emitter)
+    if entry.reference_plane is not None:
+        out["reference_plane"] = entry.reference_plane.to_json()
+    for k, v in entry.extra.items():
+        if k not in out:
+            out[k] = jsonable(v)
+    return out
+
+
+def recording_from_dict(d: Any, source: str = "recording.json") -> RecordingMeta:
+    """Validate a parsed ``recording.json``; frame indices must be unique."""
+    d = _object(d, source, "")
+    fmt = _format(d, RECORDING_FORMAT, source)
+    device = _object(_require(d, "device", source, ""), source, "device")
+    camera = camera_from_dict(_require(d, "camera", source, ""), source, "camera")
+    unit = _number(_require(d, "depth_unit_m", source, ""), source, "depth_unit_m", positive=True)
+    frames_raw = _require(d, "frames", source, "")
+    if not isinstance(frames_raw, list):
+        raise _fail(source, "frames", f"expected a list, got {_typename(frames_raw)}")
+    frames = tuple(frame_entry_from_dict(f, source, f"frames[{i}]")
+                   for i, f in enumerate(frames_raw))
+    seen: dict[int, int] = {}
+    for i, f in enumerate(frames):
+        if f.index in seen:
+            raise _fail(source, f"frames[{i}].index",
+                        f"index {f.index} repeats that of frames[{seen[f.index]}]")
+        seen[f.index] = i
+    extra = {k: v for k, v in d.items() if k not in _RECORDING_KEYS}
+    return RecordingMeta(dict(device), camera, unit, frames, extra, fmt)
+
+
+def recording_to_dict(meta: RecordingMeta) -> dict:
+    out: dict[str, Any] = {
+        "format": RECORDING_FORMAT,
+        "device": jsonable(meta.device),
+        "camera": meta.camera.to_dict(),
+        "depth_unit_m": float(meta.depth_unit_m),
+        "frames": [frame_entry_to_dict(f) for f in meta.frames],
+    }
+    for k, v in meta.extra.items():
+        if k not in out:
+            out[k] = jsonable(v)
+    return out
+
+
+# -- calibration --------------------------------------------------------------------------
+
+
+def calibration_pattern_name(d: Any, source: str = "calibration.json") -> str:
+    """The pattern file named by a calibration dict (validated), relative to the JSON."""
+    d = _object(d, source, "")
+    _format(d, CALIBRATION_FORMAT, source)
+    return _relative_path(_require(d, "pattern", source, ""), source, "pattern")
+
+
+def calibration_pattern_scale(d: Any, source: str = "calibration.json") -> float:
+    """Pattern value per PNG count (``pattern_scale``, default ``1/65535``)."""
+    d = _object(d, source, "")
+    if "pattern_scale" not in d:
+        return DEFAULT_PATTERN_SCALE
+    return _number(d["pattern_scale"], source, "pattern_scale", positive=True)
+
+
+def calibration_from_dict(d: Any, pattern: np.ndarray,
+                          source: str = "calibration.json") -> Calibration:
+    """A parsed ``calibration.json`` plus its pattern image (float32 ``(H, W)``) → ``Calibration``.
+
+    The pattern must have the projector's size. Unknown top-level keys go to
+    ``Calibration.extra`` (and ``pattern_scale`` is consumed, not kept).
+    """
+    d = _object(d, source, "")
+    _format(d, CALIBRATION_FORMAT, source)
+    camera = camera_from_dict(_require(d, "camera", source, ""), source, "camera")
+    pd = _object(_require(d, "projector", source, ""), source, "projector")
+    pw = _integer(_require(pd, "width", source, "projector"), source, "projector.width", minimum=1)
+    ph = _integer(_require(pd, "height", source, "projector"), source, "projector.height",
+                  minimum=1)
+    pf = _number(_require(pd, "f", source, "projector"), source, "projector.f", positive=True)
+    pcx = _number(_require(pd, "cx", source, "projector"), source, "projector.cx")
+    pcy = _number(_require(pd, "cy", source, "projector"), source, "projector.cy")
+    projector = Projector(pw, ph, pf, pcx, pcy)
+    td = _object(_require(d, "camera_to_projector", source, ""), source, "camera_to_projector")
+    rot = _array(_require(td, "rotation", source, "camera_to_projector"), (3, 3), source,
+                 "camera_to_projector.rotation")
+    trans = _array(_require(td, "translation_m", source, "camera_to_projector"), (3,), source,
+                   "camera_to_projector.translation_m")
+    try:
+        transform = RigidTransform(rot, trans)
+    except ValueError as exc:
+        raise _fail(source, "camera_to_projector.rotation", str(exc)) from None
+    calibration_pattern_name(d, source)
+    calibration_pattern_scale(d, source)
+    pattern = np.asarray(pattern)
+    if pattern.ndim != 2 or pattern.shape != (ph, pw):
+        got = "x".join(str(n) for n in pattern.shape[::-1])
+        raise _fail(source, "pattern",
+                    f"the pattern image is {got} but the projector is {pw}x{ph}")
+    quality = _object(d.get("quality", {}), source, "quality")
+    extra = {k: v for k, v in d.items() if k not in _CALIBRATION_KEYS}
+    return Calibration(camera, projector, transform, pattern.astype(np.float32),
+                       dict(quality), extra)
+
+
+def calibration_to_dict(cal: Calibration, pattern_name: str = "pattern.png",
+                        pattern_scale: float | None = None) -> dict:
+    """``Calibration`` → the ``calibration.json`` dict (the pattern image is written separately)."""
+    _relative_path(pattern_name, "calibration.json", "pattern")
+    out: dict[str, Any] = {
+        "format": CALIBRATION_FORMAT,
+        "camera": cal.camera.to_dict(),
+        "projector": cal.projector.to_dict(),
+        "camera_to_projector": cal.camera_to_projector.to_dict(),
+        "pattern": pattern_name,
+    }
+    if pattern_scale is not None:
+        out["pattern_scale"] = float(pattern_scale)
+    out["quality"] = jsonable(cal.quality)
+    for k, v in cal.extra.items():
+        if k not in out:
+            out[k] = jsonable(v)
+    return out
