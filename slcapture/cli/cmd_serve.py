@@ -1,0 +1,73 @@
+"""``slcapture serve``: run the REST service and the workbench page."""
+
+from __future__ import annotations
+
+import argparse
+
+from slcapture.cli import CliError
+
+__all__ = ["register"]
+
+
+def _settings_from_args(args: argparse.Namespace):
+    """Settings from the flags given; ``SLCAPTURE_*`` environment variables fill the rest."""
+    from pydantic import ValidationError
+
+    from slcapture.service.settings import Settings
+
+    given = {}
+    for flag, key in (("host", "host"), ("port", "port"), ("data_dir", "data_dir"),
+                      ("database", "database"), ("device", "devices")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            given[key] = value
+    if getattr(args, "require_keys", False):
+        given["require_keys"] = True
+    try:
+        return Settings(**given)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        field = ".".join(str(p) for p in first["loc"])
+        raise CliError(f"invalid setting {field}: {first['msg']}") from None
+
+
+def add_store_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data-dir", dest="data_dir", default=None,
+                   help="directory for the database and files (default: ./slcapture-data, "
+                        "or SLCAPTURE_DATA_DIR)")
+    p.add_argument("--database", default=None,
+                   help="SQLAlchemy URL (default: SQLite in the data directory)")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the REST service and workbench page",
+                              description="Run the slcapture REST service (OpenAPI at /docs). "
+                                          "Without --device it opens one simulated Astra.")
+    p.add_argument("--host", default=None, help="address to listen on (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=None, help="TCP port (default 8000)")
+    add_store_flags(p)
+    p.add_argument("--device", action="append", default=None, metavar="URI",
+                   help="device URI to open (repeatable; default sim://astra?scene=box_on_floor)")
+    p.add_argument("--require-keys", action="store_true",
+                   help="require API keys even on loopback")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from slcapture.service.app import StartupError, check_startup, create_app
+    from slcapture.service.db import Database
+
+    settings = _settings_from_args(args)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    db = Database(settings.database_url)
+    db.create_all()
+    try:
+        check_startup(settings, db)
+    except StartupError as exc:
+        raise CliError(str(exc)) from None
+    finally:
+        db.dispose()
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    return 0

@@ -1,0 +1,123 @@
+"""The app factory: ``create_app(settings)`` builds the FastAPI app; its lifespan opens resources.
+
+Start-up (lifespan): data directory and database tables, a refusal to run
+without keys beyond loopback, restart recovery of jobs, the job worker, and
+one grabber thread per configured device. Shutdown stops the grabbers (each
+reports why it ended) and the worker, and disposes of the engine.
+
+Everything the routes need hangs off ``app.state.services`` (a ``Services``)
+and is reached through the dependencies in ``slcapture.service.deps``, so
+tests can swap a device with ``app.dependency_overrides[get_devices]``.
+"""
+
+from __future__ import annotations
+
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.staticfiles import StaticFiles
+from sqlalchemy import select
+
+from slcapture import __version__
+from slcapture.service.cache import Caches
+from slcapture.service.db import ApiKeyRow, Database
+from slcapture.service.devices import DeviceManager
+from slcapture.service.errors import install_error_handlers
+from slcapture.service.files import DataDir
+from slcapture.service.jobs import JobQueue
+from slcapture.service.settings import Settings
+
+__all__ = ["Services", "StartupError", "check_startup", "create_app"]
+
+log = logging.getLogger(__name__)
+STATIC = Path(__file__).resolve().parent / "static"
+
+
+class StartupError(RuntimeError):
+    """The service refuses to start (e.g. beyond loopback with no API keys)."""
+
+
+class Services:
+    """The resources of one running service (settings, database, files, devices, jobs, caches)."""
+
+    def __init__(self, settings: Settings, devices: DeviceManager | None = None) -> None:
+        from slcapture.service.workflows import job_kinds
+
+        self.settings = settings
+        self.data = DataDir(settings.data_dir)
+        self.db = Database(settings.database_url)
+        self.db.create_all()
+        self.caches = Caches(self)
+        self.jobs = JobQueue(self.db, job_kinds(self))
+        self._own_devices = devices is None
+        self.devices = devices if devices is not None else DeviceManager([])
+
+    def open_devices(self) -> None:
+        if self._own_devices and self.settings.open_devices:
+            self.devices = DeviceManager.open(self.settings.devices,
+                                              rate_hz=self.settings.grab_rate_hz)
+
+    def close(self) -> None:
+        self.jobs.stop()
+        if self._own_devices:
+            self.devices.close()
+        self.db.dispose()
+
+
+def check_startup(settings: Settings, db: Database) -> None:
+    """Raise ``StartupError`` when keys are required but none exists."""
+    if not settings.keys_required:
+        return
+    live = db.scalars(select(ApiKeyRow).where(ApiKeyRow.revoked_at.is_(None)).limit(1))
+    if not live:
+        why = ("--require-keys is set" if settings.require_keys
+               else f"the server would listen on {settings.host}, which is not loopback")
+        raise StartupError(
+            f"refusing to start without API keys: {why}. Create one first with "
+            f"'slcapture keys create --scope admin --data-dir {settings.data_dir}'"
+            + (f" --database {settings.database}" if settings.database else "")
+        )
+
+
+def create_app(settings: Settings | None = None, *, devices: DeviceManager | None = None
+               ) -> FastAPI:
+    """The service app. ``devices`` replaces the configured cameras (tests, embedding)."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        services = Services(settings, devices)
+        try:
+            check_startup(settings, services.db)
+            services.jobs.recover()
+            if settings.start_jobs:
+                services.jobs.start()
+            services.open_devices()
+        except BaseException:
+            services.close()
+            raise
+        app.state.services = services
+        log.info("slcapture service %s: data in %s, %d device(s), keys %s", __version__,
+                 services.data.root, len(services.devices.ids()),
+                 "required" if settings.keys_required else "not required (loopback demo)")
+        try:
+            yield
+        finally:
+            services.close()
+
+    app = FastAPI(
+        title="slcapture",
+        version=__version__,
+        description="Structured-light capture, calibration sessions, primitive refinement and "
+                    "box dimensioning (API v1).",
+        lifespan=lifespan,
+    )
+    install_error_handlers(app)
+    from slcapture.service.routes import ROUTERS
+
+    for router in ROUTERS:
+        app.include_router(router)
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    return app

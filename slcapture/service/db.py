@@ -1,0 +1,201 @@
+"""Persistence: SQLAlchemy 2 models and the ``Database`` that owns the engine.
+
+SQLite in the data directory by default (WAL, a busy time-out, shared across
+threads); any SQLAlchemy URL works (``postgresql+psycopg://…``). Large
+payloads (frames, patterns, overlays) live as files in the data directory;
+rows keep ids, states and JSON results. Ids are strings with a prefix that
+says what they name (``rec_…``, ``cal_…``, ``job_…``).
+"""
+
+from __future__ import annotations
+
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
+from datetime import UTC, datetime
+from typing import ClassVar
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    create_engine,
+    event,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
+
+__all__ = [
+    "ApiKeyRow",
+    "Base",
+    "CalibrationRow",
+    "Database",
+    "DeviceCalibrationRow",
+    "JobRow",
+    "MeasurementRow",
+    "RecordingRow",
+    "RefinementRow",
+    "SessionRow",
+    "ShotRow",
+    "StationRow",
+    "new_id",
+    "utcnow",
+]
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+def new_id(prefix: str) -> str:
+    """``prefix_`` + 16 random hex digits."""
+    return f"{prefix}_{secrets.token_hex(8)}"
+
+
+class Base(DeclarativeBase):
+    type_annotation_map: ClassVar[dict] = {datetime: DateTime(timezone=True), dict: JSON}
+
+
+class ApiKeyRow(Base):
+    __tablename__ = "api_keys"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), default="")
+    scope: Mapped[str] = mapped_column(String(20))
+    salt: Mapped[str] = mapped_column(String(64))
+    digest: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class RecordingRow(Base):
+    __tablename__ = "recordings"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    frames: Mapped[int] = mapped_column(Integer)
+    source: Mapped[str] = mapped_column(String(20))  # upload | capture | session
+    device_id: Mapped[str | None] = mapped_column(String(80), default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class CalibrationRow(Base):
+    __tablename__ = "calibrations"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    source: Mapped[str] = mapped_column(String(20))  # upload | session
+    session_id: Mapped[str | None] = mapped_column(String(40), default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DeviceCalibrationRow(Base):
+    __tablename__ = "device_calibrations"
+    device_id: Mapped[str] = mapped_column(String(80), primary_key=True)
+    calibration_id: Mapped[str] = mapped_column(ForeignKey("calibrations.id"))
+    activated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class JobRow(Base):
+    __tablename__ = "jobs"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    kind: Mapped[str] = mapped_column(String(40))
+    state: Mapped[str] = mapped_column(String(20), index=True)
+    progress: Mapped[float] = mapped_column(Float, default=0.0)
+    stage: Mapped[str] = mapped_column(String(200), default="queued")
+    params: Mapped[dict] = mapped_column(default=dict)
+    result: Mapped[dict | None] = mapped_column(JSON, default=None)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class SessionRow(Base):
+    __tablename__ = "calibration_sessions"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    device_id: Mapped[str] = mapped_column(String(80))
+    checkerboard: Mapped[dict | None] = mapped_column(JSON, default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ShotRow(Base):
+    __tablename__ = "calibration_shots"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("calibration_sessions.id"), index=True)
+    emitter: Mapped[bool] = mapped_column(Boolean)
+    reference_plane: Mapped[dict | None] = mapped_column(JSON, default=None)
+    feedback: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class StationRow(Base):
+    __tablename__ = "stations"
+    id: Mapped[str] = mapped_column(String(80), primary_key=True)
+    floor: Mapped[dict | None] = mapped_column(JSON, default=None)
+    tared_at: Mapped[datetime | None] = mapped_column(default=None)
+
+
+class MeasurementRow(Base):
+    __tablename__ = "measurements"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    station_id: Mapped[str | None] = mapped_column(String(80), index=True, default=None)
+    idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True, default=None)
+    fingerprint: Mapped[str] = mapped_column(String(64), default="")
+    result: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class RefinementRow(Base):
+    __tablename__ = "refinements"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    result: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class Database:
+    """The engine and a session factory for one SQLAlchemy URL."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        kwargs: dict = {}
+        if url.startswith("sqlite"):
+            kwargs["connect_args"] = {"check_same_thread": False, "timeout": 30}
+        self.engine = create_engine(url, **kwargs)
+        if url.startswith("sqlite"):
+            event.listen(self.engine, "connect", _sqlite_pragmas)
+        self._factory = sessionmaker(self.engine, expire_on_commit=False)
+
+    def create_all(self) -> None:
+        Base.metadata.create_all(self.engine)
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        """A session committed on success and rolled back on an exception."""
+        with self._factory() as s:
+            try:
+                yield s
+                s.commit()
+            except BaseException:
+                s.rollback()
+                raise
+
+    def get(self, model: type[Base], key: str):
+        with self.session() as s:
+            return s.get(model, key)
+
+    def scalars(self, statement) -> list:
+        with self.session() as s:
+            return list(s.scalars(statement))
+
+    def dispose(self) -> None:
+        self.engine.dispose()
+
+
+def _sqlite_pragmas(dbapi_connection, _record) -> None:
+    cur = dbapi_connection.cursor()
+    cur.execute("PRAGMA journal_mode=WAL")
+    cur.execute("PRAGMA busy_timeout=30000")
+    cur.execute("PRAGMA foreign_keys=ON")
+    cur.close()
+

@@ -1,0 +1,140 @@
+"""The service's files: where things live in the data directory, and safe upload unpacking.
+
+No path is ever taken from a request: files are named by ids the server made
+(checked against ``ID_RE`` before use). Uploaded zips are unpacked only after
+every member passed the checks: no absolute names, no ``..``, no symlinks or
+special files, a bounded member count and total uncompressed size.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+import stat
+import tempfile
+import zipfile
+from pathlib import Path, PurePosixPath
+from typing import BinaryIO
+
+from slcapture.service.errors import ApiError
+
+__all__ = ["ID_RE", "DataDir", "check_id", "find_member_dir", "safe_extract_zip", "spool_upload"]
+
+ID_RE = re.compile(r"^[a-z]{2,8}_[0-9a-f]{16}$")
+
+
+def check_id(value: str, what: str) -> str:
+    """``value`` if it is a server-made id; else a 404 naming ``what``."""
+    if not ID_RE.match(value):
+        raise ApiError(404, "not_found",
+                       f"no {what} {value!r} (ids look like 'rec_0123456789abcdef')")
+    return value
+
+
+class DataDir:
+    """``root/{recordings,calibrations,sessions,overlays,tmp}`` — created on first use."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root).resolve()
+        for sub in ("recordings", "calibrations", "sessions", "overlays", "tmp"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def recording(self, rec_id: str) -> Path:
+        return self.root / "recordings" / check_id(rec_id, "recording")
+
+    def calibration(self, cal_id: str) -> Path:
+        return self.root / "calibrations" / check_id(cal_id, "calibration")
+
+    def session(self, sid: str) -> Path:
+        return self.root / "sessions" / check_id(sid, "calibration session")
+
+    def overlay(self, overlay_id: str) -> Path:
+        return self.root / "overlays" / f"{check_id(overlay_id, 'overlay')}.png"
+
+    def tmpdir(self) -> Path:
+        return Path(tempfile.mkdtemp(dir=self.root / "tmp"))
+
+
+def spool_upload(src: BinaryIO, dest: Path, max_bytes: int, chunk: int = 1 << 20) -> int:
+    """Copy an upload stream to ``dest``, refusing (413) more than ``max_bytes``; bytes copied."""
+    total = 0
+    with open(dest, "wb") as out:
+        while True:
+            block = src.read(chunk)
+            if not block:
+                break
+            total += len(block)
+            if total > max_bytes:
+                raise ApiError(413, "too_large",
+                               f"the upload exceeds the limit of {max_bytes} bytes")
+            out.write(block)
+    return total
+
+
+def safe_extract_zip(zip_path: Path, dest: Path, *, max_uncompressed: int,
+                     max_members: int) -> None:
+    """Unpack ``zip_path`` into the empty directory ``dest`` after checking every member (422)."""
+    try:
+        zf = zipfile.ZipFile(zip_path)
+    except zipfile.BadZipFile as exc:
+        raise ApiError(422, "bad_upload",
+                       f"the field 'file' is not a zip archive ({exc})") from None
+    with zf:
+        members = zf.infolist()
+        if len(members) > max_members:
+            raise ApiError(422, "bad_upload",
+                           f"the zip has {len(members)} members; at most {max_members} are allowed")
+        total = 0
+        for m in members:
+            name = m.filename
+            parts = PurePosixPath(name.replace("\\", "/")).parts
+            if (name.startswith(("/", "\\")) or ".." in parts or (parts and ":" in parts[0])
+                    or not parts):
+                raise ApiError(422, "bad_upload",
+                               f"zip member {name!r} has an absolute or parent-relative path")
+            mode = m.external_attr >> 16
+            if mode and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+                raise ApiError(422, "bad_upload",
+                               f"zip member {name!r} is a symlink or special file; only files "
+                               "and directories are allowed")
+            total += m.file_size
+            if total > max_uncompressed:
+                raise ApiError(422, "bad_upload",
+                               f"the zip unpacks to more than {max_uncompressed} bytes")
+        try:
+            for m in members:
+                target = dest.joinpath(*PurePosixPath(m.filename.replace("\\", "/")).parts)
+                if m.is_dir():
+                    target.mkdir(parents=True, exist_ok=True)
+                    continue
+                target.parent.mkdir(parents=True, exist_ok=True)
+                with zf.open(m) as src, open(target, "wb") as out:
+                    # the header's size was checked; count again while copying in case it lied
+                    written = 0
+                    while block := src.read(1 << 20):
+                        written += len(block)
+                        if written > m.file_size:
+                            raise ApiError(
+                                422, "bad_upload",
+                                f"zip member {m.filename!r} is larger than its header says")
+                        out.write(block)
+        except (zipfile.BadZipFile, OSError, EOFError) as exc:
+            raise ApiError(422, "bad_upload", f"the zip is corrupt ({exc})") from None
+
+
+def find_member_dir(root: Path, marker: str) -> Path:
+    """The directory of an unpacked upload holding ``marker`` (at the top or one level down)."""
+    if (root / marker).is_file():
+        return root
+    subdirs = [p for p in root.iterdir() if p.is_dir() and not p.name.startswith("__MACOSX")]
+    if len(subdirs) == 1 and (subdirs[0] / marker).is_file():
+        return subdirs[0]
+    raise ApiError(422, "bad_upload",
+                   f"the zip holds no {marker} at its top level (or inside a single folder)")
+
+
+def move_into_place(src: Path, dest: Path) -> None:
+    """Rename an unpacked directory to its final place (same file system: atomic)."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    src.rename(dest)

@@ -1,0 +1,36 @@
+"""Image encodings at the service's edge: 16-bit PNG for data, 8-bit JPEG for a person's preview."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["encode_png16", "encode_preview_jpeg", "to_display8"]
+
+
+def encode_png16(image: np.ndarray) -> bytes:
+    """A uint16 ``(H, W)`` image as PNG bytes (lossless)."""
+    if image.dtype != np.uint16 or image.ndim != 2:
+        raise ValueError(f"expected a 2-D uint16 image, got {image.dtype} {image.shape}")
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def to_display8(image: np.ndarray) -> np.ndarray:
+    """Scale an image to uint8 for display: 0 → 0, the 99.5th percentile → 255."""
+    img = np.asarray(image, dtype=np.float32)
+    finite = img[np.isfinite(img)]
+    top = float(np.percentile(finite, 99.5)) if finite.size else 0.0
+    if top <= 0:
+        return np.zeros(img.shape, np.uint8)
+    return np.clip(np.nan_to_num(img) * (255.0 / top), 0, 255).astype(np.uint8)
+
+
+def encode_preview_jpeg(image: np.ndarray, quality: int = 80) -> bytes:
+    """An image (any dtype, ``(H, W)``) as a display-scaled 8-bit JPEG."""
+    ok, buf = cv2.imencode(".jpg", to_display8(image), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes()

@@ -1,0 +1,121 @@
+"""Devices: list, latest frame, live preview, emitter, active calibration, capture a recording."""
+
+from __future__ import annotations
+
+import time
+from typing import Literal
+
+from fastapi import APIRouter, Query
+from fastapi.responses import Response, StreamingResponse
+from pydantic import BaseModel, Field
+
+from drivers.base import CaptureError
+from slcapture.service import workflows
+from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
+from slcapture.service.errors import ERROR_RESPONSES, ApiError
+from slcapture.service.imaging import encode_png16, encode_preview_jpeg
+
+router = APIRouter(tags=["devices"], responses=ERROR_RESPONSES)
+
+
+class EmitterBody(BaseModel):
+    on: bool
+
+
+class ActivateBody(BaseModel):
+    calibration_id: str = Field(max_length=40)
+
+
+class CaptureBody(BaseModel):
+    frames: int = Field(1, ge=1, description="how many frames to record (bounded by the server)")
+
+
+@router.get("/v1/devices")
+def list_devices(services: ServicesDep, devices: DevicesDep, _: StationKey) -> list[dict]:
+    """The configured devices, each with availability, emitter state, grabber state and the
+    active calibration."""
+    out = devices.describe()
+    for d in out:
+        d["calibration_id"] = workflows.active_calibration_id(services, d["id"])
+    return out
+
+
+@router.get("/v1/devices/{device_id}/frame",
+            responses={200: {"content": {"image/png": {}}, "description": "16-bit PNG"}})
+def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
+                 stream: Literal["ir", "depth"] = "ir") -> Response:
+    """The latest frame's IR (raw intensity) or depth (device units) as a 16-bit PNG."""
+    _, grabber = devices.get(device_id).require()
+    frame = grabber.latest()
+    if frame is None:
+        frame = grabber.wait_frame(timeout_s=5.0)
+    image = frame.ir if stream == "ir" else frame.depth
+    if image is None:
+        raise ApiError(409, "no_stream", f"device {device_id}'s latest frame has no {stream} image "
+                       f"(emitter {'on' if frame.emitter else 'off'}); try the other stream")
+    return Response(encode_png16(image), media_type="image/png",
+                    headers={"X-Frame-Sequence": str(frame.sequence),
+                             "X-Emitter": "on" if frame.emitter else "off"})
+
+
+@router.get("/v1/devices/{device_id}/preview.mjpg",
+            responses={200: {"content": {"multipart/x-mixed-replace": {}}}})
+def preview(device_id: str, devices: DevicesDep, _: StationKey,
+            frames: int | None = Query(None, ge=1, le=100000,
+                                       description="end the stream after this many frames"),
+            fps: float = Query(5.0, gt=0, le=30)) -> StreamingResponse:
+    """Live IR preview as MJPEG (multipart/x-mixed-replace), display-scaled to 8 bit."""
+    handle = devices.get(device_id)
+    _, grabber = handle.require()
+
+    def parts():
+        sent, last_seq, period = 0, None, 1.0 / fps
+        while frames is None or sent < frames:
+            t0 = time.monotonic()
+            frame = grabber.latest()
+            if frame is None or frame.sequence == last_seq:
+                try:
+                    frame = grabber.wait_frame(
+                        newer_than_ns=None if frame is None else frame.host_monotonic_ns,
+                        timeout_s=5.0)
+                except CaptureError:  # the device stopped: end the stream (the client reconnects)
+                    return
+            last_seq = frame.sequence
+            image = frame.ir if frame.ir is not None else frame.depth
+            jpeg = encode_preview_jpeg(image)
+            yield (b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+                   + str(len(jpeg)).encode() + b"\r\n\r\n" + jpeg + b"\r\n")
+            sent += 1
+            time.sleep(max(0.0, period - (time.monotonic() - t0)))
+
+    return StreamingResponse(parts(), media_type="multipart/x-mixed-replace; boundary=frame")
+
+
+@router.put("/v1/devices/{device_id}/emitter")
+def set_emitter(device_id: str, body: EmitterBody, devices: DevicesDep,
+                _: OperatorKey) -> dict:
+    """Switch the device's projector on or off."""
+    handle = devices.get(device_id)
+    camera, _g = handle.require()
+    with handle.lock:
+        camera.set_emitter(body.on)
+    return {"id": device_id, "emitter": camera.emitter}
+
+
+@router.put("/v1/devices/{device_id}/calibration")
+def activate_calibration(device_id: str, body: ActivateBody, services: ServicesDep,
+                         devices: DevicesDep, _: OperatorKey) -> dict:
+    """Make a stored calibration the device's active one (used when a request names none)."""
+    devices.get(device_id)
+    workflows.activate_calibration(services, device_id, body.calibration_id)
+    return {"id": device_id, "calibration_id": body.calibration_id}
+
+
+@router.post("/v1/devices/{device_id}/recordings", status_code=201)
+def capture_recording(device_id: str, body: CaptureBody, services: ServicesDep,
+                      devices: DevicesDep, _: OperatorKey) -> dict:
+    """Capture ``frames`` new frames from the device into a new recording."""
+    if body.frames > services.settings.max_capture_frames:
+        raise ApiError(422, "invalid_request",
+                       f"frames must be at most {services.settings.max_capture_frames}")
+    return workflows.capture_recording(services, devices.get(device_id), body.frames)

@@ -1,0 +1,77 @@
+"""Service settings: command-line flags or ``SLCAPTURE_*`` environment variables.
+
+``Settings()`` reads the environment (``SLCAPTURE_HOST``, ``SLCAPTURE_PORT``,
+``SLCAPTURE_DATA_DIR``, ``SLCAPTURE_DATABASE``, ``SLCAPTURE_DEVICES`` as a JSON
+list, ``SLCAPTURE_REQUIRE_KEYS`` …); ``slcapture serve`` passes its flags as
+keyword arguments, which win over the environment.
+
+Embedded defaults work on a fresh machine with no camera: SQLite and files in
+the data directory, one simulated Astra looking at a box on a floor.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["DEFAULT_DEVICE", "Settings", "is_loopback"]
+
+#: the camera the service opens when none is configured
+DEFAULT_DEVICE = "sim://astra?scene=box_on_floor"
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names only this machine (127.0.0.0/8, ::1 or ``localhost``)."""
+    h = host.strip().strip("[]").lower()
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False
+
+
+class Settings(BaseSettings):
+    """Everything the service needs to start; see the module docstring for the sources."""
+
+    model_config = SettingsConfigDict(env_prefix="SLCAPTURE_", extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Path("slcapture-data")
+    database: str | None = Field(
+        None, description="SQLAlchemy URL; default: SQLite file slcapture.db in data_dir"
+    )
+    devices: list[str] = Field(default_factory=lambda: [DEFAULT_DEVICE])
+    require_keys: bool = False
+    max_upload_bytes: int = Field(200 * 1024 * 1024, gt=0)
+    max_uncompressed_bytes: int = Field(1024 * 1024 * 1024, gt=0)
+    max_zip_members: int = Field(20000, gt=0)
+    max_capture_frames: int = Field(100, gt=0)
+    grab_rate_hz: float = Field(5.0, gt=0, description="upper bound of the grabber's frame rate")
+    frame_timeout_s: float = Field(5.0, gt=0)
+    open_devices: bool = Field(True, description="open the configured devices at start-up")
+    start_jobs: bool = Field(True, description="run the job worker thread")
+
+    @field_validator("devices")
+    @classmethod
+    def _devices_have_schemes(cls, value: list[str]) -> list[str]:
+        for uri in value:
+            if "://" not in uri:
+                raise ValueError(
+                    f"device URI {uri!r} has no scheme; expected e.g. {DEFAULT_DEVICE}")
+        return value
+
+    @property
+    def database_url(self) -> str:
+        if self.database:
+            return self.database
+        return f"sqlite:///{(self.data_dir / 'slcapture.db').resolve()}"
+
+    @property
+    def keys_required(self) -> bool:
+        """Keys are needed when asked for or whenever the server listens beyond loopback."""
+        return self.require_keys or not is_loopback(self.host)

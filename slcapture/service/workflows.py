@@ -1,0 +1,171 @@
+"""What the routes do, wired from ``core`` and ``drivers``: no maths here, only orchestration.
+
+Each function takes the ``Services`` of the running app plus validated
+request values, and returns JSON-ready dicts (or raises ``ApiError``).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, BinaryIO
+
+from core.formats import calibration_to_dict, jsonable
+from drivers.storage import RecordingWriter, load_calibration, load_recording, read_json
+from slcapture.service.db import CalibrationRow, DeviceCalibrationRow, RecordingRow, new_id, utcnow
+from slcapture.service.errors import ApiError
+from slcapture.service.files import find_member_dir, move_into_place, safe_extract_zip, spool_upload
+from slcapture.service.jobs import JobKind
+
+if TYPE_CHECKING:
+    from slcapture.service.app import Services
+    from slcapture.service.devices import DeviceHandle
+
+__all__ = [
+    "activate_calibration",
+    "active_calibration_id",
+    "calibration_json",
+    "capture_recording",
+    "job_kinds",
+    "recording_json",
+    "store_uploaded_calibration",
+    "store_uploaded_recording",
+]
+
+
+def job_kinds(services: Services) -> dict[str, JobKind]:
+    """The kinds of job this service runs."""
+
+    def solve(ctx):
+        from slcapture.service import sessions
+
+        return sessions.solve_job(services, ctx)
+
+    return {"calibration_solve": JobKind(solve, resumable=True)}
+
+
+# -- uploads ------------------------------------------------------------------------------
+
+
+def _unpack_upload(services: Services, stream: BinaryIO, marker: str) -> tuple[Path, Path]:
+    """Spool and unpack an uploaded zip into a fresh temporary directory; (tmp, content dir)."""
+    s = services.settings
+    tmp = services.data.tmpdir()
+    try:
+        zip_path = tmp / "upload.zip"
+        spool_upload(stream, zip_path, s.max_upload_bytes)
+        out = tmp / "unpacked"
+        out.mkdir()
+        safe_extract_zip(zip_path, out, max_uncompressed=s.max_uncompressed_bytes,
+                         max_members=s.max_zip_members)
+        zip_path.unlink()
+        return tmp, find_member_dir(out, marker)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def store_uploaded_recording(services: Services, stream: BinaryIO) -> dict:
+    """Validate an uploaded recording completely (every frame decodes) and store it."""
+    tmp, content = _unpack_upload(services, stream, "recording.json")
+    try:
+        rec = load_recording(content)
+        if len(rec) == 0:
+            raise ApiError(422, "bad_upload", "the recording has no frames")
+        for i in range(len(rec)):  # FormatError (→ 422) names the broken file
+            rec.load_ir(i)
+            rec.load_depth(i)
+        rec_id = new_id("rec")
+        move_into_place(content, services.data.recording(rec_id))
+        with services.db.session() as db:
+            db.add(RecordingRow(id=rec_id, frames=len(rec), source="upload"))
+        return {"id": rec_id, "frames": len(rec)}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def store_uploaded_calibration(services: Services, stream: BinaryIO) -> dict:
+    """Validate an uploaded calibration (JSON and pattern load) and store it."""
+    tmp, content = _unpack_upload(services, stream, "calibration.json")
+    try:
+        cal = load_calibration(content / "calibration.json")
+        cal_id = new_id("cal")
+        move_into_place(content, services.data.calibration(cal_id))
+        with services.db.session() as db:
+            db.add(CalibrationRow(id=cal_id, source="upload"))
+        return {"id": cal_id, "quality": jsonable(cal.quality)}
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+# -- lookups ------------------------------------------------------------------------------
+
+
+def recording_json(services: Services, rec_id: str) -> dict:
+    rec = services.caches.recording(rec_id)
+    row = services.db.get(RecordingRow, rec_id)
+    data = read_json(rec.path / "recording.json")
+    return {"id": rec_id, "frames": len(rec), "source": row.source, "device_id": row.device_id,
+            "created_at": row.created_at.isoformat(), "recording": data}
+
+
+def calibration_json(services: Services, cal_id: str) -> dict:
+    cal = services.caches.calibration(cal_id)
+    row = services.db.get(CalibrationRow, cal_id)
+    data = read_json(services.data.calibration(cal_id) / "calibration.json")
+    data.setdefault("quality", jsonable(cal.quality))
+    return {"id": cal_id, "source": row.source, "session_id": row.session_id,
+            "created_at": row.created_at.isoformat(), "calibration": data}
+
+
+def calibration_dict(services: Services, cal_id: str) -> dict:
+    """The calibration as ``core.formats.calibration_to_dict`` gives it (for comparisons)."""
+    return jsonable(calibration_to_dict(services.caches.calibration(cal_id)))
+
+
+# -- devices ------------------------------------------------------------------------------
+
+
+def active_calibration_id(services: Services, device_id: str) -> str | None:
+    row = services.db.get(DeviceCalibrationRow, device_id)
+    return None if row is None else row.calibration_id
+
+
+def activate_calibration(services: Services, device_id: str, cal_id: str) -> None:
+    services.caches.calibration(cal_id)  # 404 unless it exists and loads
+    with services.db.session() as db:
+        row = db.get(DeviceCalibrationRow, device_id)
+        if row is None:
+            db.add(DeviceCalibrationRow(device_id=device_id, calibration_id=cal_id))
+        else:
+            row.calibration_id, row.activated_at = cal_id, utcnow()
+
+
+def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -> dict:
+    """Record ``n_frames`` frames newer than this call from the device's grabber."""
+    camera, grabber = handle.require()
+    rec_id = new_id("rec")
+    tmp = services.data.tmpdir()
+    try:
+        info = camera.info
+        device = {"vendor": info.vendor, "model": info.model, "serial": info.serial,
+                  "uri": handle.uri}
+        with RecordingWriter(tmp / "rec", device=device) as writer:
+            last_ns = time.monotonic_ns()
+            for _ in range(n_frames):
+                frame = grabber.wait_frame(newer_than_ns=last_ns,
+                                           timeout_s=services.settings.frame_timeout_s)
+                writer.add(frame)
+                last_ns = frame.host_monotonic_ns
+        move_into_place(tmp / "rec", services.data.recording(rec_id))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    with services.db.session() as db:
+        db.add(RecordingRow(id=rec_id, frames=n_frames, source="capture", device_id=handle.id))
+    return {"id": rec_id, "frames": n_frames}
+
+
+def dumps(value) -> str:
+    return json.dumps(jsonable(value), sort_keys=True)
