@@ -92,8 +92,8 @@ def safe_extract_zip(zip_path: Path, dest: Path, *, max_uncompressed: int,
                     or not parts):
                 raise ApiError(422, "bad_upload",
                                f"zip member {name!r} has an absolute or parent-relative path")
-            mode = m.external_attr >> 16
-            if mode and not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            kind = stat.S_IFMT(m.external_attr >> 16)  # 0: no Unix mode recorded
+            if kind not in (0, stat.S_IFREG, stat.S_IFDIR):
                 raise ApiError(422, "bad_upload",
                                f"zip member {name!r} is a symlink or special file; only files "
                                "and directories are allowed")

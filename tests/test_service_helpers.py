@@ -1,0 +1,90 @@
+"""Helpers for the service tests: a small fast camera, zips of directories, app construction."""
+
+from __future__ import annotations
+
+import io
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from core.camera import CameraModel
+from drivers.base import Camera, DeviceInfo, EndOfStream, StreamError
+
+SMALL_CAMERA = CameraModel(64, 48, 60.0, 60.0, 31.5, 23.5)
+
+
+class FakeCamera(Camera):
+    """A deterministic camera: IR = sequence-dependent ramp, depth = 1 m; ``limit`` frames."""
+
+    def __init__(self, uri: str = "fake://cam", *, limit: int | None = None,
+                 fail_after: int | None = None, period_s: float = 0.005) -> None:
+        super().__init__(uri)
+        self._emitter = True
+        self._n = 0
+        self._limit = limit
+        self._fail_after = fail_after
+        self._period_s = period_s
+
+    @property
+    def info(self) -> DeviceInfo:
+        return DeviceInfo(uri=self.uri, backend="fake", vendor="Test", model="Fake", serial="0")
+
+    @property
+    def camera_model(self) -> CameraModel:
+        return SMALL_CAMERA
+
+    @property
+    def emitter(self) -> bool:
+        return self._emitter
+
+    def set_emitter(self, on: bool) -> None:
+        self._emitter = bool(on)
+
+    def _open(self) -> None:
+        pass
+
+    def _start(self) -> None:
+        pass
+
+    def _stop(self) -> None:
+        pass
+
+    def _close(self) -> None:
+        pass
+
+    @staticmethod
+    def ir_for(n: int, emitter: bool) -> np.ndarray:
+        yy, xx = np.mgrid[0:48, 0:64]
+        return ((xx * 7 + yy * 3 + n * 11) % 1000 + (200 if emitter else 0)).astype(np.uint16)
+
+    def _read(self, timeout_s: float):
+        if self._limit is not None and self._n >= self._limit:
+            raise EndOfStream(f"{self.uri}: end after {self._limit} frames")
+        if self._fail_after is not None and self._n >= self._fail_after:
+            raise StreamError(f"{self.uri}: unplugged")
+        time.sleep(self._period_s)
+        n = self._n
+        self._n += 1
+        return self._stamp(ir=self.ir_for(n, self._emitter),
+                           depth=np.full((48, 64), 1000, np.uint16), depth_unit_m=0.001,
+                           device_timestamp_s=n * 0.033, emitter=self._emitter,
+                           camera=SMALL_CAMERA, extra={"n": n})
+
+
+def zip_dir(directory: Path, prefix: str = "") -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
+        for p in sorted(Path(directory).rglob("*")):
+            if p.is_file():
+                zf.write(p, prefix + p.relative_to(directory).as_posix())
+    return buf.getvalue()
+
+
+def zip_members(members: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
