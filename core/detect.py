@@ -1,0 +1,522 @@
+"""Initial estimates of planes, spheres and boxes on a floor from depth (paper §5, §7.8–7.9).
+
+Every detector takes a depth image ``depth_m`` ``(H, W)`` (metres, NaN or 0
+invalid), the ``CameraModel`` it was taken with and an optional ``mask``
+``(H, W)`` bool of the pixels to consider, and returns a ``Detection``: the
+primitive (camera frame, DESIGN.md's conventions), the pixels supporting it
+and their count.
+
+- ``detect_plane``: plane segmentation (``core.segment``), the segment under a
+  seed pixel or the largest one, its least-squares plane; or RANSAC
+  (``method="ransac"``) with local sampling and a least-squares polish.
+- ``detect_sphere`` (§7.8): the dominant (background) plane removed first,
+  the region of interest (given, or the largest connected group of the
+  remaining pixels), RANSAC with a 2.5 mm threshold and a geometric
+  least-squares polish.
+- ``detect_box`` (§7.9): the top plane (the segment under a seed pixel, or the
+  segment nearest the camera among those parallel to and above the floor),
+  the floor by a search with its normal fixed to the top's, length and width
+  from the minimum-area rectangle of the top's points in the top plane, the
+  height as the distance between the two planes, and the pose by Horn's
+  closed-form absolute orientation from the eight corners.
+
+Box convention (a right-handed ``Cuboid``): ``size_m = (l, w, h)`` with
+``l ≥ w``; the rotation's columns are the length axis, the width axis and
+the height axis, which points *up from the floor* (towards the camera's
+side, ``−n`` for the floor's Hesse normal ``n``), so that
+``col0 × col1 = col2``; ``center_m`` is the top rectangle's centre moved
+``h/2`` down towards the floor. The sign of the length axis is chosen so
+that it points to increasing image ``u`` where possible; a box's pose is
+anyway only defined up to its symmetries.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from core.camera import CameraModel
+from core.pointcloud import points_from_depth
+from core.primitives import Cuboid, Plane, Sphere
+from core.ransac import fixed_normal_plane, ransac_plane, ransac_sphere
+from core.segment import Segmentation, depth_noise_m, segment_planes
+from core.transforms import RigidTransform
+
+__all__ = [
+    "Detection",
+    "DetectionError",
+    "detect_box",
+    "detect_plane",
+    "detect_primitive",
+    "detect_sphere",
+    "horn_absolute_orientation",
+    "roi_mask",
+]
+
+
+class DetectionError(ValueError):
+    """Nothing matching the request was found in the depth image (or the request is malformed)."""
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A detected primitive.
+
+    - ``primitive``: Plane, Sphere or Cuboid in the camera frame.
+    - ``mask``: ``(H, W)`` bool, the pixels whose points support it.
+    - ``support``: ``mask.sum()``.
+    - ``rms_m``: RMS distance of the supporting points to the primitive's surface.
+    - ``extra``: detector-specific results, e.g. ``{"top_plane": Plane,
+      "floor_plane": Plane}`` for boxes, ``{"background_plane": Plane}`` for
+      spheres, ``{"n_trials": int}`` for RANSAC.
+    """
+
+    primitive: Plane | Sphere | Cuboid
+    mask: np.ndarray
+    support: int
+    rms_m: float
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def kind(self) -> str:
+        return self.primitive.kind
+
+
+# -- inputs -----------------------------------------------------------------------------
+
+
+def roi_mask(shape: tuple[int, int], roi: tuple[int, int, int, int]) -> np.ndarray:
+    """``(x, y, w, h)`` pixel rectangle → ``(H, W)`` bool mask; raises unless inside the image."""
+    h_img, w_img = shape
+    try:
+        x, y, w, h = (int(v) for v in roi)
+    except (TypeError, ValueError) as exc:
+        raise DetectionError(f"roi must be four integers (x, y, w, h), got {roi!r}") from exc
+    if w <= 0 or h <= 0:
+        raise DetectionError(f"roi width and height must be positive, got {w}x{h}")
+    if x < 0 or y < 0 or x + w > w_img or y + h > h_img:
+        raise DetectionError(
+            f"roi ({x}, {y}, {w}, {h}) is not inside the {w_img}x{h_img} image"
+        )
+    m = np.zeros(shape, dtype=bool)
+    m[y: y + h, x: x + w] = True
+    return m
+
+
+def _prepare(depth_m, camera: CameraModel, mask, roi) -> tuple[np.ndarray, np.ndarray]:
+    points, valid = points_from_depth(depth_m, camera)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+        if mask.shape != camera.shape:
+            raise DetectionError(f"mask has shape {mask.shape}, expected {camera.shape}")
+        valid = valid & mask
+    if roi is not None:
+        valid = valid & roi_mask(camera.shape, roi)
+    if valid.sum() < 3:
+        raise DetectionError("the depth image has no valid pixels in the region considered")
+    return points, valid
+
+
+def _check_seed(seed_pixel, camera: CameraModel) -> tuple[int, int] | None:
+    if seed_pixel is None:
+        return None
+    try:
+        u, v = (round(float(c)) for c in seed_pixel)
+    except (TypeError, ValueError) as exc:
+        raise DetectionError(f"seed_pixel must be (u, v), got {seed_pixel!r}") from exc
+    if not (0 <= u < camera.width and 0 <= v < camera.height):
+        raise DetectionError(
+            f"seed pixel ({u}, {v}) is outside the {camera.width}x{camera.height} image"
+        )
+    return u, v
+
+
+def _segment_under(seg: Segmentation, seed: tuple[int, int], radius_px: int = 6):
+    """The segment at the seed pixel, or the most frequent one within ``radius_px`` of it."""
+    u, v = seed
+    s = seg.segment_at(u, v)
+    if s is not None:
+        return s
+    win = seg.labels[max(0, v - radius_px): v + radius_px + 1,
+                     max(0, u - radius_px): u + radius_px + 1]
+    win = win[win >= 0]
+    if len(win) == 0:
+        raise DetectionError(f"seed pixel ({u}, {v}) is on no planar segment")
+    return seg.segments[int(np.bincount(win).argmax())]
+
+
+# -- planes -----------------------------------------------------------------------------
+
+
+def detect_plane(
+    depth_m: np.ndarray,
+    camera: CameraModel,
+    mask: np.ndarray | None = None,
+    *,
+    seed_pixel: tuple[float, float] | None = None,
+    roi: tuple[int, int, int, int] | None = None,
+    method: str = "segment",
+    alpha: float = 0.99,
+    rng: np.random.Generator | int | None = 0,
+    **segment_kwargs,
+) -> Detection:
+    """The plane of a depth image (see the module docstring).
+
+    ``method="segment"``: the segment containing ``seed_pixel`` (u, v), or the
+    largest segment; ``segment_kwargs`` go to ``segment_planes``.
+    ``method="ransac"``: RANSAC over all considered points with a threshold of
+    three times the noise model at the median depth, local sampling in
+    16 × 16 pixel cells and success probability ``alpha``; ``seed_pixel``
+    is not used by RANSAC and is refused.
+    """
+    points, valid = _prepare(depth_m, camera, mask, roi)
+    seed = _check_seed(seed_pixel, camera)
+    if method == "segment":
+        seg = segment_planes(points, valid, **segment_kwargs)
+        if not seg.segments:
+            raise DetectionError("no planar segment found in the depth image")
+        s = seg.segments[0] if seed is None else _segment_under(seg, seed)
+        return Detection(s.plane, s.mask, s.support, s.rms_m, {"n_segments": len(seg.segments)})
+    if method == "ransac":
+        if seed is not None:
+            raise DetectionError("seed_pixel is only used with method='segment'")
+        vv, uu = np.nonzero(valid)
+        pts = points[vv, uu]
+        cols = (camera.width + 15) // 16
+        cells = (vv // 16) * cols + uu // 16
+        thr = 3.0 * float(depth_noise_m(np.median(pts[:, 2])))
+        res = ransac_plane(pts, thr, alpha=alpha, cells=cells, rng=rng)
+        m = np.zeros(camera.shape, dtype=bool)
+        m[vv[res.inliers], uu[res.inliers]] = True
+        rms = float(np.sqrt(np.mean(res.model.signed_distance(pts[res.inliers]) ** 2)))
+        return Detection(res.model, m, res.support, rms, {"n_trials": res.n_trials})
+    raise DetectionError(f"method must be 'segment' or 'ransac', got {method!r}")
+
+
+# -- spheres ----------------------------------------------------------------------------
+
+
+def detect_sphere(
+    depth_m: np.ndarray,
+    camera: CameraModel,
+    mask: np.ndarray | None = None,
+    *,
+    roi: tuple[int, int, int, int] | None = None,
+    threshold_m: float = 0.0025,
+    alpha: float = 0.99,
+    radius_range_m: tuple[float, float] = (0.02, 0.5),
+    remove_background: bool = True,
+    min_points: int = 50,
+    rng: np.random.Generator | int | None = 0,
+) -> Detection:
+    """The sphere of a depth image (paper §7.8).
+
+    The dominant plane (the largest segment of the whole considered image)
+    is removed first when ``remove_background``; the region of interest is
+    ``roi`` (x, y, w, h) when given, else the largest 8-connected group of
+    the remaining valid pixels. RANSAC (``threshold_m``, ``alpha``,
+    ``radius_range_m``) and a geometric least-squares polish of the inliers.
+    """
+    points, valid = _prepare(depth_m, camera, mask, None)
+    extra: dict = {}
+    remaining = valid.copy()
+    if remove_background:
+        seg = segment_planes(points, valid)
+        if seg.segments:
+            bg = seg.segments[0]
+            remaining &= ~bg.mask
+            extra["background_plane"] = bg.plane
+    if roi is not None:
+        remaining &= roi_mask(camera.shape, roi)
+    else:
+        n, lab, stats, _ = cv2.connectedComponentsWithStats(remaining.astype(np.uint8), 8)
+        if n <= 1:
+            raise DetectionError("no pixels left for a sphere after removing the background plane")
+        biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+        remaining = lab == biggest
+    vv, uu = np.nonzero(remaining)
+    if len(vv) < min_points:
+        raise DetectionError(
+            f"only {len(vv)} valid pixels in the sphere's region of interest (need {min_points})"
+        )
+    pts = points[vv, uu]
+    try:
+        res = ransac_sphere(pts, threshold_m, alpha=alpha, radius_range_m=radius_range_m, rng=rng)
+    except ValueError as exc:
+        raise DetectionError(f"no sphere found: {exc}") from exc
+    sphere = res.model
+    m = np.zeros(camera.shape, dtype=bool)
+    m[vv[res.inliers], uu[res.inliers]] = True
+    r = np.linalg.norm(pts[res.inliers] - sphere.center_m, axis=1) - sphere.radius_m
+    extra["n_trials"] = res.n_trials
+    return Detection(sphere, m, res.support, float(np.sqrt(np.mean(r * r))), extra)
+
+
+# -- boxes ------------------------------------------------------------------------------
+
+
+def horn_absolute_orientation(
+    source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = None
+) -> RigidTransform:
+    """Horn's closed-form absolute orientation (unit-quaternion method, JOSA A 4 (1987) 629).
+
+    Finds the rigid transform ``x_t = R x_s + t`` minimising
+    ``Σ w_i |R s_i + t − t_i|²`` for corresponding points ``source`` and
+    ``target`` ``(N, 3)``, N ≥ 3 not collinear: ``R`` from the eigenvector of
+    the largest eigenvalue of Horn's symmetric 4 × 4 matrix built from the
+    cross-covariance of the centred points, ``t`` from the centroids.
+    """
+    src = np.asarray(source, dtype=np.float64)
+    dst = np.asarray(target, dtype=np.float64)
+    if src.ndim != 2 or src.shape[1] != 3 or src.shape != dst.shape:
+        raise ValueError(f"source and target must both be (N, 3), got {src.shape} and {dst.shape}")
+    if len(src) < 3:
+        raise ValueError(f"absolute orientation needs at least 3 point pairs, got {len(src)}")
+    wts = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
+    if wts.shape != (len(src),) or np.any(wts < 0) or wts.sum() <= 0:
+        raise ValueError("weights must be N non-negative values with a positive sum")
+    wts = wts / wts.sum()
+    cs, cd = wts @ src, wts @ dst
+    a, b = src - cs, dst - cd
+    m = (a * wts[:, None]).T @ b  # M[i, j] = Σ w a_i b_j
+    sxx, sxy, sxz = m[0]
+    syx, syy, syz = m[1]
+    szx, szy, szz = m[2]
+    n = np.array([
+        [sxx + syy + szz, syz - szy, szx - sxz, sxy - syx],
+        [syz - szy, sxx - syy - szz, sxy + syx, szx + sxz],
+        [szx - sxz, sxy + syx, -sxx + syy - szz, syz + szy],
+        [sxy - syx, szx + sxz, syz + szy, -sxx - syy + szz],
+    ])
+    evals, evecs = np.linalg.eigh(n)
+    if evals[-1] - evals[-2] < 1e-12 * max(abs(evals[-1]), 1e-300):
+        raise ValueError("the points are degenerate (collinear): the rotation is not unique")
+    q0, qx, qy, qz = evecs[:, -1]
+    r = np.array([
+        [q0 * q0 + qx * qx - qy * qy - qz * qz, 2 * (qx * qy - q0 * qz), 2 * (qx * qz + q0 * qy)],
+        [2 * (qy * qx + q0 * qz), q0 * q0 - qx * qx + qy * qy - qz * qz, 2 * (qy * qz - q0 * qx)],
+        [2 * (qz * qx - q0 * qy), 2 * (qz * qy + q0 * qx), q0 * q0 - qx * qx - qy * qy + qz * qz],
+    ])
+    return RigidTransform(r, cd - r @ cs)
+
+
+def _plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane ⊥ ``normal``: e1 along the camera x axis projected."""
+    e1 = np.array([1.0, 0.0, 0.0]) - normal[0] * normal
+    if np.linalg.norm(e1) < 1e-6:
+        e1 = np.array([0.0, 1.0, 0.0]) - normal[1] * normal
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(normal, e1)
+
+
+def _box_corner_signs() -> np.ndarray:
+    return np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                    dtype=np.float64)
+
+
+def _top_segment(seg: Segmentation, seed, min_height_m: float, parallel_cos: float):
+    if seed is not None:
+        return _segment_under(seg, seed)
+    floor0 = seg.segments[0]
+    n0 = floor0.plane.normal
+    family = [s for s in seg.segments if s.plane.normal @ n0 > parallel_cos]
+    d_max = max(s.plane.distance_m for s in family)
+    above = [s for s in family if s.plane.distance_m < d_max - min_height_m]
+    if not above:
+        raise DetectionError(
+            "no box top found: no planar segment lies parallel to and at least "
+            f"{min_height_m * 100:.0f} cm above the floor (give a seed pixel on the box top)"
+        )
+    return min(above, key=lambda s: s.plane.distance_m)
+
+
+def detect_box(
+    depth_m: np.ndarray,
+    camera: CameraModel,
+    mask: np.ndarray | None = None,
+    *,
+    seed_pixel: tuple[float, float] | None = None,
+    roi: tuple[int, int, int, int] | None = None,
+    min_height_m: float = 0.02,
+    floor_threshold_m: float | None = None,
+    parallel_angle_rad: float = np.deg2rad(10.0),
+    **segment_kwargs,
+) -> Detection:
+    """A box standing on a floor (paper §7.9), as a ``Cuboid`` (convention in the module docstring).
+
+    ``seed_pixel`` (u, v) on the box top selects the top plane; without it
+    the top is the segment nearest the camera among the segments parallel
+    (within ``parallel_angle_rad``) to the largest one and at least
+    ``min_height_m`` above the farthest of them. The floor is the plane
+    with the top's normal, at least ``min_height_m`` beyond it, that most
+    points not on the top lie within ``floor_threshold_m`` of (default:
+    three times the noise model at the floor's median depth).
+    ``extra`` holds ``top_plane``, ``floor_plane``, ``top_support`` and
+    ``floor_support``.
+    """
+    points, valid = _prepare(depth_m, camera, mask, roi)
+    seed = _check_seed(seed_pixel, camera)
+    seg = segment_planes(points, valid, **segment_kwargs)
+    if not seg.segments:
+        raise DetectionError("no planar segment found in the depth image")
+    top = _top_segment(seg, seed, min_height_m, float(np.cos(parallel_angle_rad)))
+    n = top.plane.normal
+    d_top = top.plane.distance_m
+
+    # floor: normal fixed to the top's, 1-D consensus over the other points
+    rest = valid & ~top.mask
+    if rest.sum() < 3:
+        raise DetectionError("no points outside the box top to find the floor in")
+    pts_rest = points[rest]
+    if floor_threshold_m is None:
+        s = pts_rest @ n
+        beyond = pts_rest[s > d_top + min_height_m]
+        if len(beyond) == 0:
+            raise DetectionError(
+                f"no floor found: no points at least {min_height_m * 100:.0f} cm beyond the box top"
+            )
+        floor_threshold_m = 3.0 * float(depth_noise_m(np.median(beyond[:, 2])))
+    try:
+        floor_res = fixed_normal_plane(pts_rest, n, floor_threshold_m,
+                                       min_distance_m=d_top + min_height_m)
+    except ValueError as exc:
+        raise DetectionError(f"no floor found: {exc}") from exc
+    floor = floor_res.model
+    height = floor.distance_m - d_top
+
+    # length and width: minimum-area rectangle of the top's points in the top plane
+    e1, e2 = _plane_basis(n)
+    origin = top.centroid_m - (top.centroid_m @ n - d_top) * n
+    rect = _top_rectangle(points, top.mask, camera, origin, e1, e2)
+    length, width, a_len, top_centre = rect
+    if a_len[0] < 0:  # point the length axis to increasing u (camera x)
+        a_len = -a_len
+    up = -n  # height axis: from the floor towards the camera's side
+    a_wid = np.cross(up, a_len)  # right-handed: a_len × a_wid = up
+
+    # the eight measured corners and Horn's method from the box frame
+    half = np.array([length, width, height]) / 2.0
+    local = _box_corner_signs() * half
+    measured = np.array([
+        top_centre + sx * half[0] * a_len + sy * half[1] * a_wid + (sz - 1.0) * half[2] * up
+        for sx, sy, sz in _box_corner_signs()
+    ])
+    # bottom corners lie on the floor: project along the normal onto it
+    bottom = local[:, 2] < 0
+    measured[bottom] -= (measured[bottom] @ n - floor.distance_m)[:, None] * n
+    pose = horn_absolute_orientation(local, measured)
+    cuboid = Cuboid(pose.translation_m, pose.rotation, np.array([length, width, height]))
+
+    support_mask, rms = _cuboid_support(cuboid, points, valid, top.mask)
+    extra = {"top_plane": top.plane, "floor_plane": floor, "top_support": top.support,
+             "floor_support": floor_res.support}
+    return Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
+
+
+def _top_rectangle(points, top_mask, camera: CameraModel, origin, e1, e2):
+    """Length, width, length axis (3,) and centre (3,) of the box top.
+
+    The orientation is that of ``cv2.minAreaRect`` of all the top's points in
+    the plane coordinates ``(e1, e2)`` about ``origin``. Each side is then
+    placed robustly: the outer contour pixels of the top's mask are assigned
+    to the nearest side and the side sits at their median coordinate plus
+    half a pixel footprint (contour pixel centres lie on average half a pixel
+    inside the true edge), so single stray points do not inflate the box.
+    """
+    def to_plane(p):
+        rel = p - origin
+        return np.stack([rel @ e1, rel @ e2], axis=1)
+
+    top_xy = to_plane(points[top_mask])
+    # cv2.minAreaRect wants float32 points (N, 2)
+    (rcx, rcy), (rw, rh), angle_deg = cv2.minAreaRect(top_xy.astype(np.float32))
+    ang = np.deg2rad(angle_deg)
+    ax = np.array([np.cos(ang), np.sin(ang)])  # rect's first side, in (e1, e2)
+    ay = np.array([-np.sin(ang), np.cos(ang)])
+    centre = np.array([rcx, rcy], dtype=np.float64)
+
+    contours, _ = cv2.findContours(top_mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_NONE)
+    contour = max(contours, key=len)[:, 0, :]  # (K, 2) as (u, v)
+    cpts = points[contour[:, 1], contour[:, 0]]
+    cpts = cpts[np.all(np.isfinite(cpts), axis=1)]
+    cxy = to_plane(cpts) - centre
+    cu, cv_ = cxy @ ax, cxy @ ay
+    half = np.array([max(rw, 1e-6), max(rh, 1e-6)]) / 2.0
+    along_x = np.abs(cu) / half[0] >= np.abs(cv_) / half[1]
+
+    # pixel footprint on the plane along each rect axis, at the rect centre
+    c3 = origin + centre[0] * e1 + centre[1] * e2
+    eps = 1e-3
+    foot = []
+    for a2 in (ax, ay):
+        a3 = a2[0] * e1 + a2[1] * e2
+        duv = camera.project(np.stack([c3, c3 + eps * a3]))
+        foot.append(eps / max(float(np.linalg.norm(duv[1] - duv[0])), 1e-12))
+    sides = []
+    for coord, sel, fallback, fp in ((cu, along_x, half[0], foot[0]),
+                                     (cv_, ~along_x, half[1], foot[1])):
+        hi = coord[sel & (coord > 0)]
+        lo = coord[sel & (coord < 0)]
+        top_edge = float(np.median(hi)) + fp / 2 if len(hi) >= 3 else fallback
+        bot_edge = float(np.median(lo)) - fp / 2 if len(lo) >= 3 else -fallback
+        sides.append((bot_edge, top_edge))
+    ext = [sides[0][1] - sides[0][0], sides[1][1] - sides[1][0]]
+    mid = centre + ax * (sides[0][0] + sides[0][1]) / 2 + ay * (sides[1][0] + sides[1][1]) / 2
+    centre3 = origin + mid[0] * e1 + mid[1] * e2
+    axes3 = [ax[0] * e1 + ax[1] * e2, ay[0] * e1 + ay[1] * e2]
+    i_len = 0 if ext[0] >= ext[1] else 1
+    return float(ext[i_len]), float(ext[1 - i_len]), axes3[i_len], centre3
+
+
+def detect_primitive(
+    kind: str,
+    depth_m: np.ndarray,
+    camera: CameraModel,
+    mask: np.ndarray | None = None,
+    *,
+    seed_pixel: tuple[float, float] | None = None,
+    roi: tuple[int, int, int, int] | None = None,
+    method: str = "segment",
+) -> Detection:
+    """Dispatch on ``kind`` ("plane", "sphere", "cuboid") to the detector above.
+
+    ``seed_pixel`` is used by planes and cuboids, ``method`` by planes; a
+    seed for a sphere is refused.
+    """
+    if kind == "plane":
+        return detect_plane(depth_m, camera, mask, seed_pixel=seed_pixel, roi=roi, method=method)
+    if kind == "sphere":
+        if seed_pixel is not None:
+            raise DetectionError("a sphere takes a region of interest, not a seed pixel")
+        return detect_sphere(depth_m, camera, mask, roi=roi)
+    if kind == "cuboid":
+        return detect_box(depth_m, camera, mask, seed_pixel=seed_pixel, roi=roi)
+    raise DetectionError(f"primitive must be 'plane', 'sphere' or 'cuboid', got {kind!r}")
+
+
+def _cuboid_surface_distance(cuboid: Cuboid, pts: np.ndarray) -> np.ndarray:
+    """Unsigned distance of points ``(N, 3)`` to the cuboid's surface."""
+    q = np.abs(cuboid.to_local(pts)) - cuboid.half_extents
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(q.max(axis=1), 0.0)
+    return np.abs(outside + inside)
+
+
+def _cuboid_support(cuboid: Cuboid, points, valid, top_mask):
+    """Pixels on the box's surface: the top's pixels and any within the noise of a side face."""
+    vv, uu = np.nonzero(valid)
+    pts = points[vv, uu]
+    dist = _cuboid_surface_distance(cuboid, pts)
+    near = dist < 3.0 * depth_noise_m(pts[:, 2])
+    # a side face, not the floor around the box: above the bottom face by the noise
+    up_local = cuboid.to_local(pts)[:, 2]
+    near &= up_local > -cuboid.half_extents[2] + 3.0 * depth_noise_m(pts[:, 2])
+    m = np.zeros(valid.shape, dtype=bool)
+    m[vv[near], uu[near]] = True
+    m |= top_mask
+    sel = m[vv, uu]
+    rms = float(np.sqrt(np.mean(dist[sel] ** 2))) if np.any(sel) else 0.0
+    return m, rms
