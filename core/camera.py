@@ -55,7 +55,11 @@ class Distortion:
 
     @property
     def is_identity(self) -> bool:
-        return self.model == "none" or all(c == 0.0 for c in self.coeffs)
+        """Whether ``distort`` is the identity. Not so for Kannala–Brandt with zero
+        coefficients: that is the equidistant fisheye ``θd = θ``, not the pinhole."""
+        return self.model == "none" or (
+            self.model == "brown" and all(c == 0.0 for c in self.coeffs)
+        )
 
     def opencv_coeffs(self) -> np.ndarray:
         """Coefficients as OpenCV wants them (float64 row; Brown padded to 5)."""
@@ -191,7 +195,7 @@ class CameraModel:
         return np.stack([u, v], axis=-1)
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
-        """Pixels ``(..., 2)`` → ray directions ``(..., 3)`` in the camera frame, scaled to ``z = 1``.
+        """Pixels ``(..., 2)`` → camera-frame ray directions ``(..., 3)``, scaled to ``z = 1``.
 
         ``unproject(p) * Z`` is the point at depth ``Z`` seen at pixel ``p``.
         """
@@ -199,7 +203,7 @@ class CameraModel:
         xd = (pixels[..., 0] - self.cx) / self.fx
         yd = (pixels[..., 1] - self.cy) / self.fy
         xy = self.distortion.undistort(np.stack([xd, yd], axis=-1))
-        return np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        return np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
 
     def pixel_grid(self) -> np.ndarray:
         """Pixel centres of the whole image, ``(height, width, 2)`` as ``(u, v)``."""

@@ -47,7 +47,7 @@ class Projector:
         object.__setattr__(self, "height", int(self.height))
 
     def project(self, points_p: np.ndarray) -> np.ndarray:
-        """Points in the projector frame ``(..., 3)`` → pattern pixels ``(..., 2)``; NaN where ``z <= 0``."""
+        """Projector-frame points ``(..., 3)`` → pattern pixels ``(..., 2)``; NaN if ``z <= 0``."""
         points_p = np.asarray(points_p, dtype=np.float64)
         z = points_p[..., 2]
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -57,14 +57,14 @@ class Projector:
         return np.stack([u, v], axis=-1)
 
     def unproject(self, pixels: np.ndarray) -> np.ndarray:
-        """Pattern pixels ``(..., 2)`` → ray directions in the projector frame, scaled to ``z = 1``."""
+        """Pattern pixels ``(..., 2)`` → projector-frame ray directions, scaled to ``z = 1``."""
         pixels = np.asarray(pixels, dtype=np.float64)
         x = (pixels[..., 0] - self.cx) / self.f
         y = (pixels[..., 1] - self.cy) / self.f
         return np.stack([x, y, np.ones_like(x)], axis=-1)
 
     def in_pattern(self, pixels: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Whether pattern pixels ``(..., 2)`` fall inside the pattern (bilinear lookup possible)."""
+        """Whether pattern pixels ``(..., 2)`` fall inside the pattern (bilinear lookup works)."""
         u, v = pixels[..., 0], pixels[..., 1]
         return (
             np.isfinite(u) & np.isfinite(v)
@@ -73,7 +73,8 @@ class Projector:
         )
 
     def to_dict(self) -> dict:
-        return {"width": self.width, "height": self.height, "f": self.f, "cx": self.cx, "cy": self.cy}
+        return {"width": self.width, "height": self.height, "f": self.f, "cx": self.cx,
+                "cy": self.cy}
 
 
 @dataclass(frozen=True)

@@ -26,19 +26,23 @@ def matrix_to_rotvec(rotation: np.ndarray) -> np.ndarray:
     """3×3 rotation matrix → rotation vector ``(3,)`` with angle in ``[0, π]``."""
     r = np.asarray(rotation, dtype=np.float64).reshape(3, 3)
     cos_theta = np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)
-    theta = float(np.arccos(cos_theta))
     axis_sin = np.array([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]]) / 2.0
+    sin_theta = float(np.linalg.norm(axis_sin))
+    # atan2 keeps θ accurate everywhere (arccos alone loses digits near 0 and π)
+    theta = float(np.arctan2(sin_theta, cos_theta))
     if theta < 1e-8:
         return axis_sin
     if np.pi - theta < 1e-4:
-        # near π the antisymmetric part vanishes: take the axis from R + I
-        m = (r + np.eye(3)) / 2.0
+        # near π the antisymmetric part vanishes: take the axis from the symmetric part,
+        # (R + Rᵀ)/2 − cos θ I = (1 − cos θ) k kᵀ (R + I alone keeps an O(π − θ) skew error),
+        # and its sign from the antisymmetric part
+        m = (r + r.T) / 2.0 - cos_theta * np.eye(3)
         i = int(np.argmax(np.diag(m)))
         axis = m[:, i] / np.sqrt(max(m[i, i], 1e-300))
         if np.dot(axis, axis_sin) < 0:
             axis = -axis
         return axis / np.linalg.norm(axis) * theta
-    return axis_sin * (theta / np.sin(theta))
+    return axis_sin * (theta / sin_theta)
 
 
 def is_rotation(rotation: np.ndarray, tol: float = 1e-6) -> bool:
@@ -102,7 +106,8 @@ class RigidTransform:
 
     @property
     def center_in_a(self) -> np.ndarray:
-        """The origin of frame *b* expressed in frame *a* (e.g. the projector centre in the camera frame)."""
+        """The origin of frame *b* expressed in frame *a* (e.g. the projector centre in the
+        camera frame)."""
         return -self.rotation.T @ self.translation_m
 
     def to_dict(self) -> dict:
