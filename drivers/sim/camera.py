@@ -1,0 +1,132 @@
+"""``SimCamera``: the simulator behind the ``sim://`` device interface.
+
+URIs: ``sim://astra?scene=PATH&seed=S&fps=F`` and ``sim://kinect?scene=PATH``.
+``scene`` is a scene file, or a bare name resolved to ``fixtures/scenes/<name>.json``
+of the repository; without a scene the camera looks at a white wall at 1 m.
+The preset in the URI overrides the scene's ``sensor``. Frame ``i`` of the stream
+is ``Simulator.render(i)`` with the camera's emitter state; device timestamps
+are ``i / fps`` (frames are rendered on demand, not paced in real time).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from core.camera import CameraModel
+from drivers.base import Backend, Camera, DeviceInfo, DeviceNotFound, Frame, parse_uri
+from drivers.sim.presets import PRESETS
+from drivers.sim.scene import SCENE_FORMAT, Scene, load_scene, parse_scene
+from drivers.sim.simulator import Simulator
+
+__all__ = ["SCENES_DIR", "SimCamera", "backend", "default_scene", "resolve_scene"]
+
+SCENES_DIR = Path(__file__).resolve().parents[2] / "fixtures" / "scenes"
+
+
+def default_scene(sensor: str) -> Scene:
+    """A white wall at 1 m, facing the camera."""
+    return parse_scene({
+        "format": SCENE_FORMAT, "name": "default_wall", "sensor": sensor,
+        "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": 1.0,
+                     "material": {"albedo": 0.9}}],
+    }, "<default scene>")
+
+
+def resolve_scene(spec: str) -> Path:
+    """A scene path, or a bare name → ``fixtures/scenes/<name>.json``."""
+    path = Path(spec)
+    if path.exists() or path.suffix == ".json" or "/" in spec:
+        return path
+    return SCENES_DIR / f"{spec}.json"
+
+
+class SimCamera(Camera):
+    """A simulated Astra or Kinect v1 (see the module docstring for the URI)."""
+
+    def __init__(self, uri: str) -> None:
+        super().__init__(uri)
+        scheme, rest, query = parse_uri(uri)
+        if scheme != "sim":
+            raise DeviceNotFound(f"{uri}: not a sim:// URI")
+        preset = rest.strip("/") or "astra"
+        if preset not in PRESETS:
+            raise DeviceNotFound(f"{uri}: unknown simulated sensor {preset!r}; "
+                                 f"expected one of {', '.join(PRESETS)}")
+        unknown = set(query) - {"scene", "seed", "fps"}
+        if unknown:
+            raise DeviceNotFound(f"{uri}: unknown parameter(s) {', '.join(sorted(unknown))}; "
+                                 "expected scene, seed, fps")
+        try:
+            self._seed = int(query.get("seed", "0"))
+            self._fps = float(query.get("fps", "30"))
+        except ValueError:
+            raise DeviceNotFound(f"{uri}: seed must be an integer and fps a number") from None
+        if not self._fps > 0:
+            raise DeviceNotFound(f"{uri}: fps must be positive, got {self._fps}")
+        self._preset = preset
+        self._scene_spec = query.get("scene")
+        self._sim: Simulator | None = None
+        self._emitter = True
+        self._index = 0
+
+    @property
+    def simulator(self) -> Simulator:
+        if self._sim is None:
+            raise DeviceNotFound(f"{self.uri}: not open")
+        return self._sim
+
+    @property
+    def info(self) -> DeviceInfo:
+        p = PRESETS[self._preset]
+        return DeviceInfo(uri=self.uri, backend="sim", vendor=p.vendor, model=p.model,
+                          serial=f"SIM-{self._preset.upper()}-{self._seed}",
+                          note=f"scene {self._scene_spec or 'default wall'}")
+
+    @property
+    def camera_model(self) -> CameraModel:
+        return self.simulator.camera
+
+    @property
+    def emitter(self) -> bool:
+        return self._emitter
+
+    def set_emitter(self, on: bool) -> None:
+        self._emitter = bool(on)
+
+    def _open(self) -> None:
+        if self._scene_spec:
+            path = resolve_scene(self._scene_spec)
+            if not path.exists():
+                raise DeviceNotFound(f"{self.uri}: scene {self._scene_spec!r} not found ({path})")
+            scene = load_scene(path)
+        else:
+            scene = default_scene(self._preset)
+        self._sim = Simulator(scene, seed=self._seed, preset=self._preset)
+
+    def _start(self) -> None:
+        self._index = 0
+
+    def _read(self, timeout_s: float) -> Frame:
+        i = self._index
+        self._index += 1
+        sim = self.simulator
+        ir, depth, plane = sim.render_arrays(i, emitter=self._emitter)
+        return self._stamp(ir=ir, depth=depth, depth_unit_m=0.001,
+                           device_timestamp_s=i / self._fps, emitter=self._emitter,
+                           camera=sim.camera, reference_plane=plane, extra=sim.frame_extra(i))
+
+    def _stop(self) -> None:
+        """Nothing runs between reads: frames are rendered on demand."""
+
+    def _close(self) -> None:
+        self._sim = None
+
+
+def _list() -> list[DeviceInfo]:
+    return [DeviceInfo(uri=f"sim://{name}", backend="sim", vendor=p.vendor, model=p.model,
+                       serial=f"SIM-{name.upper()}", note="simulated structured-light camera")
+            for name, p in PRESETS.items()]
+
+
+backend = Backend(scheme="sim", opener=SimCamera, lister=_list,
+                  description="simulated structured-light cameras (astra, kinect)")

@@ -1,0 +1,121 @@
+"""Materials, lens blur and the IR sensor: albedo textures, defocus, shot/read noise, 10 bits.
+
+- Textures are solid textures in object coordinates: a checkerboard (optionally bounded
+  to ``squares`` = [columns, rows] centred on the object, white outside) and
+  two-octave value noise.
+- Blur: a Gaussian PSF of ``psf_sigma_px`` plus defocus growing with
+  ``|1/z - 1/z_focus|``; implemented as a per-pixel blend between a few
+  Gaussian blur levels chosen by the pixel's depth.
+- Sensor: expected signal in DN → electrons (``electrons_per_dn``) → Poisson
+  shot noise → + Gaussian read noise → rounding → clipping at 0 and the
+  saturation level (10 bits, 1023).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from drivers.sim.scene import Material
+
+__all__ = ["albedo_at", "blur_sigma_px", "defocus", "sensor_readout", "value_noise"]
+
+
+def value_noise(points: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth pseudo-random values in [0, 1] at ``points (N, 3)`` (lattice spacing 1)."""
+    rng = np.random.default_rng([int(seed), 0x7E47])
+    perm = rng.permutation(256).astype(np.int64)
+    values = rng.uniform(0.0, 1.0, 256)
+    p = np.asarray(points, dtype=np.float64)
+    base = np.floor(p)
+    f = p - base
+    f = f * f * (3.0 - 2.0 * f)  # smoothstep
+    b = base.astype(np.int64)
+    out = np.zeros(len(p))
+    for dx in (0, 1):
+        wx = f[:, 0] if dx else 1.0 - f[:, 0]
+        for dy in (0, 1):
+            wy = f[:, 1] if dy else 1.0 - f[:, 1]
+            for dz in (0, 1):
+                wz = f[:, 2] if dz else 1.0 - f[:, 2]
+                h = perm[(b[:, 0] + dx) & 255]
+                h = perm[(h + b[:, 1] + dy) & 255]
+                h = perm[(h + b[:, 2] + dz) & 255]
+                out += wx * wy * wz * values[h]
+    return out
+
+
+def albedo_at(material: Material, local: np.ndarray) -> np.ndarray:
+    """Albedo ``(N,)`` at object coordinates ``local (N, 3)``."""
+    n = len(local)
+    albedo = np.full(n, material.albedo)
+    tex = material.texture
+    if tex is None:
+        return albedo
+    if tex.kind == "checker":
+        sq = tex.params["square_m"]
+        x = local[:, 0] - tex.params["offset_m"][0]
+        y = local[:, 1] - tex.params["offset_m"][1]
+        if "squares" in tex.params:
+            cols, rows = tex.params["squares"]
+            # squares counted from the board's corner so that the corners are symmetric
+            gx = np.floor(x / sq + cols / 2.0)
+            gy = np.floor(y / sq + rows / 2.0)
+            inside = (gx >= 0) & (gx < cols) & (gy >= 0) & (gy < rows)
+        else:
+            gx, gy = np.floor(x / sq), np.floor(y / sq)
+            inside = np.ones(n, dtype=bool)
+        dark = ((gx + gy) % 2 == 0) & inside
+        return np.where(dark, tex.params["dark_albedo"], albedo)
+    # value noise: two octaves, contrast scales the deviation from the base albedo
+    s = tex.params["scale_m"]
+    noise = 0.65 * value_noise(local / s, tex.params["seed"])
+    noise += 0.35 * value_noise(local / (0.4 * s), tex.params["seed"] + 1)
+    return np.clip(albedo * (1.0 + tex.params["contrast"] * 2.0 * (noise - 0.5)), 0.0, 1.0)
+
+
+def blur_sigma_px(depth_m: np.ndarray, psf_sigma_px: float, defocus_px_m: float,
+                  focus_distance_m: float) -> np.ndarray:
+    """Blur standard deviation (pixels) at each depth: PSF ⊕ defocus (added in quadrature)."""
+    with np.errstate(divide="ignore"):
+        inv = np.where(np.isfinite(depth_m) & (depth_m > 0), 1.0 / depth_m, 0.0)
+    defocus = defocus_px_m * np.abs(inv - 1.0 / focus_distance_m)
+    return np.sqrt(psf_sigma_px**2 + defocus**2)
+
+
+def defocus(image: np.ndarray, sigma_px: np.ndarray, levels: int = 4) -> np.ndarray:
+    """Blur ``image (H, W)`` with a per-pixel Gaussian ``sigma_px (H, W)`` (blend of levels)."""
+    lo, hi = float(np.min(sigma_px)), float(np.max(sigma_px))
+    img = np.asarray(image, dtype=np.float32)
+    if hi - lo < 0.05:
+        return _gauss(img, 0.5 * (lo + hi))
+    sigmas = np.linspace(lo, hi, levels)
+    stack = [_gauss(img, s) for s in sigmas]
+    pos = (sigma_px - lo) / (hi - lo) * (levels - 1)
+    k = np.clip(np.floor(pos).astype(np.int64), 0, levels - 2)
+    w = (pos - k).astype(np.float32)
+    out = np.zeros_like(img)
+    for j in range(levels - 1):
+        sel = k == j
+        out[sel] = (1.0 - w[sel]) * stack[j][sel] + w[sel] * stack[j + 1][sel]
+    return out
+
+
+def _gauss(img: np.ndarray, sigma: float) -> np.ndarray:
+    ksize = 2 * int(np.ceil(3.0 * sigma)) + 1
+    return cv2.GaussianBlur(img, (ksize, ksize), sigma, borderType=cv2.BORDER_REFLECT)
+
+
+def sensor_readout(signal_dn: np.ndarray, rng: np.random.Generator, electrons_per_dn: float,
+                   read_noise_dn: float, saturation_dn: int,
+                   noise_scale: float = 1.0) -> np.ndarray:
+    """Expected signal ``(H, W)`` in DN → a noisy, quantised, saturated uint16 image.
+
+    ``noise_scale`` < 1 models an average of several exposures (the factory reference).
+    """
+    mean = np.maximum(np.asarray(signal_dn, dtype=np.float64), 0.0)
+    electrons = mean * electrons_per_dn
+    shot = rng.poisson(electrons).astype(np.float64) - electrons
+    read = rng.normal(0.0, read_noise_dn, mean.shape)
+    noisy = mean + noise_scale * (shot / electrons_per_dn + read)
+    return np.clip(np.rint(noisy), 0, saturation_dn).astype(np.uint16)

@@ -1,0 +1,219 @@
+"""The simulator's own ray tracer (independent of ``core.primitives.intersect``).
+
+Shapes, all in the camera frame (metres, float64):
+
+- :class:`InfinitePlane` ``n · x = d`` (walls, floors), in-plane texture axes ``e1, e2``.
+- :class:`Rectangle` a bounded flat board: centre, rotation (columns = board x, y and
+  normal), half sizes along x and y.
+- :class:`Ball` centre and radius.
+- :class:`Block` an oriented box: centre, rotation (columns = box axes), half extents.
+
+Every shape has ``hit(origins, directions) -> t`` (``(N,)``, ``inf`` on a miss,
+only ``t > eps``), ``normal(points) -> (N, 3)`` unit outward normals and
+``local(points) -> (N, 3)`` object coordinates for solid textures.
+``trace`` finds the nearest hit over a list of shapes, ``occluded`` whether
+anything lies on a segment (the projector shadow test).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Ball", "Block", "Hits", "InfinitePlane", "Rectangle", "occluded", "rows_times", "trace"]
+
+_EPS_T = 1e-9
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
+
+
+def rows_times(points: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """``points (N, 3) @ m (3, 3)``, computed as ``(m.T @ points.T).T`` (much faster in numpy
+    than the row-major product for tall arrays)."""
+    return (m.T @ np.asarray(points).T).T
+
+
+def _plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two in-plane unit axes: e1 ≈ camera x projected into the plane, e2 = n × e1."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - normal * (ref @ normal)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(normal, e1)
+
+
+@dataclass(frozen=True)
+class InfinitePlane:
+    normal: np.ndarray
+    distance_m: float
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        denom = d @ self.normal
+        num = self.distance_m - o @ self.normal
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / denom
+        return np.where(np.isfinite(t) & (t > _EPS_T), t, np.inf)
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(self.normal, p.shape)
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        e1, e2 = _plane_basis(self.normal)
+        q = p - self.normal * self.distance_m
+        return np.stack([q @ e1, q @ e2, q @ self.normal], axis=-1)
+
+
+@dataclass(frozen=True)
+class Rectangle:
+    center_m: np.ndarray
+    rotation: np.ndarray
+    half_size_m: np.ndarray  # (2,)
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        n = self.rotation[:, 2]
+        denom = d @ n
+        num = (self.center_m - o) @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / denom
+        ok = np.isfinite(t) & (t > _EPS_T)
+        t = np.where(ok, t, np.inf)
+        p = o + np.where(ok, t, 0.0)[:, None] * d
+        q = rows_times(p - self.center_m, self.rotation)[:, :2]
+        inside = (np.abs(q[:, 0]) <= self.half_size_m[0]) & (np.abs(q[:, 1]) <= self.half_size_m[1])
+        return np.where(inside, t, np.inf)
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(self.rotation[:, 2], p.shape)
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        return rows_times(p - self.center_m, self.rotation)
+
+
+@dataclass(frozen=True)
+class Ball:
+    center_m: np.ndarray
+    radius_m: float
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        # |o + t d - c|^2 = r^2  →  a t^2 + 2 b t + c = 0
+        oc = o - self.center_m
+        a = _dot(d, d)
+        b = _dot(oc, d)
+        c = _dot(oc, oc) - self.radius_m**2
+        disc = b * b - a * c
+        root = np.sqrt(np.maximum(disc, 0.0))
+        t1 = (-b - root) / a
+        t2 = (-b + root) / a
+        t = np.where(t1 > _EPS_T, t1, np.where(t2 > _EPS_T, t2, np.inf))
+        return np.where(disc >= 0, t, np.inf)
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        return (p - self.center_m) / self.radius_m
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        return p - self.center_m
+
+
+@dataclass(frozen=True)
+class Block:
+    center_m: np.ndarray
+    rotation: np.ndarray
+    half_extents_m: np.ndarray  # (3,)
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        ol = (o - self.center_m) @ self.rotation
+        dl = rows_times(d, self.rotation)
+        h = self.half_extents_m
+        t_near = np.full(dl.shape[0], -np.inf)
+        t_far = np.full(dl.shape[0], np.inf)
+        for k in range(3):
+            dk = dl[:, k]
+            ok = np.broadcast_to(ol[..., k], dk.shape)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                a = (-h[k] - ok) / dk
+                b = (h[k] - ok) / dk
+            lo = np.minimum(a, b)
+            hi = np.maximum(a, b)
+            parallel = dk == 0.0
+            inside = np.abs(ok) <= h[k]
+            lo = np.where(parallel, np.where(inside, -np.inf, np.inf), lo)
+            hi = np.where(parallel, np.where(inside, np.inf, -np.inf), hi)
+            t_near = np.maximum(t_near, lo)
+            t_far = np.minimum(t_far, hi)
+        t = np.where(t_near > _EPS_T, t_near, t_far)
+        return np.where((t_far >= t_near) & (t > _EPS_T), t, np.inf)
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        q = rows_times(p - self.center_m, self.rotation)
+        rel = np.abs(q) / self.half_extents_m
+        axis = np.argmax(rel, axis=-1)
+        n_local = np.zeros_like(q)
+        n_local[np.arange(len(q)), axis] = np.sign(q[np.arange(len(q)), axis])
+        return rows_times(n_local, self.rotation.T)
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        return rows_times(p - self.center_m, self.rotation)
+
+
+Shape = InfinitePlane | Rectangle | Ball | Block
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Nearest hits of N rays: ``t`` (N,) (inf on a miss), ``index`` (N,) shape index or -1,
+    ``points`` (N, 3), ``normals`` (N, 3) unit, facing the ray origin (NaN on a miss),
+    ``local`` (N, 3) object coordinates (NaN on a miss)."""
+
+    t: np.ndarray
+    index: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    local: np.ndarray
+
+
+def trace(shapes: list[Shape], origin: np.ndarray, directions: np.ndarray) -> Hits:
+    """Nearest hit of rays ``origin (3,) + t * directions (N, 3)`` over ``shapes``."""
+    d = np.asarray(directions, dtype=np.float64)
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    n = d.shape[0]
+    t_best = np.full(n, np.inf)
+    index = np.full(n, -1, dtype=np.int64)
+    for k, shape in enumerate(shapes):
+        t = shape.hit(o, d)
+        closer = t < t_best
+        t_best = np.where(closer, t, t_best)
+        index[closer] = k
+    hit = index >= 0
+    points = o + np.where(hit, t_best, 0.0)[:, None] * d
+    normals = np.full((n, 3), np.nan)
+    local = np.full((n, 3), np.nan)
+    for k, shape in enumerate(shapes):
+        sel = index == k
+        if not np.any(sel):
+            continue
+        nk = np.array(shape.normal_at(points[sel]), dtype=np.float64)
+        # face the ray origin (a wall seen from either side, the inside of nothing)
+        flip = _dot(nk, d[sel]) > 0
+        nk[flip] = -nk[flip]
+        normals[sel] = nk
+        local[sel] = shape.local(points[sel])
+    return Hits(t=t_best, index=index, points=points, normals=normals, local=local)
+
+
+def occluded(shapes: list[Shape], origin: np.ndarray, targets: np.ndarray,
+             tolerance_m: float = 1e-5) -> np.ndarray:
+    """Whether something lies between ``origin (3,)`` and each of ``targets (N, 3)``.
+
+    A target on a surface is not occluded by that surface itself: hits within
+    ``tolerance_m`` of the target are ignored.
+    """
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    d = np.asarray(targets, dtype=np.float64) - o
+    length = np.linalg.norm(d, axis=-1)
+    limit = 1.0 - tolerance_m / np.maximum(length, 1e-12)
+    blocked = np.zeros(d.shape[0], dtype=bool)
+    for shape in shapes:
+        blocked |= shape.hit(o, d) < limit
+    return blocked

@@ -1,0 +1,357 @@
+"""The forward model: scene + unit → IR and depth frames, true calibration and ground truth.
+
+Per frame (see docs/readme/simulator.md for the model and its parameters):
+
+1. ``supersample × supersample`` camera rays per pixel through the unit's TRUE
+   intrinsics (with its distortion) → nearest hit over all objects (``raytrace``).
+2. Emitter on: hit point → projector frame → pattern pixel → bilinear lookup in the
+   oversampled pattern (cv2.remap); projector shadow test (segment from the
+   projector centre to the point); irradiance ``P · S(u, v) · cos(incidence) / r²``.
+   Always: ambient IR (``ambient_dn``; × ``emitter_off_gain`` when the emitter is off).
+3. × albedo/texture (Lambertian) × camera vignetting, area-averaged to pixels.
+4. Gaussian PSF + depth-dependent defocus, shot noise, read noise, 10-bit
+   quantisation and saturation (``optics``).
+5. Depth: block matching against the factory reference image, converted with the
+   firmware's generic calibration (``depth_engine``).
+
+Noise-free renders are cached per (shot, emitter); every frame draws its own
+noise (seeded by ``seed`` and the frame index) and runs its own block matching.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from core.primitives import Cuboid, Plane, Sphere
+from core.sensor import Calibration, Projector
+from core.transforms import rotvec_to_matrix
+from drivers.base import Frame
+from drivers.sim.depth_engine import DepthEngine
+from drivers.sim.optics import albedo_at, blur_sigma_px, defocus, sensor_readout
+from drivers.sim.pattern import DotPattern, dot_pattern
+from drivers.sim.presets import PRESETS, SensorPreset, Unit, sample_unit
+from drivers.sim.raytrace import (
+    Ball,
+    Block,
+    InfinitePlane,
+    Rectangle,
+    Shape,
+    occluded,
+    rows_times,
+    trace,
+)
+from drivers.sim.scene import Material, Scene, SceneObject
+
+__all__ = ["Render", "Simulator", "shape_of", "truth_of"]
+
+DEPTH_UNIT_M = 0.001
+
+
+def shape_of(obj: SceneObject) -> Shape:
+    """The ray-tracer shape of a scene object."""
+    g = obj.geometry
+    if obj.type == "plane":
+        return InfinitePlane(np.asarray(g["normal"]), float(g["distance_m"]))
+    if obj.type == "board":
+        return Rectangle(np.asarray(g["center_m"]), np.asarray(g["rotation"]),
+                         np.asarray(g["size_m"]) / 2.0)
+    if obj.type == "sphere":
+        return Ball(np.asarray(g["center_m"]), float(g["radius_m"]))
+    return Block(np.asarray(g["center_m"]), np.asarray(g["rotation"]),
+                 np.asarray(g["size_m"]) / 2.0)
+
+
+def truth_of(obj: SceneObject) -> dict:
+    """Ground truth of one object: ``name``, ``kind``, ``type``, ``primitive`` (core), ``json``."""
+    g = obj.geometry
+    extra: dict = {}
+    if obj.type == "plane":
+        prim = Plane(g["normal"], g["distance_m"])
+        kind = "plane"
+    elif obj.type == "board":
+        n = np.asarray(g["rotation"])[:, 2]
+        prim = Plane(n, float(n @ np.asarray(g["center_m"])))
+        kind = "plane"
+        extra["board"] = {"center_m": np.asarray(g["center_m"]).tolist(),
+                          "rotation": np.asarray(g["rotation"]).tolist(),
+                          "size_m": np.asarray(g["size_m"]).tolist()}
+    elif obj.type == "sphere":
+        prim = Sphere(g["center_m"], g["radius_m"])
+        kind = "sphere"
+    else:
+        prim = Cuboid(g["center_m"], g["rotation"], g["size_m"])
+        kind = "cuboid"
+    return {"name": obj.name, "kind": kind, "type": obj.type, "primitive": prim,
+            "json": prim.to_json(), **extra}
+
+
+@dataclass(frozen=True)
+class Render:
+    """A noise-free render at pixel resolution.
+
+    - ``signal_dn``: float32 ``(H, W)`` expected IR signal after blur (DN, unclipped).
+    - ``labels``: int ``(H, W)`` index of the object covering the whole pixel, −1 for
+      mixed pixels or background.
+    - ``shadow``: bool ``(H, W)`` every sample of the pixel is in projector shadow
+      (or outside the pattern) while lying on an object.
+    - ``depth_m``: float64 ``(H, W)`` true z of the pixel centre's ray (inf on a miss).
+    """
+
+    signal_dn: np.ndarray
+    labels: np.ndarray
+    shadow: np.ndarray
+    depth_m: np.ndarray
+
+
+class Simulator:
+    """A simulated structured-light unit looking at a scene.
+
+    ``seed`` seeds the per-frame noise; the unit (its true optics and factory
+    errors) comes from the scene's ``unit`` block. ``preset`` overrides the
+    scene's ``sensor`` (the ``sim://kinect`` URI does that).
+    """
+
+    def __init__(self, scene: Scene, seed: int = 0, preset: str | None = None) -> None:
+        name = preset or scene.sensor
+        if name not in PRESETS:
+            raise ValueError(
+                f"unknown sensor preset {name!r}; expected one of {', '.join(PRESETS)}")
+        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        base = PRESETS[name]
+        self.scene = scene
+        self.seed = int(seed)
+        self.preset: SensorPreset = base
+        self.unit: Unit = sample_unit(base, scene.unit_seed, scene.unit_overrides)
+        self.camera = self.unit.camera
+        self.pattern: DotPattern = dot_pattern(base, base.projector_f_nominal)
+        self.projector = Projector(self.pattern.width, self.pattern.height, self.unit.projector_f,
+                                   (self.pattern.width - 1) / 2.0, (self.pattern.height - 1) / 2.0)
+        light = scene.lighting
+        self.projector_power_dn = float(light.get("projector_power_dn", base.projector_power_dn))
+        self.ambient_dn = float(light.get("ambient_dn", base.ambient_dn))
+        self.emitter_off_gain = float(light.get("emitter_off_gain", base.emitter_off_gain))
+        self._rays: np.ndarray | None = None
+        self._cache: dict[tuple, Render] = {}
+        self._engine: DepthEngine | None = None
+
+    # -- public API ---------------------------------------------------------------------
+
+    @property
+    def n_frames(self) -> int:
+        """Frames in one pass: two per shot (emitter off, on), else the scene's ``frames``."""
+        return 2 * len(self.scene.shots) if self.scene.shots else self.scene.frames
+
+    def shot_of(self, index: int) -> int | None:
+        """The shot frame ``index`` shows (``None`` for a static scene)."""
+        if not self.scene.shots:
+            return None
+        return (int(index) // 2) % len(self.scene.shots)
+
+    def default_emitter(self, index: int) -> bool:
+        """Shots alternate emitter off (even frames: checkerboard) and on; static scenes: on."""
+        return bool(index % 2 == 1) if self.scene.shots else True
+
+    def truth(self, index: int) -> list[dict]:
+        """Ground truth of frame ``index``: one dict per object (see :func:`truth_of`)."""
+        return [truth_of(o) for o in self.scene.objects_for_shot(self.shot_of(index))]
+
+    def render(self, index: int, emitter: bool | None = None,
+               device_timestamp_s: float | None = None) -> Frame:
+        """Frame ``index``: IR (uint16, 10-bit), depth (uint16 mm, 0 invalid) and metadata."""
+        ir, depth, plane = self.render_arrays(index, emitter)
+        on = self.default_emitter(index) if emitter is None else bool(emitter)
+        return Frame(
+            ir=ir, depth=depth, depth_unit_m=DEPTH_UNIT_M,
+            device_timestamp_s=float(index) / 30.0 if device_timestamp_s is None
+            else float(device_timestamp_s),
+            host_monotonic_ns=time.monotonic_ns(), sequence=int(index), emitter=on,
+            camera=self.camera, reference_plane=plane, extra=self.frame_extra(index),
+        )
+
+    def frame_extra(self, index: int) -> dict:
+        """Frame ``extra``: ``sim_truth`` (the truth as JSON) and ``sim`` (preset, seeds, shot)."""
+        truth = [{k: v for k, v in t.items() if k != "primitive"} | {"primitive": t["json"]}
+                 for t in self.truth(index)]
+        for t in truth:
+            t.pop("json")
+        return {"sim_truth": truth,
+                "sim": {"preset": self.preset.name, "seed": self.seed,
+                        "unit_seed": self.unit.seed, "shot": self.shot_of(index),
+                        "scene": self.scene.name}}
+
+    def render_arrays(self, index: int, emitter: bool | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, Plane | None]:
+        """``(ir uint16, depth uint16 mm, reference plane or None)`` of frame ``index``."""
+        index = int(index)
+        if index < 0:
+            raise ValueError(f"frame index must be >= 0, got {index}")
+        on = self.default_emitter(index) if emitter is None else bool(emitter)
+        shot = self.shot_of(index)
+        rend = self.noise_free(shot, on)
+        rng = np.random.default_rng([self.seed, index, int(on)])
+        p = self.preset
+        ir = sensor_readout(rend.signal_dn, rng, p.electrons_per_dn, p.read_noise_dn,
+                            p.saturation_dn)
+        depth_m = self.depth_engine().compute(ir).depth_m
+        depth = np.where(np.isfinite(depth_m), np.rint(depth_m / DEPTH_UNIT_M), 0)
+        depth = np.clip(depth, 0, 65535).astype(np.uint16)
+        return ir, depth, self.reference_plane(index)
+
+    def reference_plane(self, index: int) -> Plane | None:
+        """The known plane of frame ``index`` at checkerboard accuracy (≈ 0.05°, 0.5 mm) or None."""
+        shot = self.shot_of(index)
+        if shot is not None:
+            name = self.scene.shots[shot].object
+        elif self.scene.reference is not None:
+            name = self.scene.reference
+        else:
+            return None
+        obj = next(o for o in self.scene.objects_for_shot(shot) if o.name == name)
+        true_plane = truth_of(obj)["primitive"]
+        rng = np.random.default_rng([self.seed, 0xCB, 0 if shot is None else shot + 1])
+        tilt = np.deg2rad(0.05) * rng.normal(size=3)
+        n = rotvec_to_matrix(tilt) @ true_plane.normal
+        return Plane(n, true_plane.distance_m + 0.0005 * rng.normal())
+
+    def true_calibration(self) -> Calibration:
+        """The unit's true calibration; the pattern is the native-resolution area average."""
+        u = self.unit
+        return Calibration(
+            camera=self.camera, projector=self.projector,
+            camera_to_projector=u.camera_to_projector,
+            pattern=np.array(self.pattern.native, dtype=np.float32),
+            quality={"source": "simulator ground truth"},
+            extra={"sim": {"preset": self.preset.name, "unit_seed": u.seed,
+                           "deviations": u.deviations}},
+        )
+
+    # -- rendering ------------------------------------------------------------------------
+
+    def _camera_rays(self) -> np.ndarray:
+        if self._rays is None:
+            s = self.preset.supersample
+            h, w = self.camera.height, self.camera.width
+            u = (np.arange(w * s) + 0.5) / s - 0.5
+            v = (np.arange(h * s) + 0.5) / s - 0.5
+            uu, vv = np.meshgrid(u, v)
+            self._rays = self.camera.unproject(np.stack([uu, vv], axis=-1)).reshape(-1, 3)
+        return self._rays
+
+    def noise_free(self, shot: int | None, emitter: bool) -> Render:
+        """The cached noise-free render of a shot (``None``: the static scene)."""
+        key = (shot, emitter)
+        if key not in self._cache:
+            objects = self.scene.objects_for_shot(shot)
+            ambient = self.ambient_dn * (1.0 if emitter else self.emitter_off_gain)
+            self._cache[key] = self._render(objects, emitter, ambient, self.projector_power_dn)
+        return self._cache[key]
+
+    def _render(self, objects: tuple[SceneObject, ...], emitter: bool, ambient_dn: float,
+                power_dn: float) -> Render:
+        p = self.preset
+        s = p.supersample
+        h, w = self.camera.height, self.camera.width
+        rays = self._camera_rays()
+        shapes = [shape_of(o) for o in objects]
+        hits = trace(shapes, np.zeros(3), rays)
+        hit = hits.index >= 0
+        pts = hits.points[hit]
+        nrm = hits.normals[hit]
+        albedo = np.zeros(int(hit.sum()))
+        idx_hit = hits.index[hit]
+        for k, o in enumerate(objects):
+            sel = idx_hit == k
+            if np.any(sel):
+                albedo[sel] = albedo_at(o.material, hits.local[hit][sel])
+        irradiance = np.full(len(pts), ambient_dn)
+        lit = np.zeros(len(pts), dtype=bool)
+        if emitter and len(pts):
+            pattern_value, inside = self._pattern_at(pts)
+            c_p = self.unit.projector_center_m
+            to_proj = c_p - pts
+            r2 = np.einsum("ij,ij->i", to_proj, to_proj)
+            cos_i = np.maximum(np.einsum("ij,ij->i", nrm, to_proj) / np.sqrt(r2), 0.0)
+            shadow = occluded(shapes, c_p, pts)
+            lit = inside & ~shadow & (cos_i > 0)
+            irradiance += np.where(lit, power_dn * pattern_value * cos_i / r2, 0.0)
+        # camera vignetting: cos^p of the ray angle (rays have z = 1)
+        cos_c = 1.0 / np.linalg.norm(rays[hit], axis=-1)
+        signal_ss = np.zeros(len(rays), dtype=np.float32)
+        signal_ss[hit] = albedo * irradiance * cos_c**p.camera_vignetting_power
+        signal = cv2.resize(signal_ss.reshape(h * s, w * s), (w, h), interpolation=cv2.INTER_AREA)
+        inv_z_ss = np.zeros(len(rays), dtype=np.float32)
+        inv_z_ss[hit] = 1.0 / hits.t[hit]
+        inv_z = cv2.resize(inv_z_ss.reshape(h * s, w * s), (w, h), interpolation=cv2.INTER_AREA)
+        with np.errstate(divide="ignore"):
+            depth_px = np.where(inv_z > 0, 1.0 / inv_z.astype(np.float64), np.inf)
+        sigma = blur_sigma_px(depth_px, p.psf_sigma_px, p.defocus_px_m, p.focus_distance_m)
+        signal = defocus(signal, sigma)
+        # labels: the object covering all samples of a pixel
+        lab = hits.index.reshape(h, s, w, s)
+        first = lab[:, 0, :, 0]
+        same = np.all(lab == first[:, None, :, None], axis=(1, 3))
+        labels = np.where(same, first, -1)
+        unlit = np.ones(len(rays), dtype=bool)
+        if emitter:
+            unlit[np.flatnonzero(hit)[lit]] = False
+            unlit[~hit] = False
+            shadow_px = np.all(unlit.reshape(h, s, w, s), axis=(1, 3))
+        else:
+            shadow_px = np.zeros((h, w), dtype=bool)
+        return Render(signal_dn=signal.astype(np.float32), labels=labels, shadow=shadow_px,
+                      depth_m=depth_px)
+
+    def _pattern_at(self, points_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pattern value (oversampled image, bilinear) at camera-frame points ``(N, 3)``."""
+        c2p = self.unit.camera_to_projector
+        pts_p = rows_times(points_c, c2p.rotation.T) + c2p.translation_m
+        pr = self.projector
+        z = pts_p[:, 2]
+        front = z > 1e-6
+        inv_z = np.where(front, 1.0 / np.where(front, z, 1.0), np.nan)
+        u = pr.f * pts_p[:, 0] * inv_z + pr.cx
+        v = pr.f * pts_p[:, 1] * inv_z + pr.cy
+        inside = front & (u >= -0.5) & (u <= pr.width - 0.5) & (v >= -0.5) & (v <= pr.height - 0.5)
+        s = self.pattern.oversample
+        n = len(u)
+        cols = 4096
+        rows = -(-n // cols)
+        mapx = np.full(rows * cols, -10.0, dtype=np.float32)
+        mapy = np.full(rows * cols, -10.0, dtype=np.float32)
+        mapx[:n] = np.where(front, (u + 0.5) * s - 0.5, -10.0)
+        mapy[:n] = np.where(front, (v + 0.5) * s - 0.5, -10.0)
+        # cv2.remap wants float32 maps of at most SHRT_MAX columns: lay the points out in rows
+        value = cv2.remap(self.pattern.fine, mapx.reshape(rows, cols), mapy.reshape(rows, cols),
+                          interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                          borderValue=0.0).reshape(-1)[:n]
+        return value.astype(np.float64), inside
+
+    # -- the device's depth pipeline -------------------------------------------------------
+
+    def reference_image(self) -> np.ndarray:
+        """The factory reference IR image (float32): a white wall at the unit's TRUE reference pose,
+        dark room, averaged exposures (a quarter of the frame noise)."""
+        wall = SceneObject("factory_wall", "plane",
+                           {"normal": self.unit.reference_normal,
+                            "distance_m": self.unit.reference_distance_m}, Material(albedo=1.0))
+        rend = self._render((wall,), True, 0.0, self.projector_power_dn)
+        rng = np.random.default_rng([self.unit.seed, 0xFAC7])
+        p = self.preset
+        ref = sensor_readout(rend.signal_dn, rng, p.electrons_per_dn, p.read_noise_dn,
+                             p.saturation_dn, noise_scale=0.25)
+        return ref.astype(np.float32)
+
+    def depth_engine(self) -> DepthEngine:
+        if self._engine is None:
+            p = self.preset
+            self._engine = DepthEngine(
+                self.reference_image(), fb_px_m=self.unit.fb_firmware,
+                z0_m=self.unit.z0_firmware_m, range_m=p.range_m, window_px=p.match_window_px,
+                min_zncc=p.min_zncc, max_second_ratio=p.max_second_ratio,
+                min_texture_dn=p.min_texture_dn, subpixel_steps=p.subpixel_steps)
+        return self._engine
