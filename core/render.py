@@ -1,0 +1,409 @@
+"""Virtual views of primitives (paper eq. 3) and their derivatives.
+
+For every camera pixel: cast its ray ``r`` (``z = 1``), intersect the
+primitive θ at ``x_c = t r``, move the point into the projector frame
+``x_p = R x_c + T``, project it with the projector pinhole to the pattern
+pixel ``u_p`` and read the pattern ``S`` there with a bilinear lookup::
+
+    V(u_c; θ) = interp(S, Π_p(R Π_c,θ⁻¹(u_c) + T))
+
+A pixel is *valid* where its ray hits the primitive, the point lies in front
+of the projector, projects inside the pattern, and the surface there faces
+the projector (for the convex primitives here that is exactly "not
+self-shadowed": the face a camera ray enters must also be lit).
+
+Derivatives (for Gauss–Newton, and for calibration): the hit point moves
+along its camera ray, so ``dV/dθ = (dV/dt) · dt/dθ`` with the scalar
+``dV/dt = ∇S(u_p) · (du_p/dx_p) · (R r)`` per pixel and ``dt/dθ`` from the
+implicit surface ``g(t r; θ) = 0``: ``dt/dθ = −(∂g/∂θ) / (∂g/∂x · r)``.
+``projector_jacobian`` differentiates the same lookup with respect to the
+projector's pose and focal length (what the calibration refines).
+
+Everything here is vectorised over pixels; geometry is float64, images
+float32.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from core.camera import CameraModel
+from core.primitives import Cuboid, Plane, Sphere
+from core.sensor import Calibration
+from core.transforms import rotvec_to_matrix
+
+__all__ = [
+    "RayBundle",
+    "Trace",
+    "bilinear_with_gradient",
+    "camera_rays",
+    "depth_jacobian",
+    "primitive_step",
+    "projector_jacobian",
+    "render_virtual_view",
+    "trace_rays",
+]
+
+
+@lru_cache(maxsize=16)
+def _camera_rays_cached(camera: CameraModel) -> np.ndarray:
+    rays = camera.ray_image()
+    rays.setflags(write=False)
+    return rays
+
+
+def camera_rays(camera: CameraModel) -> np.ndarray:
+    """Read-only ray image ``(H, W, 3)`` (``z = 1``, camera frame) of ``camera``; cached."""
+    return _camera_rays_cached(camera)
+
+
+def bilinear_with_gradient(
+    image: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bilinear lookup of ``image`` ``(H, W)`` at ``(u, v)`` ``(N,)`` and its exact derivatives.
+
+    Returns ``(value, dvalue/du, dvalue/dv)``, each ``(N,)`` float32. The
+    derivatives are those of the bilinear interpolant (piecewise smooth; at a
+    cell border the one-sided value of the cell the point falls in).
+    Precondition: ``0 <= u <= W-1`` and ``0 <= v <= H-1`` (callers mask the rest).
+    """
+    h, w = image.shape
+    flat = np.ascontiguousarray(image, dtype=np.float32).reshape(-1)
+    i = u.astype(np.intp)  # u >= 0: truncation is the floor
+    np.minimum(i, w - 2, out=i)
+    j = v.astype(np.intp)
+    np.minimum(j, h - 2, out=j)
+    a = (u - i).astype(np.float32)
+    b = (v - j).astype(np.float32)
+    idx = j * w
+    idx += i
+    s00 = flat.take(idx)
+    s01 = flat.take(idx + 1)
+    idx += w
+    s10 = flat.take(idx)
+    s11 = flat.take(idx + 1)
+    du0 = s01 - s00
+    du1 = s11 - s10
+    top = s00 + a * du0
+    bottom = s10 + a * du1
+    grad_v = bottom - top
+    value = top + b * grad_v
+    grad_u = du0 + b * (du1 - du0)
+    return value, grad_u, grad_v
+
+
+@dataclass(frozen=True)
+class RayBundle:
+    """Camera rays ``(N, 3)`` (camera frame, from its centre) as contiguous components,
+    with their rotation into the projector frame precomputed.
+
+    ``rx, ry, rz``: the rays; ``qx, qy, qz``: ``R @ ray`` for the calibration's
+    camera→projector rotation ``R`` — a hit ``x_c = t · ray`` is at
+    ``x_p = t · q + T``. Build one per image level with ``RayBundle.make``
+    when rendering the same rays many times.
+    """
+
+    rays: np.ndarray
+    rx: np.ndarray
+    ry: np.ndarray
+    rz: np.ndarray
+    qx: np.ndarray
+    qy: np.ndarray
+    qz: np.ndarray
+    norm2: np.ndarray
+    rotation: np.ndarray
+
+    @classmethod
+    def make(cls, rays: np.ndarray, rotation: np.ndarray) -> RayBundle:
+        rays = np.ascontiguousarray(np.asarray(rays, dtype=np.float64).reshape(-1, 3))
+        rotation = np.array(rotation, dtype=np.float64).reshape(3, 3)
+        rx, ry, rz = (np.ascontiguousarray(rays[:, k]) for k in range(3))
+        # component-wise: numpy's matmul is slow for (N, 3) @ (3, 3)
+        q = [rx * rotation[k, 0] + ry * rotation[k, 1] + rz * rotation[k, 2] for k in range(3)]
+        return cls(rays, rx, ry, rz, *q, rx * rx + ry * ry + rz * rz, rotation)
+
+    def __len__(self) -> int:
+        return len(self.rays)
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Per-ray results of rendering a primitive (arrays ``(N,)`` over the bundle's rays).
+
+    ``t`` depth along the ray (``x_c = t · ray``; 0 where invalid), ``xp, yp, zp``
+    the hit in the projector frame, ``normals`` outward unit normals ``(N, 3)``
+    (camera frame; ``None`` for planes, whose normal is the plane's), ``u, v``
+    the pattern pixel (0 where invalid), ``valid`` the validity mask, ``value``
+    the pattern intensity and ``grad_u, grad_v`` its derivatives with respect to
+    ``(u, v)`` (float32, 0 where invalid); ``bundle`` the rays.
+    """
+
+    bundle: RayBundle
+    t: np.ndarray
+    xp: np.ndarray
+    yp: np.ndarray
+    zp: np.ndarray
+    normals: np.ndarray | None
+    u: np.ndarray
+    v: np.ndarray
+    valid: np.ndarray
+    value: np.ndarray
+    grad_u: np.ndarray
+    grad_v: np.ndarray
+
+    @property
+    def rays(self) -> np.ndarray:
+        return self.bundle.rays
+
+    @property
+    def points_c(self) -> np.ndarray:
+        """The hits in the camera frame ``(N, 3)`` (0 where invalid)."""
+        return self.bundle.rays * self.t[:, None]
+
+    @property
+    def points_p(self) -> np.ndarray:
+        """The hits in the projector frame ``(N, 3)``."""
+        return np.stack([self.xp, self.yp, self.zp], axis=-1)
+
+    @property
+    def uv_p(self) -> np.ndarray:
+        """Pattern pixels ``(N, 2)``."""
+        return np.stack([self.u, self.v], axis=-1)
+
+
+def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
+         center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """``(t, normals, lit)``: first hit along the rays (``t`` 0 on a miss) and whether the
+    surface there faces the projector centre ``center_p`` (camera frame)."""
+    if isinstance(primitive, Plane):
+        n, d = primitive.normal, primitive.distance_m
+        s = b.rx * n[0]
+        s += b.ry * n[1]
+        s += b.rz * n[2]
+        hit = s > 1e-12
+        s[~hit] = 1.0
+        t = d / s
+        t[~hit] = 0.0
+        # the face the camera sees is −n; it is lit when the projector is on the camera's side
+        if not n @ center_p < d:
+            hit[:] = False
+        return t, None, hit
+    if isinstance(primitive, Sphere):
+        c, rho = primitive.center_m, primitive.radius_m
+        bb = b.rx * c[0]
+        bb += b.ry * c[1]
+        bb += b.rz * c[2]
+        cc = float(c @ c) - rho * rho
+        disc = bb * bb - b.norm2 * cc
+        hit = disc > 0.0
+        disc[~hit] = 0.0
+        sq = np.sqrt(disc)
+        # the near hit; from inside the sphere (cc < 0) the far one
+        t = (bb + sq) if cc < 0.0 else (bb - sq)
+        t /= b.norm2
+        hit &= t > 1e-9
+        t[~hit] = 0.0
+        x = b.rays * t[:, None]
+        normals = (x - c) / rho
+        lit = hit & (np.einsum("ij,ij->i", normals, center_p - x) > 0.0)
+        return t, normals, lit
+    t, normals = primitive.intersect(np.zeros(3), b.rays)
+    hit = np.isfinite(t)
+    t = np.where(hit, t, 0.0)
+    normals = np.nan_to_num(normals)
+    x = b.rays * t[:, None]
+    lit = hit & (np.einsum("ij,ij->i", normals, center_p - x) > 0.0)
+    return t, normals, lit
+
+
+def trace_rays(
+    calibration: Calibration,
+    primitive: Plane | Sphere | Cuboid,
+    rays: np.ndarray | RayBundle,
+    pattern: np.ndarray | None = None,
+) -> Trace:
+    """Render ``primitive`` along camera rays ``(N, 3)`` (camera frame, from its centre).
+
+    ``rays`` may be a ``RayBundle`` made for the calibration's rotation.
+    ``pattern`` replaces the calibration's pattern (e.g. a blurred copy for a
+    coarse level); it must have the projector's size.
+    """
+    pat = calibration.pattern if pattern is None else pattern
+    proj = calibration.projector
+    if pat.shape != (proj.height, proj.width):
+        raise ValueError(
+            f"pattern is {pat.shape[1]}x{pat.shape[0]} but the projector is "
+            f"{proj.width}x{proj.height}"
+        )
+    rot = calibration.camera_to_projector.rotation
+    if isinstance(rays, RayBundle):
+        if not np.array_equal(rays.rotation, rot):
+            raise ValueError("the ray bundle was made for another camera-to-projector rotation")
+        b = rays
+    else:
+        b = RayBundle.make(rays, rot)
+    tx, ty, tz = calibration.camera_to_projector.translation_m
+    t, normals, valid = _hit(primitive, b, calibration.projector_center_c)
+    xp = b.qx * t
+    xp += tx
+    yp = b.qy * t
+    yp += ty
+    zp = b.qz * t
+    zp += tz
+    valid &= zp > 1e-9
+    inv_z = np.where(valid, zp, 1.0)
+    np.divide(proj.f, inv_z, out=inv_z)  # f / z
+    u = xp * inv_z
+    u += proj.cx
+    v = yp * inv_z
+    v += proj.cy
+    valid &= (u >= 0.0) & (u <= proj.width - 1) & (v >= 0.0) & (v <= proj.height - 1)
+    invalid = ~valid
+    u[invalid] = 0.0
+    v[invalid] = 0.0
+    t[invalid] = 0.0
+    value, gu, gv = bilinear_with_gradient(pat, u, v)
+    value[invalid] = 0.0
+    gu[invalid] = 0.0
+    gv[invalid] = 0.0
+    return Trace(b, t, xp, yp, zp, normals, u, v, valid, value, gu, gv)
+
+
+def render_virtual_view(
+    calibration: Calibration,
+    primitive: Plane | Sphere | Cuboid,
+    camera: CameraModel | None = None,
+    pattern: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The virtual IR view of ``primitive`` (paper eq. 3) and its validity mask.
+
+    ``camera`` defaults to the calibration's camera (pass ``camera.scaled(s)``
+    for a smaller image); ``pattern`` defaults to the calibration's pattern.
+    Returns ``(image float32 (H, W), valid bool (H, W))``; invalid pixels are 0.
+    """
+    cam = calibration.camera if camera is None else camera
+    tr = trace_rays(calibration, primitive, camera_rays(cam).reshape(-1, 3), pattern)
+    return tr.value.reshape(cam.shape), tr.valid.reshape(cam.shape)
+
+
+def _dvalue_dpoint_p(calibration: Calibration,
+                     tr: Trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``dV/dx_p`` as components ``(N,)`` each: the pattern gradient through the pinhole."""
+    f = calibration.projector.f
+    inv_z = np.where(tr.valid, tr.zp, 1.0)
+    np.divide(f, inv_z, out=inv_z)  # f / z
+    gx = tr.grad_u * inv_z
+    gy = tr.grad_v * inv_z
+    gz = gx * tr.xp
+    gz += gy * tr.yp
+    gz /= -np.where(tr.valid, tr.zp, 1.0)
+    return gx, gy, gz
+
+
+def depth_jacobian(calibration: Calibration, primitive: Plane | Sphere | Cuboid,
+                   tr: Trace) -> np.ndarray:
+    """``dV/dθ`` ``(P, N)`` (one row per parameter) with respect to the *step* parameters.
+
+    The step parameters are those of ``primitive_step``: plane ``p = n d`` (3),
+    sphere ``(c, r)`` (4), cuboid ``(size(3), δω(3), center(3))`` with the
+    rotation perturbed on the left, ``R' = exp([δω]×) R`` (9). 0 where invalid.
+    """
+    b = tr.bundle
+    gx, gy, gz = _dvalue_dpoint_p(calibration, tr)
+    # scalar dV/dt per ray: the hit point moves along its ray, x_p along q = R r
+    dv_dt = gx * b.qx
+    dv_dt += gy * b.qy
+    dv_dt += gz * b.qz
+    jac = _dt_dtheta(primitive, tr)
+    jac *= dv_dt
+    return jac
+
+
+def _dt_dtheta(primitive: Plane | Sphere | Cuboid, tr: Trace) -> np.ndarray:
+    """``dt/dθ`` ``(P, N)`` from the implicit surface ``g(t r; θ) = 0``:
+    ``dt/dθ = −(∂g/∂θ) / (∂g/∂x · r)``."""
+    b = tr.bundle
+    t = tr.t
+    valid = tr.valid
+    r = (b.rx, b.ry, b.rz)
+    if isinstance(primitive, Plane):
+        # g = p·x − |p|², ∂g/∂p = x − 2p, ∂g/∂x = p
+        p = primitive.to_params()
+        denom = b.rx * p[0] + b.ry * p[1] + b.rz * p[2]
+        denom[~valid] = 1.0
+        inv = 1.0 / denom
+        t_inv = t * inv
+        out = np.empty((3, len(t)))
+        for k in range(3):
+            np.multiply(r[k], t_inv, out=out[k])
+            np.subtract(2.0 * p[k] * inv, out[k], out=out[k])
+        return out
+    if isinstance(primitive, Sphere):
+        # g = |x − c|² − ρ², ∂g/∂c = −2(x − c), ∂g/∂ρ = −2ρ, ∂g/∂x = 2(x − c)
+        c = primitive.center_m
+        xc = [r[k] * t - c[k] for k in range(3)]
+        denom = xc[0] * r[0] + xc[1] * r[1] + xc[2] * r[2]
+        denom[~valid | (np.abs(denom) < 1e-12)] = 1.0
+        inv = 1.0 / denom
+        out = np.empty((4, len(t)))
+        for k in range(3):
+            np.multiply(xc[k], inv, out=out[k])
+        np.multiply(inv, primitive.radius_m, out=out[3])
+        return out
+    if isinstance(primitive, Cuboid):
+        # the face hit: g = n·(x − c) − size_k / 2 with n = s R e_k
+        n = tr.normals
+        k = np.argmax(np.abs(n @ primitive.rotation), axis=-1)
+        xc = tr.points_c - primitive.center_m
+        denom = np.einsum("ij,ij->i", n, tr.rays)
+        denom[~valid | (np.abs(denom) < 1e-12)] = 1.0
+        inv = 1.0 / denom
+        out = np.zeros((9, len(t)))
+        out[k, np.arange(len(t))] = 0.5 * inv              # ∂g/∂size_k = −1/2
+        out[3:6] = (-np.cross(n, xc) * inv[:, None]).T      # ∂g/∂δω = n × (x − c)
+        out[6:9] = (n * inv[:, None]).T                     # ∂g/∂c = −n
+        return out
+    raise TypeError(f"cannot differentiate a {type(primitive).__name__}")
+
+
+def primitive_step(primitive: Plane | Sphere | Cuboid,
+                   delta: np.ndarray) -> Plane | Sphere | Cuboid:
+    """The primitive moved by a step ``delta`` in the step parameters of ``depth_jacobian``.
+
+    Raises ``ValueError`` when the step leaves the primitive's domain (a
+    non-positive radius or size, a plane through the camera centre).
+    """
+    delta = np.asarray(delta, dtype=np.float64)
+    if isinstance(primitive, Plane):
+        return Plane.from_params(primitive.to_params() + delta)
+    if isinstance(primitive, Sphere):
+        return Sphere.from_params(primitive.to_params() + delta)
+    if isinstance(primitive, Cuboid):
+        rotation = rotvec_to_matrix(delta[3:6]) @ primitive.rotation
+        return Cuboid(primitive.center_m + delta[6:9], rotation, primitive.size_m + delta[0:3])
+    raise TypeError(f"cannot step a {type(primitive).__name__}")
+
+
+def projector_jacobian(calibration: Calibration, tr: Trace) -> np.ndarray:
+    """``dV/d(δω, T, f)`` ``(7, N)`` (one row per parameter) for the projector's parameters.
+
+    ``δω`` perturbs the camera→projector rotation on the left
+    (``R' = exp([δω]×) R``), ``T`` is its translation and ``f`` the projector
+    focal length; the primitive (e.g. a calibration plane) stays fixed. 0 where invalid.
+    """
+    gx, gy, gz = _dvalue_dpoint_p(calibration, tr)
+    tx, ty, tz = calibration.camera_to_projector.translation_m
+    ax, ay, az = tr.xp - tx, tr.yp - ty, tr.zp - tz  # R x_c
+    out = np.empty((7, len(tr.t)))
+    # d(exp(δω) R x)/dδω = −[R x]×  ⇒  dV/dδω = (R x) × dV/dx_p
+    out[0] = ay * gz - az * gy
+    out[1] = az * gx - ax * gz
+    out[2] = ax * gy - ay * gx
+    out[3], out[4], out[5] = gx, gy, gz
+    z = np.where(tr.valid, tr.zp, 1.0)
+    out[6] = (tr.grad_u * tr.xp + tr.grad_v * tr.yp) / z
+    out[:, ~tr.valid] = 0.0
+    return out
