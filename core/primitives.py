@@ -71,7 +71,9 @@ class Plane:
         n = np.array(self.normal, dtype=np.float64).reshape(-1)
         d = float(self.distance_m)
         if n.shape != (3,) or not np.all(np.isfinite(n)) or not np.isfinite(d):
-            raise ValueError(f"plane normal must be 3 finite values and distance finite, got {n}, {d}")
+            raise ValueError(
+                f"plane normal must be 3 finite values and distance finite, got {n}, {d}"
+            )
         norm = np.linalg.norm(n)
         if norm < 1e-12:
             raise ValueError("plane normal must not be zero")
@@ -96,7 +98,8 @@ class Plane:
         return cls(n, float(n @ centroid))
 
     def signed_distance(self, points: np.ndarray) -> np.ndarray:
-        """``n · x − d`` for points ``(..., 3)``; positive beyond the plane (away from the camera)."""
+        """``n · x − d`` for points ``(..., 3)``; positive beyond the plane (away from the camera).
+        """
         return np.asarray(points, dtype=np.float64) @ self.normal - self.distance_m
 
     def intersect(self, origins, directions) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +208,8 @@ class Cuboid:
         return self.size_m / 2.0
 
     def corners(self) -> np.ndarray:
-        """The eight corners ``(8, 3)`` in the camera frame, ordered by the sign pattern of (x, y, z)."""
+        """The eight corners ``(8, 3)`` in the camera frame, ordered by the sign pattern of
+        (x, y, z)."""
         signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
                          dtype=np.float64)
         return (signs * self.half_extents) @ self.rotation.T + self.center_m
