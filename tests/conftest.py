@@ -40,3 +40,12 @@ def simulate():
         return cache[key]
 
     return _simulate
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus, config):
+    """Print which device backends the conformance suite exercised (tests/test_conformance.py)."""
+    exercised = getattr(config, "_slcapture_backends", None)
+    if exercised:
+        terminalreporter.write_sep("-", "device backends exercised by the conformance suite")
+        for name, state in sorted(exercised.items()):
+            terminalreporter.write_line(f"{name:<20} {state}")
