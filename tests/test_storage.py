@@ -131,6 +131,13 @@ def test_atomic_write_replaces_and_leaves_no_temp(tmp_path):
     assert sorted(os.listdir(p.parent)) == ["f.txt"]
 
 
+def test_atomic_write_gives_the_usual_file_mode(tmp_path):
+    mask = os.umask(0o022)
+    os.umask(mask)
+    p = atomic_write_bytes(tmp_path / "f.bin", b"x")
+    assert (p.stat().st_mode & 0o777) == 0o666 & ~mask
+
+
 def test_atomic_write_failure_keeps_old_file(tmp_path, monkeypatch):
     p = tmp_path / "f.bin"
     atomic_write_bytes(p, b"old")
