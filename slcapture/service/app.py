@@ -57,7 +57,8 @@ class Services:
     def open_devices(self) -> None:
         if self._own_devices and self.settings.open_devices:
             self.devices = DeviceManager.open(self.settings.devices,
-                                              rate_hz=self.settings.grab_rate_hz)
+                                              rate_hz=self.settings.grab_rate_hz,
+                                              idle_after_s=self.settings.grab_idle_s)
 
     def close(self) -> None:
         self.jobs.stop()

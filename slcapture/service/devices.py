@@ -67,15 +67,15 @@ class DeviceManager:
         self._handles: dict[str, DeviceHandle] = {h.id: h for h in (handles or [])}
 
     @classmethod
-    def open(cls, uris: list[str], *, rate_hz: float | None = None,
-             buffer_size: int = 2) -> DeviceManager:
+    def open(cls, uris: list[str], *, rate_hz: float | None = None, buffer_size: int = 2,
+             idle_after_s: float | None = None) -> DeviceManager:
         handles = []
         for i, uri in enumerate(uris):
             handle = DeviceHandle(id=f"dev{i}", uri=uri)
             try:
                 camera = open_device(uri)
                 grabber = Grabber(camera, rate_hz=rate_hz, buffer_size=buffer_size,
-                                  name=handle.id)
+                                  idle_after_s=idle_after_s, name=handle.id)
                 grabber.start()
                 handle.camera, handle.grabber = camera, grabber
             except (CaptureError, ValueError, OSError) as exc:
@@ -85,12 +85,12 @@ class DeviceManager:
         return cls(handles)
 
     @classmethod
-    def from_cameras(cls, cameras: dict[str, Camera], *, rate_hz: float | None = None
-                     ) -> DeviceManager:
+    def from_cameras(cls, cameras: dict[str, Camera], *, rate_hz: float | None = None,
+                     idle_after_s: float | None = None) -> DeviceManager:
         """Wrap already-made cameras (tests, embedding); starts their grabbers."""
         handles = []
         for dev_id, camera in cameras.items():
-            grabber = Grabber(camera, rate_hz=rate_hz, name=dev_id)
+            grabber = Grabber(camera, rate_hz=rate_hz, idle_after_s=idle_after_s, name=dev_id)
             grabber.start()
             handles.append(DeviceHandle(id=dev_id, uri=camera.uri, camera=camera, grabber=grabber))
         return cls(handles)

@@ -7,6 +7,10 @@ a host time with ``wait_frame`` (e.g. the first frame after the emitter was
 switched). ``stop(timeout_s)`` joins the thread and reports why it ended:
 ``stopped`` (asked to), ``end_of_stream`` (a finite source ran out) or
 ``error`` (the device failed; the message is kept).
+
+With ``idle_after_s`` the thread reads only on demand: it pauses when no
+reader has asked for a frame for that long and wakes on the next request,
+so an idle service costs no CPU (a simulated camera renders each frame).
 """
 
 from __future__ import annotations
@@ -43,7 +47,8 @@ class Grabber:
     """Reads ``camera`` on its own thread at most ``rate_hz`` times a second."""
 
     def __init__(self, camera: Camera, *, buffer_size: int = 2, rate_hz: float | None = None,
-                 read_timeout_s: float = 1.0, name: str = "") -> None:
+                 read_timeout_s: float = 1.0, idle_after_s: float | None = None,
+                 name: str = "") -> None:
         if buffer_size < 1:
             raise ValueError(f"buffer_size must be at least 1, got {buffer_size}")
         if rate_hz is not None and rate_hz <= 0:
@@ -52,7 +57,12 @@ class Grabber:
         self._buffer: deque[Frame] = deque(maxlen=buffer_size)
         self._cond = threading.Condition()
         self._stop = threading.Event()
+        if idle_after_s is not None and idle_after_s <= 0:
+            raise ValueError(f"idle_after_s must be positive, got {idle_after_s}")
         self._period_s = 0.0 if rate_hz is None else 1.0 / rate_hz
+        self._idle_after_s = idle_after_s
+        self._demand = threading.Event()
+        self._last_demand = time.monotonic()
         self._read_timeout_s = read_timeout_s
         self._thread: threading.Thread | None = None
         self._name = name or camera.uri
@@ -69,7 +79,19 @@ class Grabber:
     def report(self, joined: bool = False) -> GrabberReport:
         return GrabberReport(self._reason, self._error, self._frames, self._timeouts, joined)
 
+    @property
+    def idle(self) -> bool:
+        """Whether the thread is paused for want of readers (``idle_after_s``)."""
+        return (self._idle_after_s is not None
+                and time.monotonic() - self._last_demand > self._idle_after_s)
+
+    def touch(self) -> None:
+        """Note that a reader wants frames (wakes an idle thread)."""
+        self._last_demand = time.monotonic()
+        self._demand.set()
+
     def latest(self) -> Frame | None:
+        self.touch()
         with self._cond:
             return self._buffer[-1] if self._buffer else None
 
@@ -80,6 +102,7 @@ class Grabber:
         Raises ``StreamTimeout`` after ``timeout_s``, or ``CaptureError`` at once
         when the thread has ended and no buffered frame fits.
         """
+        self.touch()
         deadline = time.monotonic() + timeout_s
 
         def fits(f: Frame) -> bool:
@@ -98,7 +121,13 @@ class Grabber:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise StreamTimeout(f"{self._name}: no suitable frame within {timeout_s:.1f} s")
-                self._cond.wait(remaining)
+                self._cond.wait(min(remaining, 0.5))
+                self.touch()
+
+    def fresh_frame(self, max_age_s: float = 1.0, timeout_s: float = 5.0) -> Frame:
+        """A frame received at most ``max_age_s`` ago (waiting for one if needed)."""
+        newer = time.monotonic_ns() - int(max_age_s * 1e9)
+        return self.wait_frame(newer_than_ns=newer, timeout_s=timeout_s)
 
     # -- the thread ----------------------------------------------------------------------
     def start(self) -> None:
@@ -118,6 +147,10 @@ class Grabber:
         reason, error = "stopped", None
         try:
             while not self._stop.is_set():
+                if self.idle:
+                    self._demand.clear()
+                    self._demand.wait(0.5)
+                    continue
                 t0 = time.monotonic()
                 try:
                     frame = self.camera.read(self._read_timeout_s)
@@ -146,6 +179,7 @@ class Grabber:
         if self._thread is None:
             return self.report(joined=True)
         self._stop.set()
+        self._demand.set()
         self._thread.join(timeout_s)
         joined = not self._thread.is_alive()
         if not joined:

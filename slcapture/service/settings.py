@@ -52,6 +52,8 @@ class Settings(BaseSettings):
     max_zip_members: int = Field(20000, gt=0)
     max_capture_frames: int = Field(100, gt=0)
     grab_rate_hz: float = Field(5.0, gt=0, description="upper bound of the grabber's frame rate")
+    grab_idle_s: float | None = Field(
+        10.0, gt=0, description="pause a grabber after this long without readers (None: never)")
     frame_timeout_s: float = Field(5.0, gt=0)
     open_devices: bool = Field(True, description="open the configured devices at start-up")
     start_jobs: bool = Field(True, description="run the job worker thread")

@@ -3,16 +3,19 @@
 from slcapture.service.routes import (
     calibrations,
     devices,
+    dimensioning,
     health,
     jobs,
     keys,
     recordings,
+    refinements,
+    sessions,
     web,
 )
 
 ROUTERS = [
     health.router, keys.router, devices.router, recordings.router, calibrations.router,
-    jobs.router, web.router,
+    sessions.router, jobs.router, refinements.router, dimensioning.router, web.router,
 ]
 
 __all__ = ["ROUTERS"]

@@ -46,9 +46,7 @@ def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                  stream: Literal["ir", "depth"] = "ir") -> Response:
     """The latest frame's IR (raw intensity) or depth (device units) as a 16-bit PNG."""
     _, grabber = devices.get(device_id).require()
-    frame = grabber.latest()
-    if frame is None:
-        frame = grabber.wait_frame(timeout_s=5.0)
+    frame = grabber.fresh_frame(max_age_s=2.0, timeout_s=10.0)
     image = frame.ir if stream == "ir" else frame.depth
     if image is None:
         raise ApiError(409, "no_stream", f"device {device_id}'s latest frame has no {stream} image "

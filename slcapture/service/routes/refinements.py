@@ -1,0 +1,47 @@
+"""POST /v1/refinements — refine a plane, sphere or cuboid in a recorded frame."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import APIRouter
+from pydantic import BaseModel, Field
+
+from slcapture.service import measure
+from slcapture.service.db import RefinementRow
+from slcapture.service.deps import ServicesDep, StationKey
+from slcapture.service.errors import ERROR_RESPONSES, ApiError
+from slcapture.service.files import check_id
+
+router = APIRouter(tags=["refinements"], responses=ERROR_RESPONSES)
+
+
+class RefineBody(BaseModel):
+    recording_id: str = Field(max_length=40)
+    frame: int = Field(0, ge=0)
+    calibration_id: str = Field(max_length=40)
+    primitive: Literal["plane", "sphere", "cuboid"]
+    init: dict | None = Field(None, description="initial primitive JSON; default: detected")
+    mask_png_base64: str | None = Field(None, max_length=20_000_000)
+    roi: tuple[int, int, int, int] | None = None
+    method: Literal["fast", "paper"] = "fast"
+
+
+@router.post("/v1/refinements")
+def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) -> dict:
+    """The same JSON as ``slcapture refine --json``, plus ``id`` and ``overlay_url``."""
+    frame = services.caches.frame(body.recording_id, body.frame)
+    calibration = services.caches.calibration(body.calibration_id)
+    mask = (None if body.mask_png_base64 is None
+            else measure.decode_mask(body.mask_png_base64, frame.camera.shape))
+    return measure.refinement(services, frame=frame, calibration=calibration,
+                              kind=body.primitive, init=body.init, mask=mask, roi=body.roi,
+                              method=body.method)
+
+
+@router.get("/v1/refinements/{refinement_id}")
+def get_refinement(refinement_id: str, services: ServicesDep, _: StationKey) -> dict:
+    row = services.db.get(RefinementRow, check_id(refinement_id, "refinement"))
+    if row is None:
+        raise ApiError(404, "not_found", f"no refinement {refinement_id!r}")
+    return row.result

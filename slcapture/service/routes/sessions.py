@@ -1,0 +1,86 @@
+"""Calibration capture sessions: create, shots with feedback, delete shots, solve."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+
+from slcapture.service import sessions
+from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep
+from slcapture.service.errors import ERROR_RESPONSES
+from slcapture.service.routes.jobs import job_json
+
+router = APIRouter(tags=["calibration sessions"], responses=ERROR_RESPONSES)
+
+
+class CheckerboardBody(BaseModel):
+    cols: int = Field(ge=2, le=100, description="inner corners along a row")
+    rows: int = Field(ge=2, le=100, description="inner corners along a column")
+    square_m: float = Field(gt=0, le=1.0, description="side of one square, metres")
+
+
+class SessionCreate(BaseModel):
+    device_id: str = Field(max_length=80)
+    checkerboard: CheckerboardBody | None = None
+
+
+class ShotCreate(BaseModel):
+    reference_plane: dict | None = Field(
+        None, description="the known plane {'normal': [x, y, z], 'distance_m': d} (camera "
+                          "frame), instead of finding the checkerboard")
+
+
+class SolveBody(BaseModel):
+    max_iterations: int | None = Field(None, ge=1, le=200)
+
+
+@router.post("/v1/calibration-sessions", status_code=201)
+def create_session(body: SessionCreate, services: ServicesDep, devices: DevicesDep,
+                   _: OperatorKey) -> dict:
+    """Start a session on a device, with the checkerboard it will show (or none)."""
+    devices.get(body.device_id)
+    cb = None if body.checkerboard is None else body.checkerboard.model_dump()
+    return sessions.create_session(services, body.device_id, cb)
+
+
+@router.get("/v1/calibration-sessions/{sid}")
+def get_session(sid: str, services: ServicesDep, _: OperatorKey) -> dict:
+    """The session with its shots and how they cover the working range."""
+    return sessions.session_json(services, sid)
+
+
+@router.post("/v1/calibration-sessions/{sid}/shots", status_code=201,
+             responses={200: {"description": "not accepted (e.g. board not found): feedback only"}})
+def take_shot(sid: str, services: ServicesDep, devices: DevicesDep, _: OperatorKey,
+              body: ShotCreate | None = None):
+    """Capture one pose and answer at once with feedback (board found, distance, tilt,
+    coverage, what to do next). 201 when the shot was kept, 200 when it was not."""
+    row = sessions.session_json(services, sid)
+    plane = None if body is None else body.reference_plane
+    accepted, answer = sessions.take_shot(services, devices.get(row["device_id"]), sid, plane)
+    return JSONResponse(answer, status_code=201 if accepted else 200)
+
+
+@router.get("/v1/calibration-sessions/{sid}/shots")
+def list_shots(sid: str, services: ServicesDep, _: OperatorKey) -> list[dict]:
+    return sessions.list_shots(services, sid)
+
+
+@router.get("/v1/calibration-sessions/{sid}/shots/{shot_id}")
+def get_shot(sid: str, shot_id: str, services: ServicesDep, _: OperatorKey) -> dict:
+    return sessions.get_shot(services, sid, shot_id)
+
+
+@router.delete("/v1/calibration-sessions/{sid}/shots/{shot_id}")
+def delete_shot(sid: str, shot_id: str, services: ServicesDep, _: OperatorKey) -> dict:
+    """Drop a shot; answers with the session as it is now."""
+    return sessions.delete_shot(services, sid, shot_id)
+
+
+@router.post("/v1/calibration-sessions/{sid}/solve", status_code=202)
+def solve(sid: str, services: ServicesDep, _: OperatorKey, body: SolveBody | None = None) -> dict:
+    """Queue the calibration over the session's shots; poll GET /v1/jobs/{id}. The finished
+    job's result names the new calibration (``calibration_id``)."""
+    options = {} if body is None else body.model_dump(exclude_none=True)
+    return job_json(sessions.submit_solve(services, sid, options))
