@@ -231,7 +231,8 @@ def parse_mode(text: str, parameter: str) -> tuple[int, int, int | None]:
 
 
 def _mode_str(mode) -> str:
-    fmt = getattr(mode.pixelFormat, "name", str(mode.pixelFormat)).replace("ONI_PIXEL_FORMAT_", "")
+    fmt = str(getattr(mode.pixelFormat, "name", mode.pixelFormat)).rsplit(".", 1)[-1]
+    fmt = fmt.replace("ONI_PIXEL_FORMAT_", "")
     return f"{mode.resolutionX}x{mode.resolutionY}@{mode.fps} {fmt}"
 
 
@@ -662,7 +663,7 @@ class OpenNI2Camera(Camera):
 
 
 def list_openni2_devices() -> list[DeviceInfo]:
-    """The devices OpenNI2 enumerates (the Dummy is never enumerated; open it as openni2://Dummy)."""
+    """The devices OpenNI2 enumerates (the Dummy only after it was opened: open openni2://Dummy)."""
     _ensure_initialized()
     pdevs = ctypes.POINTER(c_api.OniDeviceInfo)()
     count = ctypes.c_int()
