@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -130,3 +131,30 @@ def test_entry_point_subprocess(tmp_path):
     assert res.returncode == 2
     assert "000000_depth.png: truncated PNG" in res.stderr
     assert "Traceback" not in res.stderr and res.stdout == ""
+
+
+FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
+
+
+def test_fixtures_are_small_and_complete():
+    total = sum(f.stat().st_size for d in ("recordings", "broken")
+                for f in (FIXTURES / d).rglob("*") if f.is_file())
+    assert total < 5_000_000
+    assert (FIXTURES / "regenerate.py").is_file()
+
+
+@pytest.mark.parametrize("name", ["wall", "sphere", "box", "calibration"])
+def test_info_on_fixture_recordings(capsys, name):
+    code, out, err = run(capsys, "info", str(FIXTURES / "recordings" / name), "--json")
+    assert code == 0, err
+    s = json.loads(out)
+    assert s["truth_frames"] == list(range(s["n_frames"]))
+    assert s["camera"]["width"] == 640 and s["depth"]["valid_fraction"] > 0.3
+
+
+def test_info_on_broken_fixtures(capsys):
+    expected = json.loads((FIXTURES / "broken" / "expected.json").read_text())
+    assert len(expected) >= 5
+    for name, message in expected.items():
+        code, out, err = run(capsys, "info", str(FIXTURES / "broken" / name))
+        assert code == 2 and message in err and out == "", (name, err)

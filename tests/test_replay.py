@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -221,3 +222,44 @@ def test_relative_path(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with open_device("replay://r") as cam:
         assert cam.read().sequence == 0
+
+
+# -- the fixture recordings ---------------------------------------------------------------
+
+FIXTURES = Path(__file__).resolve().parent.parent / "fixtures"
+BROKEN = json.loads((FIXTURES / "broken" / "expected.json").read_text())
+
+
+@pytest.mark.parametrize("name", ["wall", "sphere", "box", "calibration"])
+def test_fixture_recordings_play_with_truth(name):
+    from drivers.storage import load_calibration
+
+    path = FIXTURES / "recordings" / name
+    true_cal = load_calibration(path / "../true_calibration/calibration.json")
+    with open_device(f"replay://{path}") as cam:
+        assert cam.camera_model == true_cal.camera
+        frames = []
+        while True:
+            try:
+                frames.append(cam.read())
+            except EndOfStream:
+                break
+    assert len(frames) == len(cam.recording) >= 1
+    for f in frames:
+        assert f.ir.shape == true_cal.camera.shape and f.ir.max() <= 1023
+        truth = f.extra["sim_truth"]
+        assert truth and {"name", "kind", "primitive"} <= set(truth[0])
+    if name == "calibration":
+        assert [f.emitter for f in frames] == [False, True] * 4
+        assert all(f.reference_plane is not None for f in frames)
+        assert all(np.count_nonzero(f.depth) > 0.5 * f.depth.size for f in frames[1::2])
+
+
+@pytest.mark.parametrize("name", sorted(BROKEN))
+def test_broken_fixtures_fail_clearly(name):
+    uri = f"replay://{FIXTURES / 'broken' / name}"
+    with pytest.raises(RecordingBroken) as info:
+        with open_device(uri) as cam:
+            for _ in range(3):
+                cam.read()
+    assert BROKEN[name] in str(info.value)
