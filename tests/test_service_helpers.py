@@ -88,3 +88,49 @@ def zip_members(members: dict[str, bytes]) -> bytes:
         for name, data in members.items():
             zf.writestr(name, data)
     return buf.getvalue()
+
+
+class ShotCamera(Camera):
+    """Serves pre-rendered calibration shots: ``pose`` picks the shot, the emitter its frame."""
+
+    def __init__(self, frames) -> None:
+        super().__init__("test://shots")
+        self._frames = frames  # off, on, off, on … as the simulator renders a shot sequence
+        self.pose = 0
+        self._emitter = True
+        self._n = 0
+
+    @property
+    def info(self) -> DeviceInfo:
+        return DeviceInfo(uri=self.uri, backend="test", model="shots")
+
+    @property
+    def camera_model(self):
+        return self._frames[0].camera
+
+    @property
+    def emitter(self) -> bool:
+        return self._emitter
+
+    def set_emitter(self, on: bool) -> None:
+        self._emitter = bool(on)
+
+    def _open(self) -> None:
+        pass
+
+    def _start(self) -> None:
+        pass
+
+    def _stop(self) -> None:
+        pass
+
+    def _close(self) -> None:
+        pass
+
+    def _read(self, timeout_s: float):
+        time.sleep(0.01)
+        f = self._frames[2 * self.pose + (1 if self._emitter else 0)]
+        self._n += 1
+        return self._stamp(ir=f.ir, depth=f.depth, depth_unit_m=f.depth_unit_m,
+                           device_timestamp_s=self._n * 0.033, emitter=f.emitter,
+                           camera=f.camera, reference_plane=f.reference_plane, extra=f.extra)

@@ -56,6 +56,17 @@ def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                              "X-Emitter": "on" if frame.emitter else "off"})
 
 
+@router.get("/v1/devices/{device_id}/preview.jpg",
+            responses={200: {"content": {"image/jpeg": {}}}})
+def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey) -> Response:
+    """The latest IR frame as a display-scaled 8-bit JPEG (what the web page polls)."""
+    _, grabber = devices.get(device_id).require()
+    frame = grabber.fresh_frame(max_age_s=2.0, timeout_s=10.0)
+    image = frame.ir if frame.ir is not None else frame.depth
+    return Response(encode_preview_jpeg(image), media_type="image/jpeg",
+                    headers={"Cache-Control": "no-store"})
+
+
 @router.get("/v1/devices/{device_id}/preview.mjpg",
             responses={200: {"content": {"multipart/x-mixed-replace": {}}}})
 def preview(device_id: str, devices: DevicesDep, _: StationKey,

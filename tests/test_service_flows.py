@@ -1,0 +1,238 @@
+"""The station and workbench flows over TestClient on simulated frames, checked against the
+simulator's ground truth and against direct calls of core (what the CLI runs)."""
+
+from __future__ import annotations
+
+import base64
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from test_service_helpers import ShotCamera, zip_dir
+
+from core.detect import detect_plane
+from core.feedback import canonical_box, plane_figures
+from core.primitives import Plane
+from core.refine import refine
+from drivers.replay import ReplayCamera
+from drivers.storage import load_calibration, load_recording
+from slcapture.service import Settings, create_app
+from slcapture.service.devices import DeviceManager
+
+BOX_TRUTH_SIZE_M = np.array([0.324, 0.264, 0.1])  # fixtures/scenes/box_on_floor.json
+FLOOR_ROI = (0, 400, 640, 80)  # the bottom rows of box_on_floor: floor only
+
+
+@pytest.fixture(scope="module")
+def box_data(fixtures_dir):
+    """The simulated box_on_floor recording of fixtures/ and its unit's true calibration."""
+    rec_dir = fixtures_dir / "recordings" / "box"
+    frame = load_recording(rec_dir).load_frame(0)
+    truth = {t["name"]: t["primitive"] for t in frame.extra["sim_truth"]}
+    return {"rec": rec_dir, "cal": fixtures_dir / "recordings" / "true_calibration",
+            "frame": frame, "truth": truth}
+
+
+def _client(tmp_path, devices=None):
+    settings = Settings(data_dir=tmp_path / "data", open_devices=False)
+    return TestClient(create_app(settings, devices=devices or DeviceManager([])))
+
+
+def _upload(c, box_data) -> tuple[str, str]:
+    r = c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(box_data["rec"]))})
+    assert r.status_code == 201, r.text
+    k = c.post("/v1/calibrations", files={"file": ("c.zip", zip_dir(box_data["cal"]))})
+    assert k.status_code == 201, k.text
+    return r.json()["id"], k.json()["id"]
+
+
+def test_station_flow_tare_measure_list(tmp_path, box_data):
+    with _client(tmp_path) as c:
+        rec_id, cal_id = _upload(c, box_data)
+        # tare: the floor plane, against the scene's floor (n = (0, .707, .707), d = 0.85)
+        t = c.post("/v1/stations/st-1/tare",
+                   json={"recording_id": rec_id, "frame": 0, "roi": FLOOR_ROI})
+        assert t.status_code == 200, t.text
+        floor = Plane(**t.json()["floor"])
+        assert np.rad2deg(np.arccos(floor.normal @ np.array([0, 0.7071068, 0.7071068]))) < 3
+        assert abs(floor.distance_m - 0.85) < 0.03
+        body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id,
+                "station_id": "st-1"}
+        r = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
+        assert r.status_code == 200, r.text
+        m = r.json()
+        size = np.array(m["size_m"])
+        assert size[0] >= size[1]
+        # against the ground truth: the paper's cuboid figure is 0.66 cm (sum of abs errors)
+        assert np.abs(size - BOX_TRUTH_SIZE_M).sum() < 0.03, size
+        truth_center = np.array(box_data["truth"]["box"]["center_m"])
+        assert np.linalg.norm(np.array(m["center_m"]) - truth_center) < 0.03
+        assert set(m) >= {"id", "size_m", "center_m", "rotation", "initial", "refined",
+                          "elapsed_s", "overlay_url"}
+        assert m["floor_check"]["moved"] is False
+        # the refinement is what core.refine gives on the same frame and initial box
+        direct = refine(box_data["frame"].ir, load_calibration(box_data["cal"]),
+                        canonical_box(_cuboid(m["initial"])), method="fast")
+        np.testing.assert_allclose(sorted(m["size_m"]), sorted(direct.refined.size_m),
+                                   atol=1e-9)
+        # a retry returns the first result and stores nothing twice
+        again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
+        assert again.json() == m
+        conflict = c.post("/v1/dimensioning", json={**body, "station_id": "st-2"},
+                          headers={"Idempotency-Key": "k1"})
+        assert conflict.status_code == 409
+        listed = c.get("/v1/measurements", params={"station_id": "st-1"}).json()["items"]
+        assert [x["id"] for x in listed] == [m["id"]]
+        since = c.get("/v1/measurements", params={"since": "2999-01-01T00:00:00Z"}).json()
+        assert since["items"] == []
+        png = c.get(m["overlay_url"])
+        assert png.status_code == 200
+        img = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_UNCHANGED)
+        assert img.shape == (480, 640, 3)
+        # no box where there is only floor: a clear 422
+        nobox = c.post("/v1/dimensioning", json={**body, "roi": FLOOR_ROI})
+        assert nobox.status_code == 422 and nobox.json()["error"]["code"] == "no_box_found"
+        assert c.post("/v1/dimensioning", json={"recording_id": rec_id}).json()["error"][
+            "code"] == "no_calibration"
+        assert c.post("/v1/dimensioning", json={"calibration_id": cal_id}).status_code == 422
+        assert c.post("/v1/dimensioning", json={**body, "frame": 5}).status_code == 422
+        assert c.post("/v1/dimensioning", json={**body, "station_id": "a b"}).status_code == 422
+        assert c.post("/v1/stations/st-1/tare", json={"recording_id": rec_id,
+                                                      "roi": [0, 0, 5000, 10]}).status_code == 422
+        assert c.get("/v1/overlays/meas_0000000000000000.png").status_code == 404
+        measured_id, job_cal = m["id"], cal_id
+    with _client(tmp_path) as c:  # a restart keeps measurements and calibrations
+        listed = c.get("/v1/measurements").json()["items"]
+        assert [x["id"] for x in listed] == [measured_id]
+        assert c.get(f"/v1/calibrations/{job_cal}").status_code == 200
+        again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
+        assert again.json()["id"] == measured_id
+
+
+def _cuboid(j):
+    from core.primitives import Cuboid
+
+    return Cuboid(j["center_m"], j["rotation"], j["size_m"])
+
+
+def test_refinement_matches_core(tmp_path, box_data):
+    with _client(tmp_path) as c:
+        rec_id, cal_id = _upload(c, box_data)
+        frame = box_data["frame"]
+        mask = np.zeros(frame.camera.shape, np.uint8)
+        x, y, w, h = FLOOR_ROI
+        mask[y:y + h, x:x + w] = 255
+        _, png = cv2.imencode(".png", mask)
+        body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id,
+                "primitive": "plane", "mask_png_base64": base64.b64encode(png).decode()}
+        r = c.post("/v1/refinements", json=body)
+        assert r.status_code == 200, r.text
+        out = r.json()
+        initial = detect_plane(frame.depth_m(), frame.camera, mask > 0).primitive
+        direct = refine(frame.ir, load_calibration(box_data["cal"]), initial,
+                        mask=mask > 0).to_json()
+        for key in ("primitive", "initial", "refined", "cost", "iterations", "stop_reason",
+                    "method", "n_pixels"):
+            assert out[key] == direct[key], key
+        assert out["cost"]["final"] <= out["cost"]["initial"]
+        floor = Plane(**out["refined"])
+        assert abs(floor.distance_m - 0.85) < 0.02  # the scene's floor
+        assert c.get(f"/v1/refinements/{out['id']}").json() == out
+        assert c.get(out["overlay_url"]).status_code == 200
+        init = {**body, "mask_png_base64": None, "init": initial.to_json(), "roi": FLOOR_ROI}
+        assert c.post("/v1/refinements", json=init).status_code == 200
+        bad = c.post("/v1/refinements", json={**body, "mask_png_base64": "!!"})
+        assert bad.status_code == 422 and "base64" in bad.json()["error"]["message"]
+        bad = c.post("/v1/refinements", json={**body, "mask_png_base64": "aGVsbG8="})
+        assert "not a PNG" in bad.json()["error"]["message"]
+        bad = c.post("/v1/refinements", json={**init, "init": {"radius_m": 1}})
+        assert bad.status_code == 422 and "init" in bad.json()["error"]["message"]
+        behind = {**init, "init": {"normal": [0, 0, 1], "distance_m": 0.001}}
+        assert c.post("/v1/refinements", json=behind).json()["error"]["code"] == \
+            "refinement_failed"
+        assert c.get("/v1/refinements/ref_0000000000000000").status_code == 404
+
+
+def test_device_measurement_with_active_calibration(tmp_path, box_data):
+    cam = ReplayCamera(f"replay://{box_data['rec']}?loop=1", box_data["rec"], loop=True)
+    devices = DeviceManager.from_cameras({"dev0": cam}, rate_hz=20)
+    with _client(tmp_path, devices) as c:
+        _, cal_id = _upload(c, box_data)
+        nocal = c.post("/v1/dimensioning", json={"device_id": "dev0"})
+        assert nocal.json()["error"]["code"] == "no_calibration"
+        assert c.put("/v1/devices/dev0/calibration", json={"calibration_id": cal_id}).status_code \
+            == 200
+        r = c.post("/v1/dimensioning", json={"device_id": "dev0", "station_id": "s"})
+        assert r.status_code == 200, r.text
+        assert np.abs(np.array(r.json()["size_m"]) - BOX_TRUTH_SIZE_M).sum() < 0.03
+        assert c.post("/v1/dimensioning", json={"device_id": "dev9"}).status_code == 404
+    devices.close()
+
+
+def test_workbench_session_shots_and_feedback(tmp_path, fixtures_dir):
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    frames = [rec.load_frame(i) for i in range(4)]
+    assert [f.emitter for f in frames] == [False, True, False, True]
+    cam = ShotCamera(frames)
+    devices = DeviceManager.from_cameras({"bench": cam})
+    with _client(tmp_path, devices) as c:
+        # the scene's board: 9 x 7 squares of 5 cm = 8 x 6 inner corners
+        s = c.post("/v1/calibration-sessions",
+                   json={"device_id": "bench",
+                         "checkerboard": {"cols": 8, "rows": 6, "square_m": 0.05}})
+        assert s.status_code == 201, s.text
+        sid = s.json()["id"]
+        assert "first shot" in s.json()["coverage"]["advice"]
+        shot_ids = []
+        for pose in (0, 1):
+            cam.pose = pose
+            r = c.post(f"/v1/calibration-sessions/{sid}/shots")
+            assert r.status_code == 201, r.text
+            fb = r.json()["feedback"]
+            assert fb["board_found"] is True
+            truth = frames[2 * pose + 1].reference_plane
+            d_true, tilt_true = plane_figures(truth)
+            assert abs(fb["distance_m"] - d_true) < 0.01
+            assert abs(fb["tilt_deg"] - np.rad2deg(tilt_true)) < 1.0
+            assert fb["next"] and fb["coverage"]["shots"] == pose + 1
+            shot_ids.append(r.json()["shot"]["id"])
+        assert cam.emitter is True  # the projector is left on
+        shots = c.get(f"/v1/calibration-sessions/{sid}/shots").json()
+        assert [x["id"] for x in shots] == shot_ids
+        one = c.get(f"/v1/calibration-sessions/{sid}/shots/{shot_ids[0]}").json()
+        assert one["feedback"]["board_found"] is True
+        # the stored shot: the board frame (emitter off) and the dots frame with the plane
+        data = c.app.state.services.data
+        rec = load_recording(data.session(sid) / shot_ids[0])
+        assert [e.emitter for e in rec.frames] == [False, True]
+        assert rec.frames[1].reference_plane is not None
+        after = c.delete(f"/v1/calibration-sessions/{sid}/shots/{shot_ids[1]}").json()
+        assert [x["id"] for x in after["shots"]] == shot_ids[:1]
+        assert c.delete(f"/v1/calibration-sessions/{sid}/shots/{shot_ids[1]}").status_code == 404
+        solve = c.post(f"/v1/calibration-sessions/{sid}/solve")
+        assert solve.status_code == 422 and solve.json()["error"]["code"] == "too_few_shots"
+        # a board that is not there: feedback, nothing kept
+        s2 = c.post("/v1/calibration-sessions",
+                    json={"device_id": "bench",
+                          "checkerboard": {"cols": 12, "rows": 3, "square_m": 0.05}}).json()
+        r = c.post(f"/v1/calibration-sessions/{s2['id']}/shots")
+        assert r.status_code == 200 and r.json()["accepted"] is False
+        assert "not found" in r.json()["feedback"]["next"]
+        assert c.get(f"/v1/calibration-sessions/{s2['id']}").json()["shots"] == []
+        # typed-in planes without a checkerboard
+        s3 = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()
+        assert c.post(f"/v1/calibration-sessions/{s3['id']}/shots").status_code == 422
+        plane = {"normal": [0, 0, 1], "distance_m": 1.25}
+        r = c.post(f"/v1/calibration-sessions/{s3['id']}/shots", json={"reference_plane": plane})
+        assert r.status_code == 201 and abs(r.json()["feedback"]["distance_m"] - 1.25) < 1e-12
+        bad = c.post(f"/v1/calibration-sessions/{s3['id']}/shots",
+                     json={"reference_plane": {"radius_m": 1}})
+        assert bad.status_code == 422
+        assert c.post("/v1/calibration-sessions", json={"device_id": "nope"}).status_code == 404
+        assert c.post("/v1/calibration-sessions",
+                      json={"device_id": "bench",
+                            "checkerboard": {"cols": 1, "rows": 3, "square_m": 0.05}}
+                      ).status_code == 422
+        assert c.get("/v1/calibration-sessions/ses_0000000000000000").status_code == 404
+    devices.close()
