@@ -1,0 +1,195 @@
+"""The service over a real uvicorn on loopback, and the workbench page in headless Chromium
+(driven over the DevTools protocol): the page loads, a shot can be taken, a measurement appears."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import re
+import shutil
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+from test_service_helpers import ShotCamera, zip_dir
+
+from drivers.replay import ReplayCamera
+from drivers.storage import load_recording
+from slcapture.service import Settings, create_app
+from slcapture.service.devices import DeviceManager
+
+
+class LiveServer:
+    """uvicorn in a thread on 127.0.0.1 with an OS-chosen port; stops within a bounded time."""
+
+    def __init__(self, app) -> None:
+        self.server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=0,
+                                                    log_level="warning", lifespan="on"))
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def __enter__(self) -> str:
+        self.thread.start()
+        deadline = time.monotonic() + 20
+        while not self.server.started:
+            if time.monotonic() > deadline or not self.thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.05)
+        port = self.server.servers[0].sockets[0].getsockname()[1]
+        return f"http://127.0.0.1:{port}"
+
+    def __exit__(self, *exc) -> None:
+        self.server.should_exit = True
+        self.thread.join(15)
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory, fixtures_dir):
+    """A server with a shot-serving bench camera and a replayed box camera (calibration active)."""
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    bench = ShotCamera([rec.load_frame(i) for i in range(2)])
+    box_dir = fixtures_dir / "recordings" / "box"
+    station = ReplayCamera(f"replay://{box_dir}?loop=1", box_dir, loop=True)
+    devices = DeviceManager.from_cameras({"bench": bench, "station": station}, rate_hz=10)
+    settings = Settings(data_dir=tmp_path_factory.mktemp("live") / "data", open_devices=False)
+    with LiveServer(create_app(settings, devices=devices)) as url:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            cal = c.post("/v1/calibrations", files={"file": (
+                "c.zip", zip_dir(fixtures_dir / "recordings" / "true_calibration"))})
+            assert cal.status_code == 201, cal.text
+            assert c.put("/v1/devices/station/calibration",
+                         json={"calibration_id": cal.json()["id"]}).status_code == 200
+        yield url
+    devices.close()
+
+
+def test_http_smoke(live):
+    with httpx.Client(base_url=live, timeout=30) as c:
+        assert c.get("/v1/health").json()["status"] == "ok"
+        assert [d["id"] for d in c.get("/v1/devices").json()] == ["bench", "station"]
+        page = c.get("/")
+        assert page.status_code == 200 and "slcapture workbench" in page.text
+        assert c.get("/static/app.js").status_code == 200
+        with c.stream("GET", "/v1/devices/station/preview.mjpg?frames=2&fps=30") as r:
+            body = b"".join(r.iter_bytes())
+        assert body.count(b"Content-Type: image/jpeg") == 2
+        r = c.post("/v1/dimensioning", json={"device_id": "station", "station_id": "http"},
+                   headers={"Idempotency-Key": "smoke-1"})
+        assert r.status_code == 200, r.text
+        listed = c.get("/v1/measurements", params={"station_id": "http"}).json()["items"]
+        assert [m["id"] for m in listed] == [r.json()["id"]]
+        assert c.get("/v1/nothing").json()["error"]["code"] == "not_found"
+
+
+# -- headless Chromium over the DevTools protocol ------------------------------------------------
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+class DevTools:
+    """A minimal DevTools-protocol client for one page (``websockets`` sync client)."""
+
+    def __init__(self, ws) -> None:
+        self.ws = ws
+        self._id = 0
+
+    def call(self, method: str, **params):
+        self._id += 1
+        self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
+        while True:
+            msg = json.loads(self.ws.recv(timeout=60))
+            if msg.get("id") == self._id:
+                if "error" in msg:
+                    raise RuntimeError(f"{method}: {msg['error']}")
+                return msg["result"]
+
+    def js(self, expression: str):
+        r = self.call("Runtime.evaluate", expression=expression, awaitPromise=True,
+                      returnByValue=True)
+        if "exceptionDetails" in r:
+            raise RuntimeError(f"{expression}: {r['exceptionDetails']}")
+        return r["result"].get("value")
+
+    def wait_for(self, expression: str, timeout_s: float = 60.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            value = self.js(expression)
+            if value:
+                return value
+            time.sleep(0.2)
+        status = self.js("document.getElementById('status').textContent")
+        raise AssertionError(f"timed out waiting for {expression}; status: {status}")
+
+
+@pytest.fixture
+def browser(tmp_path):
+    if CHROMIUM is None:
+        pytest.skip("chromium is not installed (apt-get install chromium)")
+    pytest.importorskip("websockets")
+    proc = subprocess.Popen(
+        [CHROMIUM, "--headless=new", "--no-sandbox", "--disable-gpu", "--no-first-run",
+         "--disable-dev-shm-usage", "--window-size=1400,1300",
+         "--remote-debugging-address=127.0.0.1",
+         "--remote-debugging-port=0", f"--user-data-dir={tmp_path / 'profile'}",
+         "about:blank"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        port = None
+        deadline = time.monotonic() + 30
+        while port is None and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+            m = re.search(r"DevTools listening on ws://127\.0\.0\.1:(\d+)/", line)
+            if m:
+                port = int(m.group(1))
+            elif not line and proc.poll() is not None:
+                break
+        if port is None:
+            pytest.fail("chromium did not report its DevTools port")
+        threading.Thread(target=proc.stderr.read, daemon=True).start()  # keep the pipe drained
+        pages = httpx.get(f"http://127.0.0.1:{port}/json/list", timeout=10).json()
+        page = next(p for p in pages if p["type"] == "page")
+        from websockets.sync.client import connect
+
+        with connect(page["webSocketDebuggerUrl"], max_size=50 * 2**20, open_timeout=20) as ws:
+            yield DevTools(ws)
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def test_workbench_page_in_chromium(live, browser, tmp_path):
+    dt = browser
+    dt.call("Page.enable")
+    dt.call("Page.navigate", url=live + "/")
+    dt.wait_for("document.getElementById('device') && "
+                "document.getElementById('device').options.length === 2")
+    # the live preview shows IR
+    dt.wait_for("document.getElementById('preview').naturalWidth === 640")
+    # a calibration session on the bench: the default board (8 x 6 inner corners, 5 cm)
+    dt.js("document.getElementById('new-session').click()")
+    dt.wait_for("!document.getElementById('shot').disabled")
+    dt.js("document.getElementById('shot').click()")
+    text = dt.wait_for("(t => t.includes('next:') && t)"
+                       "(document.getElementById('feedback').textContent)")
+    assert "board found" in text and "distance 0.70" in text, text
+    assert dt.js("document.querySelectorAll('#shots li').length") == 1
+    # the station: measure now, the measurement appears with its overlay
+    dt.js("(s => { s.value = 'station'; s.dispatchEvent(new Event('change')); })"
+          "(document.getElementById('device'))")
+    dt.wait_for("document.getElementById('devinfo').textContent.includes('replay')")
+    dt.js("document.getElementById('measure').click()")
+    dt.wait_for("document.querySelectorAll('#measurements tr.measurement').length === 1")
+    dt.wait_for("document.querySelector('#measurements img').naturalWidth === 640")
+    result = dt.js("document.getElementById('measure-result').textContent")
+    assert result.startswith("box ") and " cm " in result, result
+    shot = dt.call("Page.captureScreenshot", format="png")
+    out = Path(os.environ.get("SLCAPTURE_SCREENSHOT", tmp_path / "workbench.png"))
+    out.write_bytes(base64.b64decode(shot["data"]))
