@@ -209,6 +209,7 @@ def detect_sphere(
     radius_range_m: tuple[float, float] = (0.02, 0.5),
     remove_background: bool = True,
     min_points: int = 50,
+    min_inlier_ratio: float = 0.3,
     rng: np.random.Generator | int | None = 0,
 ) -> Detection:
     """The sphere of a depth image (paper §7.8).
@@ -217,7 +218,9 @@ def detect_sphere(
     is removed first when ``remove_background``; the region of interest is
     ``roi`` (x, y, w, h) when given, else the largest 8-connected group of
     the remaining valid pixels. RANSAC (``threshold_m``, ``alpha``,
-    ``radius_range_m``) and a geometric least-squares polish of the inliers.
+    ``radius_range_m``) and a geometric least-squares polish of the inliers;
+    a sphere carried by less than ``min_inlier_ratio`` of the region's points
+    is refused.
     """
     points, valid = _prepare(depth_m, camera, mask, None)
     extra: dict = {}
@@ -246,6 +249,11 @@ def detect_sphere(
         res = ransac_sphere(pts, threshold_m, alpha=alpha, radius_range_m=radius_range_m, rng=rng)
     except ValueError as exc:
         raise DetectionError(f"no sphere found: {exc}") from exc
+    if res.support < min_inlier_ratio * len(pts):
+        raise DetectionError(
+            f"no sphere found: the best sphere (radius {res.model.radius_m:.3f} m) is supported "
+            f"by only {res.support} of the {len(pts)} points in the region of interest"
+        )
     sphere = res.model
     m = np.zeros(camera.shape, dtype=bool)
     m[vv[res.inliers], uu[res.inliers]] = True

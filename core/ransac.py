@@ -20,7 +20,7 @@ polished by a least-squares fit to its inliers.
 Sphere RANSAC (paper §7.8: threshold 2.5 mm): minimal samples of four points
 solved linearly, hypotheses outside a radius range or with the centre on the
 camera's side of the surface rejected, then a geometric least-squares fit
-(Gauss–Newton on ``|p − c| − r``) of the inliers.
+(Levenberg–Marquardt on ``|p − c| − r``) of the inliers.
 """
 
 from __future__ import annotations
@@ -269,12 +269,12 @@ def _spheres_from_samples(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     return centres, radii, ok
 
 
-def fit_sphere(points: np.ndarray, initial: Sphere | None = None, iterations: int = 20) -> Sphere:
+def fit_sphere(points: np.ndarray, initial: Sphere | None = None, iterations: int = 50) -> Sphere:
     """Geometric least-squares sphere of ``points`` ``(N, 3)``, N ≥ 4.
 
     Starts from the algebraic (linear) fit, or ``initial``, and runs
-    Gauss–Newton on the residuals ``|p − c| − r`` (Jacobian ``[−u, −1]`` with
-    ``u`` the unit vector from the centre to the point).
+    Levenberg–Marquardt on the residuals ``|p − c| − r`` (Jacobian
+    ``[−u, −1]`` with ``u`` the unit vector from the centre to the point).
     """
     pts = _as_points(points)
     if len(pts) < 4:
@@ -283,28 +283,39 @@ def fit_sphere(points: np.ndarray, initial: Sphere | None = None, iterations: in
         # |p|² = 2 c·p + (r² − |c|²): linear in (c, k)
         a = np.concatenate([2.0 * pts, np.ones((len(pts), 1))], axis=1)
         b = np.einsum("ij,ij->i", pts, pts)
-        sol, *_ = np.linalg.lstsq(a, b, rcond=None)
+        sol, _, rank, _ = np.linalg.lstsq(a, b, rcond=None)
         c = sol[:3]
         r2 = sol[3] + c @ c
-        if not np.isfinite(r2) or r2 <= 0:
-            raise ValueError("the points do not determine a sphere (degenerate configuration)")
+        if rank < 4 or not np.isfinite(r2) or r2 <= 0:
+            raise ValueError(
+                "the points do not determine a sphere (coplanar or otherwise degenerate)")
         r = math.sqrt(r2)
     else:
         c, r = initial.center_m.copy(), initial.radius_m
-    for _ in range(iterations):
+    def residuals(c, r):
         diff = pts - c
         dist = np.linalg.norm(diff, axis=1)
-        u = diff / np.maximum(dist, 1e-12)[:, None]
-        res = dist - r
+        return dist - r, diff / np.maximum(dist, 1e-12)[:, None]
+
+    res, u = residuals(c, r)
+    cost = float(res @ res)
+    lam = 1e-3
+    for _ in range(iterations):
         jac = np.concatenate([-u, -np.ones((len(pts), 1))], axis=1)
-        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
-        c = c + step[:3]
-        r = r + step[3]
-        if np.abs(step).max() < 1e-10:
-            break
-    if not (np.isfinite(r) and r > 0 and np.all(np.isfinite(c))):
-        raise ValueError("the sphere fit diverged (points do not lie near a sphere)")
-    return Sphere(c, float(r))
+        jtj, jtr = jac.T @ jac, jac.T @ res
+        # Levenberg–Marquardt: damped Gauss–Newton, the damping adapted to the cost
+        step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtr)
+        c_new, r_new = c + step[:3], r + step[3]
+        res_new, u_new = residuals(c_new, r_new)
+        cost_new = float(res_new @ res_new)
+        if cost_new <= cost:
+            c, r, res, u, cost = c_new, r_new, res_new, u_new, cost_new
+            lam = max(lam / 10.0, 1e-9)
+            if np.abs(step).max() < 1e-10:
+                break
+        else:
+            lam *= 10.0
+    return Sphere(c, float(r))  # raises ValueError if the iteration left r ≤ 0 or NaN
 
 
 def ransac_sphere(
@@ -377,4 +388,9 @@ def ransac_sphere(
         sphere = fit_sphere(pts[inliers], initial=sphere)
         inliers = (np.abs(np.linalg.norm(pts - sphere.center_m, axis=1) - sphere.radius_m)
                    < threshold_m)
+    if not r_min <= sphere.radius_m <= r_max:
+        raise ValueError(
+            f"the least-squares sphere of the RANSAC inliers has radius {sphere.radius_m:.4f} m, "
+            f"outside [{r_min}, {r_max}] m"
+        )
     return RansacResult(sphere, inliers, int(inliers.sum()), trials)

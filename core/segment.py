@@ -8,10 +8,11 @@ VGA frame takes well under 150 ms:
 1. **Cells.** The image is cut into ``cell_px × cell_px`` cells; each cell's
    first and second moments give its least-squares plane (smallest
    eigenvector of the covariance) and its RMS residual. A cell is *planar*
-   when enough of its pixels are valid and the RMS is within
+   when at least ``min_fill`` of its pixels are valid, the RMS is within
    ``cell_rms_factor · σ(z)`` of a depth-dependent noise model
    ``σ(z) = noise_m + noise_per_m2 · z²`` (structured light: disparity noise,
-   so depth noise grows with z²).
+   so depth noise grows with z²), and the plane is seen at less than
+   ``max_incidence_rad`` from its normal.
 2. **Growing.** Neighbouring planar cells are linked when their normals differ
    by less than ``max_angle_rad`` and each cell's centroid lies within
    ``2 σ(z)`` of the other's plane; the connected components are the
@@ -22,8 +23,8 @@ VGA frame takes well under 150 ms:
    components recomputed, so that smoothly curved surfaces do not chain into
    one "plane". Adjacent components with compatible planes are merged
    (union–find).
-4. **Pixels.** Every valid pixel joins the segment, among those of its own and
-   the eight neighbouring cells, whose plane is nearest, if that distance is
+4. **Pixels.** Every valid pixel joins the segment, among those of the cells
+   within two cells of its own, whose plane is nearest, if that distance is
    below ``pixel_factor · σ(z)``. Each segment's plane is then the
    least-squares (total) fit of its pixels.
 
@@ -41,6 +42,8 @@ from scipy.sparse.csgraph import connected_components
 from core.primitives import Plane
 
 __all__ = ["PlaneSegment", "Segmentation", "depth_noise_m", "segment_planes"]
+
+_REACH = 2  # pixels join segments of cells up to this many cells away
 
 
 @dataclass(frozen=True)
@@ -89,9 +92,10 @@ def _cell_moments(points: np.ndarray, valid: np.ndarray, cell: int):
     return count.astype(np.float64), s1, s2
 
 
-def _planes_from_moments(count, s1, s2):
+def _planes_from_moments(count, s1, s2, with_spread: bool = False):
     """Moments (…) → centroid (…, 3), unit normal (…, 3) pointing away from the camera,
-    RMS residual (…) — for count ≥ 3; other entries are NaN."""
+    RMS residual (…) — for count ≥ 3; other entries are NaN. ``with_spread`` adds the
+    smaller in-plane standard deviation of the points (…)."""
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = s1 / count[..., None]
         cov = s2 / count[..., None, None] - mean[..., :, None] * mean[..., None, :]
@@ -105,7 +109,20 @@ def _planes_from_moments(count, s1, s2):
     mean = np.where(ok[..., None], mean, np.nan)
     normal = np.where(ok[..., None], normal, np.nan)
     rms = np.where(ok, rms, np.nan)
+    if with_spread:
+        return mean, normal, rms, np.where(ok, np.sqrt(np.maximum(evals[..., 1], 0.0)), np.nan)
     return mean, normal, rms
+
+
+def _box3(a: np.ndarray) -> np.ndarray:
+    """Sum over the 3 × 3 neighbourhood of the first two axes (zero outside)."""
+    rows, cols = a.shape[:2]
+    pad = np.pad(a, [(1, 1), (1, 1)] + [(0, 0)] * (a.ndim - 2))
+    out = np.zeros_like(a)
+    for dy in range(3):
+        for dx in range(3):
+            out += pad[dy: dy + rows, dx: dx + cols]
+    return out
 
 
 def _components(n_nodes: int, ea: np.ndarray, eb: np.ndarray, nodes: np.ndarray) -> np.ndarray:
@@ -136,6 +153,7 @@ def segment_planes(
     *,
     cell_px: int = 8,
     min_fill: float = 0.6,
+    max_incidence_rad: float = np.deg2rad(80.0),
     max_angle_rad: float = np.deg2rad(15.0),
     merge_angle_rad: float = np.deg2rad(4.0),
     noise_m: float = 0.0005,
@@ -174,26 +192,47 @@ def segment_planes(
     z = mean[..., 2]
     planar = (count >= min_fill * cell_px * cell_px) & (rms < cell_rms_factor * sigma(z))
     planar &= np.isfinite(z)
+    # surfaces seen at grazing incidence are not measured reliably (and a cell of random
+    # depths along nearly parallel rays looks like a thin plane containing the rays)
+    with np.errstate(invalid="ignore"):
+        view = mean / np.linalg.norm(mean, axis=-1, keepdims=True)
+        planar &= np.abs(np.einsum("...i,...i->...", view, normal)) > np.cos(max_incidence_rad)
+    # Growing uses each cell's *neighbourhood* plane: the fit of the planar cells in its 3x3
+    # cell neighbourhood (9x the points, 3x the extent, so far, coarsely quantised cells get
+    # usable normals). Cells whose neighbourhood is not one plane (creases, depth edges) do
+    # not take part in growing: that gap keeps the growth from turning round a box's edge;
+    # their pixels are assigned in step 4. The angle tolerance widens by each normal's own
+    # uncertainty, atan(rms / in-plane spread).
+    wgt = planar.astype(np.float64)
+    _, nb_normal, nb_rms, nb_spread = _planes_from_moments(
+        _box3(count * wgt), _box3(s1 * wgt[..., None]), _box3(s2 * wgt[..., None, None]),
+        with_spread=True)
+    with np.errstate(invalid="ignore"):
+        grows = planar & (nb_rms < cell_rms_factor * sigma(z))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        slack = np.arctan(nb_rms / nb_spread)
+    slack = np.where(np.isfinite(slack), slack, 0.0)
     n_cells = rows * cols
     flat = np.arange(n_cells).reshape(rows, cols)
     cnt_f, s1_f, s2_f = count.reshape(-1), s1.reshape(-1, 3), s2.reshape(-1, 3, 3)
-    mean_f, normal_f, planar_f = mean.reshape(-1, 3), normal.reshape(-1, 3), planar.reshape(-1)
+    mean_f, grows_f = mean.reshape(-1, 3), grows.reshape(-1)
+    normal_f = np.where(grows[..., None], nb_normal, normal).reshape(-1, 3)
+    cell_tol = np.minimum(max_angle_rad + slack.reshape(-1), np.deg2rad(45.0))
     sig_f = sigma(mean_f[:, 2])
 
-    # 2. links between 4-neighbour planar cells
+    # 2. links between 4-neighbour growing cells
     ea = np.concatenate([flat[:, :-1].ravel(), flat[:-1, :].ravel()])
     eb = np.concatenate([flat[:, 1:].ravel(), flat[1:, :].ravel()])
-    both = planar_f[ea] & planar_f[eb]
+    both = grows_f[ea] & grows_f[eb]
     ea, eb = ea[both], eb[both]
-    cos_tol = np.cos(max_angle_rad)
     na, nb = normal_f[ea], normal_f[eb]
     diff = mean_f[eb] - mean_f[ea]
     tol = 2.0 * np.maximum(sig_f[ea], sig_f[eb])
-    link = (np.einsum("ij,ij->i", na, nb) > cos_tol)
+    link = np.einsum("ij,ij->i", na, nb) > np.cos(np.maximum(cell_tol[ea], cell_tol[eb]))
     link &= np.abs(np.einsum("ij,ij->i", na, diff)) < tol
     link &= np.abs(np.einsum("ij,ij->i", nb, diff)) < tol
     ea, eb = ea[link], eb[link]
-    nodes = planar_f.copy()
+    nodes = grows_f.copy()
     labels = _components(n_cells, ea, eb, nodes)
 
     # 3. prune cells against their component's plane, recompute; then merge
@@ -205,7 +244,7 @@ def segment_planes(
         g_mean, g_normal, _ = _planes_from_moments(c, m1, m2)
         lab = np.maximum(labels, 0)
         dist = np.abs(np.einsum("ij,ij->i", g_normal[lab], mean_f - g_mean[lab]))
-        ang_ok = np.einsum("ij,ij->i", g_normal[lab], normal_f) > cos_tol
+        ang_ok = np.einsum("ij,ij->i", g_normal[lab], normal_f) > np.cos(cell_tol)
         keep = (labels >= 0) & (dist < 2.0 * sig_f) & ang_ok
         if np.array_equal(keep, labels >= 0):
             break
@@ -277,15 +316,17 @@ def _merge(labels, k, flat, cnt_f, s1_f, s2_f, sig_f, merge_angle_rad):
 def _assign_pixels(points, valid, cell_labels, cell_px, g_normal, g_d, tol_fn):
     """Per-pixel segment label (H, W), −1 for none.
 
-    Pixels of a cell whose 3×3 cell neighbourhood is one segment are tested
+    Pixels of a cell whose 5×5 cell neighbourhood is one segment are tested
     against that plane only; the others against every segment around them.
     """
     h, w = valid.shape
     rows, cols = cell_labels.shape
-    padded = np.pad(cell_labels, 1, constant_values=-1)
-    # the 9 candidate labels of every cell, (rows*cols, 9)
-    cand = np.stack([padded[1 + dy: 1 + dy + rows, 1 + dx: 1 + dx + cols].ravel()
-                     for dy in (0, -1, 1) for dx in (0, -1, 1)], axis=1)
+    padded = np.pad(cell_labels, _REACH, constant_values=-1)
+    # the candidate labels of every cell, (rows*cols, 9)
+    offsets = sorted(((dy, dx) for dy in range(-_REACH, _REACH + 1)
+                      for dx in range(-_REACH, _REACH + 1)), key=lambda o: abs(o[0]) + abs(o[1]))
+    cand = np.stack([padded[_REACH + dy: _REACH + dy + rows, _REACH + dx: _REACH + dx + cols]
+                     .ravel() for dy, dx in offsets], axis=1)
     uniform = np.all(cand == cand[:, :1], axis=1) & (cand[:, 0] >= 0)
     anyseg = np.any(cand >= 0, axis=1)
     cv = np.minimum(np.arange(h) // cell_px, rows - 1)
@@ -312,7 +353,7 @@ def _assign_pixels(points, valid, cell_labels, cell_px, g_normal, g_d, tol_fn):
         nrm = np.vstack([g_normal, np.zeros((1, 3))])
         dd = np.concatenate([g_d, [np.inf]])
         cells_b = cellpix[ib]
-        for k in range(9):
+        for k in range(cand.shape[1]):
             c = cand[cells_b, k]
             idx = np.where(c >= 0, c, len(g_d))
             dist = np.abs(np.einsum("ij,ij->i", p, nrm[idx]) - dd[idx])
@@ -329,8 +370,10 @@ def _finish(points, pix_labels, k, min_support) -> Segmentation:
     p = points[sel]
     c = np.bincount(lab, minlength=k).astype(np.float64)
     m1 = np.stack([np.bincount(lab, weights=p[:, i], minlength=k) for i in range(3)], -1)
-    m2 = np.stack([np.bincount(lab, weights=p[:, i] * p[:, j], minlength=k)
-                   for i in range(3) for j in range(3)], -1).reshape(k, 3, 3)
+    m2 = np.empty((k, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            m2[:, i, j] = m2[:, j, i] = np.bincount(lab, weights=p[:, i] * p[:, j], minlength=k)
     mean, normal, rms = _planes_from_moments(c, m1, m2)
     order = [i for i in np.argsort(-c, kind="stable") if c[i] >= max(min_support, 3)]
     remap = np.full(k, -1, dtype=np.int32)
