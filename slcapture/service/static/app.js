@@ -150,6 +150,7 @@ async function takeShot() {
 async function solve() {
   const job = await api("POST", "/v1/calibration-sessions/" + state.session + "/solve", {});
   state.job = job.id;
+  $("job").hidden = false;
   $("activate").hidden = true;
   pollJob();
 }
