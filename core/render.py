@@ -36,11 +36,13 @@ from core.sensor import Calibration
 from core.transforms import rotvec_to_matrix
 
 __all__ = [
+    "PatternLookup",
     "RayBundle",
     "Trace",
     "bilinear_with_gradient",
     "camera_rays",
     "depth_jacobian",
+    "pattern_lookup",
     "primitive_step",
     "projector_jacobian",
     "render_virtual_view",
@@ -95,6 +97,68 @@ def bilinear_with_gradient(
     return value, grad_u, grad_v
 
 
+class PatternLookup:
+    """A pattern ``(H, W)`` prepared for fast bilinear lookups with gradients.
+
+    Each cell ``(j, i)`` stores ``S00, S01 − S00, S10 − S00, S11 − S10 − S01 + S00``
+    (float32) so that one gather per point gives the value and both derivatives;
+    results equal ``bilinear_with_gradient`` up to float32 rounding.
+    """
+
+    def __init__(self, pattern: np.ndarray) -> None:
+        p = np.asarray(pattern, dtype=np.float32)
+        if p.ndim != 2 or p.shape[0] < 2 or p.shape[1] < 2:
+            raise ValueError(f"a pattern must be 2-D and at least 2x2, got shape {p.shape}")
+        self.pattern = p
+        self.shape = p.shape
+        s00, s01, s10, s11 = p[:-1, :-1], p[:-1, 1:], p[1:, :-1], p[1:, 1:]
+        cells = np.stack([s00, s01 - s00, s10 - s00, s11 - s10 - s01 + s00], axis=-1)
+        self._cells = np.ascontiguousarray(cells.reshape(-1, 4))
+        self._cell_w = p.shape[1] - 1
+
+    def sample(self, u: np.ndarray, v: np.ndarray, gradient: bool = True):
+        """``(value, d/du, d/dv)`` (float32 ``(N,)``; the derivatives ``None`` without
+        ``gradient``) at ``0 <= u <= W-1``, ``0 <= v <= H-1``."""
+        h, w = self.shape
+        i = u.astype(np.intp)  # u >= 0: truncation is the floor
+        np.minimum(i, w - 2, out=i)
+        j = v.astype(np.intp)
+        np.minimum(j, h - 2, out=j)
+        a = (u - i).astype(np.float32)
+        b = (v - j).astype(np.float32)
+        j *= self._cell_w
+        j += i
+        c = self._cells.take(j, axis=0)
+        s00, du, dv, dd = c[:, 0], c[:, 1], c[:, 2], c[:, 3]
+        gu = dd * b
+        gu += du
+        value = gu * a
+        value += s00
+        value += dv * b
+        if not gradient:
+            return value, None, None
+        gv = dd * a
+        gv += dv
+        return value, gu, gv
+
+
+_LOOKUPS: dict[int, tuple[np.ndarray, PatternLookup]] = {}
+
+
+def pattern_lookup(pattern: np.ndarray | PatternLookup) -> PatternLookup:
+    """A ``PatternLookup`` of ``pattern``, cached for the last few pattern arrays."""
+    if isinstance(pattern, PatternLookup):
+        return pattern
+    hit = _LOOKUPS.get(id(pattern))
+    if hit is not None and hit[0] is pattern:
+        return hit[1]
+    lookup = PatternLookup(pattern)
+    if len(_LOOKUPS) >= 8:
+        _LOOKUPS.pop(next(iter(_LOOKUPS)))
+    _LOOKUPS[id(pattern)] = (pattern, lookup)  # the reference keeps the id from being reused
+    return lookup
+
+
 @dataclass(frozen=True)
 class RayBundle:
     """Camera rays ``(N, 3)`` (camera frame, from its centre) as contiguous components,
@@ -138,7 +202,8 @@ class Trace:
     (camera frame; ``None`` for planes, whose normal is the plane's), ``u, v``
     the pattern pixel (0 where invalid), ``valid`` the validity mask, ``value``
     the pattern intensity and ``grad_u, grad_v`` its derivatives with respect to
-    ``(u, v)`` (float32, 0 where invalid); ``bundle`` the rays.
+    ``(u, v)`` (float32, 0 where invalid; ``None`` when traced without gradient);
+    ``bundle`` the rays.
     """
 
     bundle: RayBundle
@@ -151,8 +216,8 @@ class Trace:
     v: np.ndarray
     valid: np.ndarray
     value: np.ndarray
-    grad_u: np.ndarray
-    grad_v: np.ndarray
+    grad_u: np.ndarray | None
+    grad_v: np.ndarray | None
 
     @property
     def rays(self) -> np.ndarray:
@@ -223,15 +288,17 @@ def trace_rays(
     calibration: Calibration,
     primitive: Plane | Sphere | Cuboid,
     rays: np.ndarray | RayBundle,
-    pattern: np.ndarray | None = None,
+    pattern: np.ndarray | PatternLookup | None = None,
+    gradient: bool = True,
 ) -> Trace:
     """Render ``primitive`` along camera rays ``(N, 3)`` (camera frame, from its centre).
 
     ``rays`` may be a ``RayBundle`` made for the calibration's rotation.
     ``pattern`` replaces the calibration's pattern (e.g. a blurred copy for a
-    coarse level); it must have the projector's size.
+    coarse level); it must have the projector's size. Without ``gradient`` the
+    trace's ``grad_u, grad_v`` are ``None`` (and it cannot be differentiated).
     """
-    pat = calibration.pattern if pattern is None else pattern
+    pat = pattern_lookup(calibration.pattern if pattern is None else pattern)
     proj = calibration.projector
     if pat.shape != (proj.height, proj.width):
         raise ValueError(
@@ -265,10 +332,11 @@ def trace_rays(
     u[invalid] = 0.0
     v[invalid] = 0.0
     t[invalid] = 0.0
-    value, gu, gv = bilinear_with_gradient(pat, u, v)
+    value, gu, gv = pat.sample(u, v, gradient)
     value[invalid] = 0.0
-    gu[invalid] = 0.0
-    gv[invalid] = 0.0
+    if gradient:
+        gu[invalid] = 0.0
+        gv[invalid] = 0.0
     return Trace(b, t, xp, yp, zp, normals, u, v, valid, value, gu, gv)
 
 
@@ -285,13 +353,16 @@ def render_virtual_view(
     Returns ``(image float32 (H, W), valid bool (H, W))``; invalid pixels are 0.
     """
     cam = calibration.camera if camera is None else camera
-    tr = trace_rays(calibration, primitive, camera_rays(cam).reshape(-1, 3), pattern)
+    tr = trace_rays(calibration, primitive, camera_rays(cam).reshape(-1, 3), pattern,
+                    gradient=False)
     return tr.value.reshape(cam.shape), tr.valid.reshape(cam.shape)
 
 
 def _dvalue_dpoint_p(calibration: Calibration,
                      tr: Trace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``dV/dx_p`` as components ``(N,)`` each: the pattern gradient through the pinhole."""
+    if tr.grad_u is None or tr.grad_v is None:
+        raise ValueError("the trace was made without gradient: call trace_rays(gradient=True)")
     f = calibration.projector.f
     inv_z = np.where(tr.valid, tr.zp, 1.0)
     np.divide(f, inv_z, out=inv_z)  # f / z
