@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 from test_replay import write_recording
@@ -158,3 +159,86 @@ def test_info_on_broken_fixtures(capsys):
     for name, message in expected.items():
         code, out, err = run(capsys, "info", str(FIXTURES / "broken" / name))
         assert code == 2 and message in err and out == "", (name, err)
+
+
+# -- make demo ------------------------------------------------------------------------------
+
+
+def small_camera():
+    from core.camera import CameraModel
+
+    return CameraModel(160, 120, 140.0, 140.0, 79.5, 59.5)
+
+
+def test_demo_plane_fit_is_exact_on_noise_free_depth():
+    from core.pointcloud import depth_from_primitives
+    from core.primitives import Cuboid, Plane
+    from core.transforms import rotvec_to_matrix
+    from slcapture.demo import fit_truth_planes
+
+    cam = small_camera()
+    floor = Plane([0.0, -0.6, 0.8], 0.85)
+    box = Cuboid([0.02, 0.05, 1.0], rotvec_to_matrix([0.4, 0.2, 0.1]), [0.45, 0.4, 0.12])
+    truth = [{"name": "floor", "kind": "plane", "primitive": floor.to_json()},
+             {"name": "box", "kind": "cuboid", "primitive": box.to_json()}]
+    depth = depth_from_primitives(cam, [floor, box])
+    fits = {f["name"]: f for f in fit_truth_planes(depth, cam, truth)}
+    assert set(fits) == {"floor", "box face"}
+    for f in fits.values():
+        assert f["angle_deg"] < 1e-6 and f["distance_m"] < 1e-9
+    # the box face found is the one that faces the camera: its normal points towards it
+    face = fits["box face"]["truth"]
+    assert face.normal @ box.center_m > 0  # Hesse form: n away from the camera, d > 0
+    # a tilted depth (1 % scale error) shows up as a distance error of about 1 %
+    fits = {f["name"]: f for f in fit_truth_planes(depth * 1.01, cam, truth)}
+    assert fits["floor"]["distance_m"] == pytest.approx(0.0085, rel=0.05)
+
+
+def test_demo_board_is_clipped_to_its_rectangle():
+    from core.primitives import Plane
+    from slcapture.demo import truth_labels
+
+    cam = small_camera()
+    board = {"center_m": [0.0, 0.0, 1.0], "rotation": np.eye(3).tolist(), "size_m": [0.4, 0.3]}
+    truth = [{"name": "wall", "primitive": Plane([0, 0, 1], 2.0).to_json()},
+             {"name": "board", "primitive": Plane([0, 0, 1], 1.0).to_json(), "board": board}]
+    labels, objects = truth_labels(cam, truth)
+    assert [o["name"] for o in objects] == ["wall", "board"]
+    # a fronto-parallel 0.4 × 0.3 m board at 1 m covers (0.4·140) × (0.3·140) pixels
+    assert int((labels == 1).sum()) == pytest.approx(56 * 42, rel=0.06)
+    assert int((labels == 0).sum()) == cam.width * cam.height - int((labels == 1).sum())
+
+
+def test_demo_side_by_side_image():
+    from slcapture.demo import ir_depth_side_by_side
+
+    ir = np.arange(12, dtype=np.uint16).reshape(3, 4) * 80
+    depth = np.full((3, 4), 1.0)
+    depth[0, 0] = np.nan
+    depth[2] = 2.0
+    img = ir_depth_side_by_side(ir, depth)
+    assert img.shape == (3, 8, 3) and img.dtype == np.uint8
+    assert np.all(img[0, 4] == 0)  # invalid depth is black
+    assert not np.array_equal(img[1, 5], img[2, 5])  # near and far differ in colour
+    assert img[2, 3, 0] == 255 and img[0, 0, 0] == 0  # IR stretched to the full range
+
+
+def test_demo_runs_end_to_end(tmp_path, monkeypatch, capsys):
+    import slcapture.demo as demo
+
+    # two calibration frames (an emitter-off and an emitter-on shot) and one box frame
+    monkeypatch.setattr(demo, "DEMO_SCENES", (("calibration", "calibration_sequence", 2),
+                                              ("box", "box_on_floor", 1)))
+    assert demo.main(["--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"writing into {tmp_path}" in out and "least-squares plane error over" in out
+    summary = json.loads((tmp_path / "demo_summary.json").read_text())
+    names = {p["name"] for p in summary["planes"]}
+    assert {"board", "floor", "box face"} <= names
+    for p in summary["planes"]:  # the simulated factory error: about a degree and a centimetre
+        assert 0.0 < p["angle_deg"] < 5.0 and 0.0 < p["distance_m"] < 0.05
+    img = cv2.imread(summary["png"])
+    assert img.shape == (480, 1280, 3)
+    from drivers.storage import load_calibration
+
+    assert load_calibration(tmp_path / "box_true_calibration").camera.width == 640
