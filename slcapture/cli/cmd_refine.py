@@ -1,0 +1,147 @@
+"""``slcapture refine`` — refine a plane, sphere or cuboid against one recorded IR frame.
+
+::
+
+    slcapture refine REC --frame N --calibration CAL.json --primitive plane|sphere|cuboid
+                     [--mask MASK.png] [--init INIT.json] [--method fast|paper]
+                     [--json] [--overlay OUT.png]
+
+Without ``--init`` the initial estimate comes from the frame's depth image
+(``core.detect``, inside ``--mask`` where given): plane segmentation and a
+least-squares fit, sphere RANSAC, box on a floor. ``--json`` prints exactly
+``RefineResult.to_json()`` on stdout; logs go to stderr. ``--overlay`` writes
+the IR image with the initial (blue) and refined (green) outline as a PNG.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from core.detect import DetectionError, detect_primitive
+from core.overlay import BLUE, GREEN, draw_overlay
+from core.primitives import PRIMITIVE_KINDS, primitive_from_json
+from core.refine import METHODS, RefineResult, refine
+from drivers.storage import atomic_write_bytes, load_calibration, load_recording
+from slcapture.cli import CliError
+from slcapture.cli.cmd_detect import read_mask_png
+
+__all__ = ["register", "run"]
+
+log = logging.getLogger(__name__)
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "refine", help="refine a plane, sphere or cuboid against a recorded IR frame",
+        description="Refine a primitive by matching the rendered virtual IR view to the observed "
+                    "IR image (Fuersattel et al. 2018).",
+    )
+    p.add_argument("recording", metavar="REC", help="recording directory (or its recording.json)")
+    p.add_argument("--frame", type=int, required=True, metavar="N", help="frame index")
+    p.add_argument("--calibration", required=True, metavar="CAL.json",
+                   help="calibration file (calibration.json with its pattern beside it)")
+    p.add_argument("--primitive", required=True, choices=tuple(PRIMITIVE_KINDS))
+    p.add_argument("--mask", metavar="MASK.png",
+                   help="8-bit PNG, non-zero = the primitive's pixels (default: all valid pixels)")
+    p.add_argument("--init", metavar="INIT.json",
+                   help="initial primitive in DESIGN.md's JSON (default: detected from depth)")
+    p.add_argument("--method", choices=METHODS, default="fast",
+                   help="fast (default: Levenberg-Marquardt, coarse to fine) or paper "
+                        "(gradient descent with central differences)")
+    p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    p.add_argument("--overlay", metavar="OUT.png",
+                   help="write the IR image with the initial (blue) and refined (green) outline")
+    p.set_defaults(handler=run)
+
+
+def _read_init(path: str, kind: str):
+    p = Path(path)
+    if not p.is_file():
+        raise CliError(f"init {p}: no such file")
+    try:
+        data = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CliError(f"init {p}: not valid JSON ({exc})") from exc
+    if isinstance(data, dict) and "primitive" in data and isinstance(data["primitive"], dict):
+        data = data["primitive"]  # accept the output of `slcapture detect --json` as well
+    try:
+        return primitive_from_json(data, kind=kind)
+    except ValueError as exc:
+        raise CliError(f"init {p}: {exc}") from exc
+
+
+def _finite_json(value):
+    """Reject NaN/inf before printing: JSON has no such numbers."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise CliError("the refinement produced a non-finite number")
+    if isinstance(value, dict):
+        return {k: _finite_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_json(v) for v in value]
+    return value
+
+
+def run(args) -> int:
+    rec = load_recording(args.recording)
+    n = len(rec)
+    if not 0 <= args.frame < n:
+        raise CliError(f"--frame {args.frame} is out of range: {args.recording} has {n} frames")
+    frame = rec.load_frame(args.frame)
+    if frame.ir is None:
+        raise CliError(f"frame {args.frame} of {args.recording} has no IR image")
+    cal = load_calibration(args.calibration)
+    cam = cal.camera
+    if frame.ir.shape != cam.shape:
+        raise CliError(
+            f"frame {args.frame} is {frame.ir.shape[1]}x{frame.ir.shape[0]} but the calibration's "
+            f"camera is {cam.width}x{cam.height}"
+        )
+    mask = read_mask_png(args.mask, cam.shape) if args.mask else None
+    if mask is not None and not mask.any():
+        raise CliError(f"mask {args.mask}: no pixel is non-zero")
+    if args.init:
+        initial = _read_init(args.init, args.primitive)
+        source = args.init
+    else:
+        if frame.depth is None:
+            raise CliError(
+                f"frame {args.frame} has no depth image to detect the {args.primitive} in: "
+                "give --init"
+            )
+        depth_m = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
+        try:
+            det = detect_primitive(args.primitive, depth_m, cam, mask)
+        except DetectionError as exc:
+            raise CliError(f"could not detect the {args.primitive} in the depth of frame "
+                           f"{args.frame} ({exc}); give --init") from exc
+        initial = det.primitive
+        source = "depth detection"
+    log.info("initial %s from %s: %s", args.primitive, source, json.dumps(initial.to_json()))
+    result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method)
+    log.info("refined in %d iterations, %.3f s (%s); cost %.5f -> %.5f", result.iterations,
+             result.elapsed_s, result.stop_reason, result.cost_initial, result.cost_final)
+    if args.overlay:
+        canvas = draw_overlay(frame.ir, cam, [(result.initial, BLUE), (result.refined, GREEN)],
+                              mask)
+        ok, buf = cv2.imencode(".png", canvas)
+        if not ok:
+            raise CliError(f"could not encode the overlay for {args.overlay}")
+        atomic_write_bytes(args.overlay, buf.tobytes())
+        log.info("overlay written to %s", args.overlay)
+    out = _finite_json(result.to_json())
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{result.kind} refined with {result.method} in {result.iterations} iterations "
+              f"({result.elapsed_s:.3f} s, {result.stop_reason})")
+        print(f"  cost     {result.cost_initial:.5f} -> {result.cost_final:.5f} "
+              f"over {result.n_pixels} pixels")
+        print(f"  initial  {json.dumps(out['initial'])}")
+        print(f"  refined  {json.dumps(out['refined'])}")
+    return 0
