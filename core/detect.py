@@ -40,7 +40,7 @@ import numpy as np
 from core.camera import CameraModel
 from core.pointcloud import points_from_depth
 from core.primitives import Cuboid, Plane, Sphere
-from core.ransac import fixed_normal_plane, ransac_plane, ransac_sphere
+from core.ransac import fit_sphere, fixed_normal_plane, ransac_plane, ransac_sphere
 from core.segment import Segmentation, depth_noise_m, segment_planes
 from core.transforms import RigidTransform
 
@@ -210,6 +210,7 @@ def detect_sphere(
     remove_background: bool = True,
     min_points: int = 50,
     min_inlier_ratio: float = 0.3,
+    rim_px: int = 4,
     rng: np.random.Generator | int | None = 0,
 ) -> Detection:
     """The sphere of a depth image (paper §7.8).
@@ -220,7 +221,10 @@ def detect_sphere(
     the remaining valid pixels. RANSAC (``threshold_m``, ``alpha``,
     ``radius_range_m``) and a geometric least-squares polish of the inliers;
     a sphere carried by less than ``min_inlier_ratio`` of the region's points
-    is refused.
+    is refused. The final least-squares fit leaves out the inliers within
+    ``rim_px`` pixels of the sphere's silhouette: block matching smears depth
+    across a depth edge over half its window (about 4 px for a 9 px window),
+    which inflates the radius; the returned ``mask`` keeps all inliers.
     """
     points, valid = _prepare(depth_m, camera, mask, None)
     extra: dict = {}
@@ -257,9 +261,26 @@ def detect_sphere(
     sphere = res.model
     m = np.zeros(camera.shape, dtype=bool)
     m[vv[res.inliers], uu[res.inliers]] = True
+    if rim_px > 0:
+        core_px = _away_from_silhouette(m, rim_px)[vv, uu] & res.inliers
+        if core_px.sum() >= max(min_points, 4):
+            sphere = fit_sphere(pts[core_px], initial=sphere)
+            extra["fit_support"] = int(core_px.sum())
     r = np.linalg.norm(pts[res.inliers] - sphere.center_m, axis=1) - sphere.radius_m
     extra["n_trials"] = res.n_trials
     return Detection(sphere, m, res.support, float(np.sqrt(np.mean(r * r))), extra)
+
+
+def _away_from_silhouette(mask: np.ndarray, rim_px: int) -> np.ndarray:
+    """Pixels more than ``rim_px`` inside the outer contour of ``mask``'s largest region
+    (holes from rejected inliers inside the region do not count as silhouette)."""
+    m8 = mask.astype(np.uint8)
+    contours, _ = cv2.findContours(m8, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    filled = np.zeros_like(m8)
+    cv2.drawContours(filled, [max(contours, key=cv2.contourArea)], -1, 1, thickness=cv2.FILLED)
+    # distance (px) to the nearest pixel outside the filled region
+    dist = cv2.distanceTransform(filled, cv2.DIST_L2, 3)
+    return dist > rim_px
 
 
 # -- boxes ------------------------------------------------------------------------------
@@ -505,10 +526,16 @@ def detect_primitive(
     raise DetectionError(f"primitive must be 'plane', 'sphere' or 'cuboid', got {kind!r}")
 
 
-def _cuboid_surface_distance(cuboid: Cuboid, pts: np.ndarray) -> np.ndarray:
-    """Unsigned distance of points ``(N, 3)`` to the cuboid's surface."""
-    q = np.abs(cuboid.to_local(pts)) - cuboid.half_extents
-    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+def _to_local(cuboid: Cuboid, pts: np.ndarray) -> np.ndarray:
+    # einsum's own loop: a BLAS matmul of (N, 3) by (3, 3) gains nothing and its threads
+    # only contend with other processes
+    return np.einsum("ni,ij->nj", pts - cuboid.center_m, cuboid.rotation)
+
+
+def _cuboid_surface_distance(local: np.ndarray, half_extents: np.ndarray) -> np.ndarray:
+    """Unsigned distance to the cuboid's surface of points ``(N, 3)`` in its frame."""
+    q = np.abs(local) - half_extents
+    outside = np.sqrt(np.einsum("ni,ni->n", np.maximum(q, 0.0), np.maximum(q, 0.0)))
     inside = np.minimum(q.max(axis=1), 0.0)
     return np.abs(outside + inside)
 
@@ -517,11 +544,16 @@ def _cuboid_support(cuboid: Cuboid, points, valid, top_mask):
     """Pixels on the box's surface: the top's pixels and any within the noise of a side face."""
     vv, uu = np.nonzero(valid)
     pts = points[vv, uu]
-    dist = _cuboid_surface_distance(cuboid, pts)
-    near = dist < 3.0 * depth_noise_m(pts[:, 2])
-    # a side face, not the floor around the box: above the bottom face by the noise
-    up_local = cuboid.to_local(pts)[:, 2]
-    near &= up_local > -cuboid.half_extents[2] + 3.0 * depth_noise_m(pts[:, 2])
+    # only points within the box's circumscribed sphere (plus a margin) can be on it
+    diff = pts - cuboid.center_m
+    reach = float(np.linalg.norm(cuboid.half_extents)) + 0.05
+    close = np.einsum("ni,ni->n", diff, diff) < reach * reach
+    vv, uu, pts = vv[close], uu[close], pts[close]
+    local = _to_local(cuboid, pts)
+    dist = _cuboid_surface_distance(local, cuboid.half_extents)
+    tol = 3.0 * depth_noise_m(pts[:, 2])
+    # on a side face, not the floor around the box: above the bottom face by the noise
+    near = (dist < tol) & (local[:, 2] > -cuboid.half_extents[2] + tol)
     m = np.zeros(valid.shape, dtype=bool)
     m[vv[near], uu[near]] = True
     m |= top_mask
