@@ -239,6 +239,7 @@ def coarse_projector_center(
     grid: tuple[int, int] = (16, 12),
     patch_px: int = 21,
     search_y_px: int = 4,
+    masks: list[np.ndarray | None] | None = None,
 ) -> CoarseCenter:
     """§4.2: the projector centre from dot images of ``M >= 2`` known planes.
 
@@ -247,17 +248,35 @@ def coarse_projector_center(
     within the disparity a projector up to ``max_baseline_m`` away can cause;
     each correspondence gives the 3-D line through its two plane points, and
     the lines meet (least squares, trimmed) at the projector centre.
+    ``masks`` (bool ``(H, W)`` per image, None = all) restrict the blocks to
+    the pixels that show the known plane.
     """
     if len(images) != len(planes):
         raise ValueError(f"{len(images)} images but {len(planes)} planes")
+    if masks is None:
+        masks = [None] * len(images)
+    if len(masks) != len(images):
+        raise ValueError(f"{len(images)} images but {len(masks)} masks")
+    half = patch_px // 2
+    kernel = np.ones((2 * half + 1, 2 * half + 1), np.uint8)
+    # a block counts only when it lies wholly on the plane
+    inner = [
+        None if m is None else cv2.erode(np.asarray(m, np.uint8), kernel).astype(bool)
+        for m in masks
+    ]
     if len(images) < 2:
         raise ValueError(f"the projector centre needs at least 2 plane images, got {len(images)}")
     centre_px = np.array([[camera.cx, camera.cy]])
     distances = [float(plane_points(camera, p, centre_px)[0, 2]) for p in planes]
     starts, dirs, weights = [], [], []
     n_matches = 0
-    pts = grid_points(camera, grid[0], grid[1], margin_px=patch_px)
+    all_pts = grid_points(camera, grid[0], grid[1], margin_px=patch_px)
     for ia, ib in _pairs_far_apart(distances):
+        pts = all_pts
+        if inner[ia] is not None:
+            pts = pts[inner[ia][pts[:, 1].astype(int), pts[:, 0].astype(int)]]
+        if len(pts) == 0:
+            continue
         za = plane_points(camera, planes[ia], pts)[:, 2]
         zb = plane_points(camera, planes[ib], pts)[:, 2]
         with np.errstate(invalid="ignore"):
@@ -266,6 +285,10 @@ def coarse_projector_center(
         m = match_along_baseline(
             images[ia], images[ib], pts, search, search_y_px=search_y_px, patch_px=patch_px
         )
+        if inner[ib] is not None and len(m):
+            ub = np.clip(np.round(m.points_b), 0, [camera.width - 1, camera.height - 1])
+            keep = inner[ib][ub[:, 1].astype(int), ub[:, 0].astype(int)]
+            m = Matches(m.points_a[keep], m.points_b[keep], m.score[keep])
         n_matches += len(m)
         if len(m) == 0:
             continue
