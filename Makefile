@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint format clean fixtures bench
+.PHONY: demo test lint format clean fixtures bench serve
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -14,6 +14,10 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/python -m slcapture.demo
+
+# the REST service and workbench page on http://127.0.0.1:8000 (a simulated Astra by default)
+serve: $(STAMP)
+	$(BIN)/python -m slcapture serve $(SERVE_ARGS)
 
 fixtures: $(STAMP)
 	$(BIN)/python fixtures/regenerate.py
