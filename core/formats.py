@@ -107,8 +107,7 @@ def _typename(value: Any) -> str:
             type(None): "null"}.get(type(value), type(value).__name__)
 
 
-def _number(value: Any, source: str, path: str, *, positive: bool = False,
-            non_negative: bool = False) -> float:
+def _number(value: Any, source: str, path: str, *, positive: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail(source, path, f"expected a number, got {_typename(value)}")
     v = float(value)
@@ -116,8 +115,6 @@ def _number(value: Any, source: str, path: str, *, positive: bool = False,
         raise _fail(source, path, f"expected a finite number, got {value}")
     if positive and v <= 0:
         raise _fail(source, path, f"expected a positive number, got {value}")
-    if non_negative and v < 0:
-        raise _fail(source, path, f"expected a non-negative number, got {value}")
     return v
 
 
@@ -294,7 +291,7 @@ def frame_entry_to_dict(entry: FrameEntry) -> dict:
     if entry.reference_plane is not None:
         out["reference_plane"] = entry.reference_plane.to_json()
     for k, v in entry.extra.items():
-        if k not in out:
+        if k not in _FRAME_KEYS:  # an extra key never stands in for a known one
             out[k] = jsonable(v)
     return out
 
@@ -330,7 +327,7 @@ def recording_to_dict(meta: RecordingMeta) -> dict:
         "frames": [frame_entry_to_dict(f) for f in meta.frames],
     }
     for k, v in meta.extra.items():
-        if k not in out:
+        if k not in _RECORDING_KEYS:
             out[k] = jsonable(v)
     return out
 
@@ -408,6 +405,6 @@ def calibration_to_dict(cal: Calibration, pattern_name: str = "pattern.png",
         out["pattern_scale"] = float(pattern_scale)
     out["quality"] = jsonable(cal.quality)
     for k, v in cal.extra.items():
-        if k not in out:
+        if k not in _CALIBRATION_KEYS:
             out[k] = jsonable(v)
     return out

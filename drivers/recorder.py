@@ -20,8 +20,8 @@ def record(camera: Camera, out_path: str | os.PathLike, frames: int,
            emitter: bool | None = None, overwrite: bool = False) -> Path:
     """Read ``frames`` frames from ``camera`` and write them to ``out_path``; returns the path.
 
-    - A closed camera is opened, started and closed again; one that is already
-      streaming is used as it is and left streaming.
+    - The camera is left as it was found: a closed one is opened, started and
+      closed again, an open one started and stopped, a streaming one used as it is.
     - ``emitter``: switch the projector first (``CaptureError`` where the
       device cannot).
     - ``progress(done, total)`` is called after every frame.
@@ -35,13 +35,13 @@ def record(camera: Camera, out_path: str | os.PathLike, frames: int,
     if not timeout_s > 0:
         raise ValueError(f"timeout_s must be positive, got {timeout_s}")
     out_path = Path(out_path)
-    owned = not camera.is_streaming
-    if owned:
-        camera.open()
+    opened = not camera.is_open
+    started = not camera.is_streaming
     try:
+        camera.open()
         if emitter is not None:
             camera.set_emitter(emitter)
-        if owned:
+        if started:
             camera.start()
         info = camera.info
         device = {"vendor": info.vendor, "model": info.model, "serial": info.serial,
@@ -58,6 +58,8 @@ def record(camera: Camera, out_path: str | os.PathLike, frames: int,
                 if progress is not None:
                     progress(done, frames)
     finally:
-        if owned:
+        if opened:
             camera.close()
+        elif started:
+            camera.stop()
     return out_path

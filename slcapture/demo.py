@@ -34,7 +34,7 @@ from core.primitives import Cuboid, Plane, primitive_from_json
 from drivers.storage import RecordingWriter, atomic_write_bytes, load_recording, save_calibration
 from slcapture.cli.cmd_info import summarize_recording
 
-__all__ = ["fit_truth_planes", "ir_depth_side_by_side", "main", "truth_labels"]
+__all__ = ["fit_truth_planes", "ir_depth_side_by_side", "main", "truth_labels", "write_png_bgr"]
 
 SCENES = Path(__file__).resolve().parent.parent / "fixtures" / "scenes"
 DEMO_SCENES = (("calibration", "calibration_sequence", None), ("box", "box_on_floor", 2))
@@ -137,6 +137,14 @@ def ir_depth_side_by_side(ir: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
     return np.concatenate([cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), colour], axis=1)
 
 
+def write_png_bgr(path: Path, image: np.ndarray) -> Path:
+    """Write an 8-bit BGR image as PNG, atomically."""
+    ok, buf = cv2.imencode(".png", image)
+    if not ok:  # OpenCV fails to encode only on exhausted memory
+        raise OSError(f"{path}: could not encode the PNG")
+    return atomic_write_bytes(path, buf.tobytes())
+
+
 def _simulate(scene_name: str, frames: int | None, out: Path):
     from drivers.sim import Simulator, load_scene
 
@@ -195,10 +203,7 @@ def main(argv: list[str] | None = None) -> int:
     box = load_recording(out / "box")
     frame = box.load_frame(0)
     png = out / "box_ir_depth.png"
-    ok, buf = cv2.imencode(".png", ir_depth_side_by_side(frame.ir, frame.depth_m()))
-    if not ok:  # OpenCV fails to encode only on exhausted memory
-        raise OSError(f"{png}: could not encode the PNG")
-    atomic_write_bytes(png, buf.tobytes())
+    write_png_bgr(png, ir_depth_side_by_side(frame.ir, frame.depth_m()))
     if all_fits:
         angles = np.array([f["angle_deg"] for f in all_fits])
         dists = np.array([f["distance_m"] for f in all_fits]) * 1000

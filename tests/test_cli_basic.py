@@ -223,6 +223,18 @@ def test_demo_side_by_side_image():
     assert img[2, 3, 0] == 255 and img[0, 0, 0] == 0  # IR stretched to the full range
 
 
+def test_demo_png_writer(tmp_path, monkeypatch):
+    import slcapture.demo as demo
+
+    img = np.zeros((2, 3, 3), np.uint8)
+    img[1, 2] = (10, 20, 30)
+    demo.write_png_bgr(tmp_path / "a.png", img)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "a.png")), img)
+    monkeypatch.setattr(demo.cv2, "imencode", lambda *a: (False, None))
+    with pytest.raises(OSError, match="could not encode"):
+        demo.write_png_bgr(tmp_path / "b.png", img)
+
+
 def test_demo_runs_end_to_end(tmp_path, monkeypatch, capsys):
     import slcapture.demo as demo
 

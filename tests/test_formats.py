@@ -280,3 +280,21 @@ def test_jsonable_converts_numpy():
     out = jsonable({"a": np.arange(3), "b": (np.float32(1.5), np.bool_(True)), 3: np.int64(4)})
     assert out == {"a": [0, 1, 2], "b": [1.5, True], "3": 4}
     json.dumps(out)
+
+
+def test_extra_keys_never_stand_in_for_known_ones():
+    d = recording_dict()
+    meta = recording_from_dict(d, SRC)
+    import dataclasses
+
+    f1 = dataclasses.replace(meta.frames[1], extra={"depth": "evil.png", "kept": 1})
+    meta = dataclasses.replace(meta, frames=(meta.frames[0], f1),
+                               extra={"frames": [], "note": "n"})
+    out = recording_to_dict(meta)
+    assert "depth" not in out["frames"][1] and out["frames"][1]["kept"] == 1
+    assert len(out["frames"]) == 2 and out["note"] == "n"
+    cal = calibration()
+    cal = Calibration(cal.camera, cal.projector, cal.camera_to_projector, cal.pattern,
+                      extra={"pattern": "other.png", "x": 2})
+    c = calibration_to_dict(cal)
+    assert c["pattern"] == "pattern.png" and c["x"] == 2

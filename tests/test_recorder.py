@@ -94,6 +94,14 @@ def test_streaming_camera_is_left_streaming(tmp_path):
     cam.close()
 
 
+def test_open_camera_is_left_open_and_stopped(tmp_path):
+    cam = CountingCamera()
+    cam.open()
+    record(cam, tmp_path / "r", 1)
+    assert cam.is_open and not cam.is_streaming and cam.closed_count == 0
+    cam.close()
+
+
 def test_timeout_leaves_the_frames_written(tmp_path):
     cam = CountingCamera(fail_after=2)
     with pytest.raises(StreamTimeout):

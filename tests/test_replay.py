@@ -103,27 +103,58 @@ def test_loop_of_single_frame_uses_nominal_period(tmp_path):
     np.testing.assert_allclose(np.diff(ts), 1 / 30)
 
 
-def test_realtime_paces_by_timestamps(tmp_path):
+class FakeClock:
+    """Stands in for ``time`` in drivers.replay: ``sleep`` advances ``monotonic``."""
+
+    def __init__(self) -> None:
+        self.now = 100.0
+        self.sleeps: list[float] = []
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, dt: float) -> None:
+        self.sleeps.append(dt)
+        self.now += dt
+
+
+def test_realtime_paces_by_timestamps(tmp_path, monkeypatch):
+    import drivers.replay
+
+    clock = FakeClock()
+    monkeypatch.setattr(drivers.replay, "time", clock)
     write_recording(tmp_path / "r", n=3)
-    with open_device(f"replay://{tmp_path / 'r'}?realtime=1") as cam:
-        t0 = time.monotonic()
-        cam.read()
-        first = time.monotonic() - t0
-        for _ in range(2):
+    with open_device(f"replay://{tmp_path / 'r'}?realtime=1&loop=1") as cam:
+        for _ in range(4):
             cam.read()
-        total = time.monotonic() - t0
-    assert first < PERIOD_S  # the first frame comes at once
-    assert total >= 2 * PERIOD_S * 0.95  # the other two wait for their timestamps
+    # the first frame at once, then one recorded period per frame, across the loop too
+    np.testing.assert_allclose(clock.sleeps, [PERIOD_S] * 3)
 
 
-def test_realtime_timeout_keeps_the_frame(tmp_path):
+def test_realtime_timeout_keeps_the_frame(tmp_path, monkeypatch):
+    import drivers.replay
+
+    clock = FakeClock()
+    monkeypatch.setattr(drivers.replay, "time", clock)
     write_recording(tmp_path / "r", n=2)
     with open_device(f"replay://{tmp_path / 'r'}?realtime=1") as cam:
         cam.read()
-        with pytest.raises(StreamTimeout, match="due in"):
-            cam.read(timeout_s=0.0)
-        assert cam.position == 1
+        with pytest.raises(StreamTimeout, match=r"due in 0\.050 s, after the 0\.0[12]\d s"):
+            cam.read(timeout_s=0.02)
+        # (the base class hands _read the time left of the 0.02 s, by the real clock)
+        assert cam.position == 1 and clock.sleeps == [pytest.approx(0.02, abs=1e-3)]
         assert cam.read(timeout_s=1.0).sequence == 1
+        assert sum(clock.sleeps) == pytest.approx(PERIOD_S)
+
+
+def test_realtime_really_waits(tmp_path):
+    """One check with the real clock: the second frame is not handed out early."""
+    write_recording(tmp_path / "r", n=2)
+    with open_device(f"replay://{tmp_path / 'r'}?realtime=1") as cam:
+        t0 = time.monotonic()
+        cam.read()
+        cam.read()
+        assert time.monotonic() - t0 >= PERIOD_S * 0.95
 
 
 def test_empty_recording_ends_at_once(tmp_path):
