@@ -236,3 +236,29 @@ def test_workbench_session_shots_and_feedback(tmp_path, fixtures_dir):
                       ).status_code == 422
         assert c.get("/v1/calibration-sessions/ses_0000000000000000").status_code == 404
     devices.close()
+
+
+def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
+    import json
+
+    from slcapture.cli import main
+
+    frame = box_data["frame"]
+    mask = np.zeros(frame.camera.shape, np.uint8)
+    x, y, w, h = FLOOR_ROI
+    mask[y:y + h, x:x + w] = 255
+    _, png = cv2.imencode(".png", mask)
+    (tmp_path / "mask.png").write_bytes(png.tobytes())
+    assert main(["refine", str(box_data["rec"]), "--frame", "1", "--calibration",
+                 str(box_data["cal"] / "calibration.json"), "--primitive", "plane",
+                 "--mask", str(tmp_path / "mask.png"), "--json"]) == 0
+    cli = json.loads(capsys.readouterr().out)
+    with _client(tmp_path) as c:
+        rec_id, cal_id = _upload(c, box_data)
+        api = c.post("/v1/refinements", json={
+            "recording_id": rec_id, "frame": 1, "calibration_id": cal_id, "primitive": "plane",
+            "mask_png_base64": base64.b64encode(png.tobytes()).decode()}).json()
+    assert set(api) - set(cli) == {"id", "overlay_url"}
+    for key in cli:
+        if key != "elapsed_s":
+            assert api[key] == cli[key], key

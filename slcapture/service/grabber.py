@@ -62,7 +62,7 @@ class Grabber:
         self._period_s = 0.0 if rate_hz is None else 1.0 / rate_hz
         self._idle_after_s = idle_after_s
         self._demand = threading.Event()
-        self._last_demand = time.monotonic()
+        self._last_demand = -float("inf")  # on demand: idle until the first reader
         self._read_timeout_s = read_timeout_s
         self._thread: threading.Thread | None = None
         self._name = name or camera.uri
@@ -87,7 +87,7 @@ class Grabber:
 
     def touch(self) -> None:
         """Note that a reader wants frames (wakes an idle thread)."""
-        self._last_demand = time.monotonic()
+        self._last_demand = -float("inf")  # on demand: idle until the first reader
         self._demand.set()
 
     def latest(self) -> Frame | None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-__all__ = ["encode_png16", "encode_preview_jpeg", "overlay_png", "to_display8"]
+__all__ = ["encode_png8", "encode_png16", "encode_preview_jpeg", "to_display8"]
 
 
 def encode_png16(image: np.ndarray) -> bytes:
@@ -36,36 +36,10 @@ def encode_preview_jpeg(image: np.ndarray, quality: int = 80) -> bytes:
     return buf.tobytes()
 
 
-def _silhouette(camera, primitive) -> np.ndarray:
-    t, _ = primitive.intersect(np.zeros(3), camera.ray_image())
-    return np.isfinite(t).astype(np.uint8)
 
-
-def overlay_png(ir: np.ndarray, camera, refined, initial=None) -> bytes:
-    """An 8-bit colour PNG: the IR image with the outline of ``refined`` (green) and ``initial``.
-
-    Outlines are the silhouettes of the primitives' ray intersections
-    (``primitive.intersect`` over ``camera.ray_image()``); a cuboid also gets
-    its twelve edges (``camera.project`` of its corners), ``initial`` in red.
-    """
-    base = cv2.cvtColor(to_display8(ir), cv2.COLOR_GRAY2BGR)
-    for primitive, colour in ((initial, (0, 0, 255)), (refined, (0, 255, 0))):
-        if primitive is None:
-            continue
-        sil = _silhouette(camera, primitive)
-        contours, _ = cv2.findContours(sil, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(base, contours, -1, colour, 1)
-        if primitive.kind == "cuboid":
-            corners = primitive.corners()
-            if np.all(corners[:, 2] > 0):
-                px = np.clip(camera.project(corners), -1e5, 1e5)
-                for i in range(8):
-                    for j in range(i + 1, 8):
-                        if bin(i ^ j).count("1") == 1:  # corners differing in one sign
-                            a = tuple(round(float(v)) for v in px[i])
-                            b = tuple(round(float(v)) for v in px[j])
-                            cv2.line(base, a, b, colour, 1, cv2.LINE_AA)
-    ok, buf = cv2.imencode(".png", base)
+def encode_png8(image: np.ndarray) -> bytes:
+    """An 8-bit grey or BGR image as PNG bytes."""
+    ok, buf = cv2.imencode(".png", image)
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import base64
 import hashlib
 import json
+import math
 import time
 from datetime import datetime
 from typing import TYPE_CHECKING
@@ -27,13 +28,14 @@ from sqlalchemy.exc import IntegrityError
 from core.detect import DetectionError, detect_box, detect_plane, detect_primitive
 from core.feedback import canonical_box, floor_change, plane_figures
 from core.formats import jsonable
+from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
 from drivers.storage import atomic_write_bytes
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
-from slcapture.service.imaging import overlay_png
+from slcapture.service.imaging import encode_png8
 
 if TYPE_CHECKING:
     from core.sensor import Calibration
@@ -79,9 +81,24 @@ def _roi(roi):
     return None if roi is None else tuple(int(v) for v in roi)
 
 
-def _write_overlay(services: Services, overlay_id: str, png: bytes) -> str:
-    atomic_write_bytes(services.data.overlay(overlay_id), png)
+def _write_overlay(services: Services, overlay_id: str, frame: Frame, initial, refined,
+                   mask=None) -> str:
+    """The IR image with the initial (blue) and refined (green) outlines, as the CLI draws it."""
+    canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (refined, GREEN)], mask)
+    atomic_write_bytes(services.data.overlay(overlay_id), encode_png8(canvas))
     return f"/v1/overlays/{overlay_id}.png"
+
+
+def _finite(value):
+    """JSON has no NaN or infinity: refuse a result that holds one (422, not a broken 500)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ApiError(422, "non_finite_result",
+                       "the computation produced a non-finite number; check the inputs")
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 def _station(services: Services, station_id: str | None) -> StationRow | None:
@@ -159,8 +176,8 @@ def dimension(services: Services, *, frame_source, calibration: Calibration, sta
         out["floor_check"] = {"angle_deg": float(np.rad2deg(angle)), "distance_m": dist,
                               "moved": bool(np.rad2deg(angle) > FLOOR_MOVED_DEG
                                             or abs(dist) > FLOOR_MOVED_M)}
-    out = jsonable(out)
-    _write_overlay(services, m_id, overlay_png(frame.ir, frame.camera, box, initial))
+    out = _finite(jsonable(out))
+    _write_overlay(services, m_id, frame, initial, box)
     row = MeasurementRow(id=m_id, station_id=station_id, idempotency_key=idempotency_key,
                          fingerprint=fp, result=out, created_at=utcnow())
     try:
@@ -190,9 +207,10 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
         else:
             row.floor, row.tared_at = floor.to_json(), now
     distance_m, tilt_rad = plane_figures(floor)
-    return jsonable({"station_id": station_id, "floor": floor.to_json(), "support_px": det.support,
+    return _finite(jsonable({"station_id": station_id, "floor": floor.to_json(),
+                     "support_px": det.support,
                      "rms_m": det.rms_m, "distance_m": distance_m,
-                     "tilt_deg": float(np.rad2deg(tilt_rad)), "tared_at": now.isoformat()})
+                     "tilt_deg": float(np.rad2deg(tilt_rad)), "tared_at": now.isoformat()}))
 
 
 def list_measurements(services: Services, station_id: str | None, since: datetime | None,
@@ -248,8 +266,9 @@ def refinement(services: Services, *, frame: Frame, calibration: Calibration, ki
     except RefineError as exc:
         raise ApiError(422, "refinement_failed", str(exc)) from None
     r_id = new_id("ref")
-    out = jsonable({**result.to_json(), "id": r_id, "overlay_url": f"/v1/overlays/{r_id}.png"})
-    _write_overlay(services, r_id, overlay_png(frame.ir, frame.camera, result.refined, initial))
+    out = _finite(jsonable({**result.to_json(), "id": r_id,
+                            "overlay_url": f"/v1/overlays/{r_id}.png"}))
+    _write_overlay(services, r_id, frame, result.initial, result.refined, mask)
     with services.db.session() as s:
         s.add(RefinementRow(id=r_id, result=out))
     return out
