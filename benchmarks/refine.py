@@ -1,0 +1,266 @@
+"""Benchmark of the refiner on simulated frames: ``fast`` vs ``paper`` side by side.
+
+    .venv/bin/python benchmarks/refine.py [--quick] [--seed S]
+
+Generates its set with the simulator (``drivers.sim``) — white walls at
+several distances and tilts, noise-textured boards before a wall, spheres of
+r = 10.5 cm at 0.75–1.3 m before a wall, 32.4 × 26.4 × 10 cm boxes on a floor
+— and refines each object with both methods from the same initial estimate,
+using the simulator's exported true calibration:
+
+- planes: the least-squares plane of the device depth inside the object's
+  true pixels (eroded by 5 px), as the paper's baseline; the refinement mask
+  is the same eroded set;
+- spheres: ``core.detect.detect_sphere`` (background plane removed, RANSAC
+  2.5 mm, as the paper); refined without a mask (the refiner's default);
+- boxes: ``core.detect.detect_box`` (top plane, floor with the top's normal,
+  minimum-area rectangle, Horn); refined without a mask.
+
+Errors against the simulator's ground truth (``core.metrics``); times are
+warm (the first refinement of a camera builds its ray and pattern caches and
+is not counted). Prints one table; the full run takes a few minutes, ``--quick``
+about a minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from core.cost import erode_mask
+from core.detect import DetectionError, detect_box, detect_sphere
+from core.metrics import cuboid_errors, plane_errors, sphere_errors
+from core.primitives import Plane
+from core.refine import refine
+from core.transforms import rotvec_to_matrix
+from drivers.sim import Simulator, parse_scene
+
+UNIT = {"seed": 7}
+
+
+def _wall_shots(quick: bool) -> list[dict]:
+    rng = np.random.default_rng(1)
+    dists = np.linspace(0.7, 1.7, 4 if quick else 11)
+    shots = []
+    for d in dists:
+        tilt = np.deg2rad(rng.uniform(-15, 15, 2))
+        n = rotvec_to_matrix([tilt[0], tilt[1], 0.0]) @ np.array([0.0, 0.0, 1.0])
+        shots.append({"object": "wall", "normal": n.tolist(), "distance_m": float(d)})
+    return shots
+
+
+def _board_shots(quick: bool) -> list[dict]:
+    poses = [([0.02, -0.03, 0.9], [6, -22, 0]), ([-0.05, 0.02, 1.2], [-10, 15, 0]),
+             ([0.04, 0.05, 1.45], [12, 8, 0]), ([0.0, 0.0, 1.05], [-5, -10, 0])]
+    return [{"object": "board", "center_m": c, "rotvec_deg": r}
+            for c, r in poses[: 2 if quick else 4]]
+
+
+def _scene(name: str, objects: list[dict], shots: list[dict] | None = None) -> dict:
+    doc = {"format": "slcapture.scene/1", "name": name, "sensor": "astra", "unit": UNIT,
+           "objects": objects}
+    if shots:
+        doc["shots"] = shots
+    return doc
+
+
+def _sphere_scenes(quick: bool) -> list[dict]:
+    rng = np.random.default_rng(2)
+    zs = np.linspace(0.75, 1.3, 3 if quick else 8)
+    out = []
+    for k, z in enumerate(zs):
+        c = [float(rng.uniform(-0.12, 0.12) * z), float(rng.uniform(-0.08, 0.08) * z), float(z)]
+        out.append(_scene(f"sphere_{k}", [
+            {"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": z + 0.45,
+             "material": {"albedo": 0.8}},
+            {"name": "ball", "type": "sphere", "center_m": c, "radius_m": 0.105,
+             "material": {"albedo": 0.9}}]))
+    return out
+
+
+def _box_scenes(quick: bool) -> list[dict]:
+    pitch = np.deg2rad(45.0)
+    n = np.array([0.0, np.sin(pitch), np.cos(pitch)])  # floor normal, away from the camera
+    d = 0.85
+    up = -n
+    e1 = np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(up, e1)
+    size = np.array([0.324, 0.264, 0.1])
+    yaws = [20, -35, 60, 5, -70, 40][: 2 if quick else 6]
+    shifts = [(0.0, 0.0), (0.06, -0.05), (-0.08, 0.04), (0.03, 0.08), (-0.04, -0.06), (0.1, 0.0)]
+    out = []
+    for k, yaw in enumerate(yaws):
+        a = np.deg2rad(yaw)
+        a1 = np.cos(a) * e1 + np.sin(a) * e2
+        a2 = np.cross(up, a1)
+        foot = np.array([0.0, 0.0, d / n[2]]) + shifts[k][0] * e1 + shifts[k][1] * e2
+        center = foot + up * size[2] / 2
+        out.append(_scene(f"box_{k}", [
+            {"name": "floor", "type": "plane", "normal": n.tolist(), "distance_m": d,
+             "material": {"albedo": 0.55}},
+            {"name": "box", "type": "box", "center_m": center.tolist(),
+             "rotation": np.stack([a1, a2, up], axis=1).tolist(), "size_m": size.tolist(),
+             "material": {"albedo": 0.8}}]))
+    return out
+
+
+@dataclass
+class Case:
+    category: str
+    kind: str
+    ir: np.ndarray
+    calibration: object
+    truth: object
+    initial: object
+    mask: np.ndarray | None
+    results: dict = field(default_factory=dict)
+
+
+def _frames(sim: Simulator):
+    """(frame index, shot) of the emitter-on frames."""
+    if sim.scene.shots:
+        return [(2 * k + 1, k) for k in range(len(sim.scene.shots))]
+    return [(0, None)]
+
+
+def _depth_m(frame) -> np.ndarray:
+    return np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
+
+
+def build_cases(quick: bool, seed: int) -> list[Case]:
+    cases: list[Case] = []
+    t0 = time.perf_counter()
+    plane_scenes = [
+        ("walls", _scene("walls", [{"name": "wall", "type": "plane", "normal": [0, 0, 1],
+                                    "distance_m": 1.0, "material": {"albedo": 0.9}}],
+                         _wall_shots(quick)), "wall"),
+        ("textured boards", _scene("boards", [
+            {"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": 1.9,
+             "material": {"albedo": 0.6}},
+            {"name": "board", "type": "board", "center_m": [0, 0, 1.0], "rotvec_deg": [0, 0, 0],
+             "size_m": [0.6, 0.45],
+             "material": {"albedo": 0.85, "texture": {"type": "noise", "scale_m": 0.03,
+                                                      "contrast": 0.6, "seed": 11}}}],
+            _board_shots(quick)), "board"),
+    ]
+    for category, doc, name in plane_scenes:
+        sim = Simulator(parse_scene(doc, category), seed=seed)
+        cal = sim.true_calibration()
+        rays = cal.camera.ray_image()
+        for index, shot in _frames(sim):
+            frame = sim.render(index)
+            truth = sim.truth(index)
+            k = next(i for i, t in enumerate(truth) if t["name"] == name)
+            labels = sim.noise_free(shot, True).labels
+            mask = erode_mask(labels == k, 5)
+            depth = _depth_m(frame)
+            pts = (rays * depth[..., None])[mask & np.isfinite(depth)]
+            cases.append(Case(category, "plane", frame.ir, cal, truth[k]["primitive"],
+                              Plane.fit(pts), mask))
+    for category, docs, kind in (("spheres", _sphere_scenes(quick), "sphere"),
+                                 ("boxes", _box_scenes(quick), "cuboid")):
+        for doc in docs:
+            sim = Simulator(parse_scene(doc, doc["name"]), seed=seed)
+            cal = sim.true_calibration()
+            frame = sim.render(0)
+            truth = next(t for t in sim.truth(0) if t["kind"] == kind)["primitive"]
+            try:
+                det = (detect_sphere if kind == "sphere" else detect_box)(_depth_m(frame),
+                                                                          cal.camera)
+            except DetectionError as exc:
+                print(f"  {doc['name']}: detection failed ({exc}); skipped", file=sys.stderr)
+                continue
+            cases.append(Case(category, kind, frame.ir, cal, truth, det.primitive, None))
+    print(f"# {len(cases)} frames simulated in {time.perf_counter() - t0:.0f} s",
+          file=sys.stderr)
+    return cases
+
+
+def _errors(case: Case, primitive) -> tuple[float, float]:
+    if case.kind == "plane":
+        e = plane_errors(primitive, case.truth)
+        return e.angle_deg, abs(e.distance_m) * 1000
+    if case.kind == "sphere":
+        e = sphere_errors(primitive, case.truth)
+        return abs(e.radius_m) * 1000, e.center_m * 1000
+    e = cuboid_errors(primitive, case.truth)
+    return e.dimension_m * 1000, e.center_m * 1000
+
+
+METRICS = {"plane": ("normal [deg]", "distance [mm]"), "sphere": ("radius [mm]", "centre [mm]"),
+           "cuboid": ("dims sum [mm]", "centre [mm]")}
+
+
+def run(cases: list[Case], methods: tuple[str, ...]) -> None:
+    # warm the per-camera caches (rays, pattern lookups) once per calibration
+    warmed = set()
+    for case in cases:
+        if id(case.calibration) not in warmed:
+            refine(case.ir, case.calibration, case.initial, case.mask, "fast")
+            warmed.add(id(case.calibration))
+        for method in methods:
+            r = refine(case.ir, case.calibration, case.initial, case.mask, method)
+            case.results[method] = r
+        print(f"  {case.category:16s} " + "  ".join(
+            f"{m}: {_errors(case, case.results[m].refined)[0]:.3f}/"
+            f"{_errors(case, case.results[m].refined)[1]:.3f} "
+            f"({case.results[m].elapsed_s * 1000:.0f} ms)" for m in methods)
+            + f"  initial {_errors(case, case.initial)[0]:.3f}/"
+              f"{_errors(case, case.initial)[1]:.3f}", file=sys.stderr)
+
+
+def table(cases: list[Case], methods: tuple[str, ...]) -> str:
+    lines = []
+    head = "| set | n | error | initial | " + " | ".join(
+        f"{m} (change)" for m in methods) + " | " + " | ".join(
+        f"{m} ms/refinement" for m in methods) + " | fast speed-up |"
+    lines.append(head)
+    lines.append("|" + "---|" * (head.count("|") - 1))
+    for category in dict.fromkeys(c.category for c in cases):
+        group = [c for c in cases if c.category == category]
+        kind = group[0].kind
+        init = np.array([_errors(c, c.initial) for c in group])
+        after = {m: np.array([_errors(c, c.results[m].refined) for c in group]) for m in methods}
+        times = {m: np.array([c.results[m].elapsed_s for c in group]) * 1000 for m in methods}
+        for j, metric in enumerate(METRICS[kind]):
+            cells = []
+            for m in methods:
+                a, b = after[m][:, j].mean(), init[:, j].mean()
+                cells.append(f"{a:.3f} ({(a - b) / b * 100:+.0f} %)")
+            if j == 0:
+                tcells = [f"{times[m].mean():.0f}" for m in methods]
+                ratio = (f"{times['paper'].mean() / times['fast'].mean():.1f}×"
+                         if {"paper", "fast"} <= set(methods) else "—")
+            else:
+                tcells, ratio = [""] * len(methods), ""
+            lines.append(f"| {category if j == 0 else ''} | {len(group) if j == 0 else ''} | "
+                         f"{metric} | {init[:, j].mean():.3f} | " + " | ".join(cells) + " | "
+                         + " | ".join(tcells) + f" | {ratio} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="a small set (about a minute)")
+    ap.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
+    args = ap.parse_args(argv)
+    methods = ("paper", "fast")
+    t0 = time.perf_counter()
+    cases = build_cases(args.quick, args.seed)
+    run(cases, methods)
+    print(table(cases, methods))
+    print(f"\n{len(cases)} frames, {time.perf_counter() - t0:.0f} s in all "
+          f"({'quick' if args.quick else 'full'} set, seed {args.seed}); errors are means "
+          "against the simulator's ground truth, times are warm means per refinement.")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
