@@ -44,7 +44,8 @@ class DepthEngine:
     def __init__(self, reference: np.ndarray, *, fb_px_m: float, z0_m: float,
                  range_m: tuple[float, float], window_px: int = 9, min_zncc: float = 0.5,
                  max_second_ratio: float = 0.95, min_texture_dn: float = 1.5,
-                 subpixel_steps: int = 8) -> None:
+                 subpixel_steps: int = 8, window_sigma_px: float | None = None,
+                 edge_jump_px: float | None = 1.0, speckle_px: int = 50) -> None:
         ref = np.asarray(reference, dtype=np.float32)
         if ref.ndim != 2:
             raise ValueError(f"reference image must be 2-D, got shape {ref.shape}")
@@ -62,19 +63,55 @@ class DepthEngine:
         self.max_second_ratio = float(max_second_ratio)
         self.min_texture_dn = float(min_texture_dn)
         self.subpixel_steps = int(subpixel_steps)
+        if window_sigma_px is not None and not window_sigma_px > 0:
+            raise ValueError(f"window_sigma_px must be positive or None, got {window_sigma_px}")
+        self.window_sigma_px = None if window_sigma_px is None else float(window_sigma_px)
+        self.edge_jump_px = None if edge_jump_px is None else float(edge_jump_px)
+        self.speckle_px = int(speckle_px)
         d_hi = self.fb_px_m * (1.0 / z_near - 1.0 / self.z0_m)
         d_lo = self.fb_px_m * (1.0 / z_far - 1.0 / self.z0_m)
         self.disparities = np.arange(int(np.floor(d_lo)) - 1, int(np.ceil(d_hi)) + 2)
         self._ref_mean, self._ref_std = self._stats(ref)
 
     def _box(self, img: np.ndarray) -> np.ndarray:
-        return cv2.boxFilter(img, cv2.CV_32F, (self.window, self.window),
-                             normalize=True, borderType=cv2.BORDER_REFLECT)
+        """Window mean: uniform (box) or Gaussian-weighted within the window."""
+        if self.window_sigma_px is None:
+            return cv2.boxFilter(img, cv2.CV_32F, (self.window, self.window),
+                                 normalize=True, borderType=cv2.BORDER_REFLECT)
+        return cv2.GaussianBlur(img, (self.window, self.window), self.window_sigma_px,
+                                borderType=cv2.BORDER_REFLECT)
 
     def _stats(self, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         mean = self._box(img)
         var = self._box(img * img) - mean * mean
         return mean, np.sqrt(np.maximum(var, 0.0))
+
+    def _filter(self, disparity: np.ndarray) -> np.ndarray:
+        """Post-filter as stereo firmware does: drop pixels at disparity discontinuities
+        (a neighbour differs by more than ``edge_jump_px``) and small speckles (connected
+        regions under ``speckle_px`` pixels whose disparity differs from around them)."""
+        out = disparity.copy()
+        valid = np.isfinite(out)
+        if self.edge_jump_px is not None:
+            filled_hi = np.where(valid, out, -1e6).astype(np.float32)
+            filled_lo = np.where(valid, out, 1e6).astype(np.float32)
+            kernel = np.ones((3, 3), np.uint8)
+            hi = cv2.dilate(filled_hi, kernel)
+            lo = cv2.erode(filled_lo, kernel)
+            jump = np.maximum(np.abs(hi - out), np.abs(out - lo))
+            # only jumps between valid pixels count (an invalid neighbour is not a jump)
+            hi_v = cv2.dilate(np.where(valid, out, -1e6).astype(np.float32), kernel) > -1e5
+            lo_v = cv2.erode(np.where(valid, out, 1e6).astype(np.float32), kernel) < 1e5
+            edge = valid & hi_v & lo_v & (jump > self.edge_jump_px)
+            out[edge] = np.nan
+        if self.speckle_px:
+            steps = self.subpixel_steps
+            fixed = np.where(np.isfinite(out), np.rint(out * steps) + 4096, 0)
+            fixed = np.clip(fixed, 0, 32767).astype(np.int16)
+            # cv2.filterSpeckles works in place on int16 disparities (here 1/steps px units)
+            cv2.filterSpeckles(fixed, 0, self.speckle_px, steps)
+            out[fixed == 0] = np.nan
+        return out
 
     def depth_from_disparity(self, disparity_px: np.ndarray) -> np.ndarray:
         """The firmware's conversion ``z = 1 / (1/z0 + d / (f·b))`` (NaN stays NaN)."""
@@ -134,7 +171,7 @@ class DepthEngine:
         disparity = np.round(disparity * self.subpixel_steps) / self.subpixel_steps
         valid = (inner & (c0 >= self.min_zncc) & (second < self.max_second_ratio * c0)
                  & (std_l >= self.min_texture_dn))
-        disparity = np.where(valid, disparity, np.nan).astype(np.float32)
+        disparity = self._filter(np.where(valid, disparity, np.nan).astype(np.float32))
         depth = self.depth_from_disparity(disparity)
         z_near, z_far = self.range_m
         depth = np.where((depth >= z_near) & (depth <= z_far), depth, np.nan)

@@ -114,7 +114,7 @@ def dot_pattern(preset: SensorPreset, projector_f: float) -> DotPattern:
         for tx in range(3):
             cy, cx = ty * th + th // 2, tx * tw + tw // 2
             k = int(np.argmin((xs - cx) ** 2 + (ys - cy) ** 2))
-            amp[k] *= preset.registration_gain
+            amp[k] = preset.registration_gain
     jx = rng.uniform(-1, 1, n) * preset.dot_position_jitter_px
     jy = rng.uniform(-1, 1, n) * preset.dot_position_jitter_px
     # splat each dot (weight amp * s^2 so that its native-pixel integral is amp) bilinearly

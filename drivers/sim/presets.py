@@ -56,7 +56,7 @@ class SensorPreset:
     projector_vignetting_power: float = 3.0  # cos^p of the projector ray angle
     pattern_oversample: int = 4
     # radiometry (DN = digital numbers of the 10-bit IR image)
-    projector_power_dn: float = 1100.0  # white Lambertian, normal incidence, 1 m, pattern value 1
+    projector_power_dn: float = 1400.0  # white Lambertian, normal incidence, 1 m, pattern value 1
     ambient_dn: float = 10.0  # white Lambertian under ambient IR alone, emitter-on exposure
     emitter_off_gain: float = 4.0  # exposure gain of emitter-off frames (auto-exposure)
     camera_vignetting_power: float = 4.0  # cos^p of the camera ray angle
@@ -70,8 +70,9 @@ class SensorPreset:
     supersample: int = 2
     # depth engine
     match_window_px: int = 9
+    match_sigma_px: float | None = None  # Gaussian weights inside the window (None: uniform)
     min_zncc: float = 0.6
-    max_second_ratio: float = 0.95
+    max_second_ratio: float = 0.9
     min_texture_dn: float = 1.5
     subpixel_steps: int = 8
     # per-unit spreads (magnitudes; signs and axes are random)
@@ -110,7 +111,7 @@ PRESETS: dict[str, SensorPreset] = {
     "kinect": SensorPreset(
         name="kinect", vendor="Microsoft (simulated)", model="Kinect v1", pattern="kinect",
         fx_nominal=580.0, projector_f_nominal=527.0, reference_distance_nominal_m=1.0,
-        range_m=(0.8, 4.0), pattern_tile_px=(211, 165), projector_power_dn=1050.0,
+        range_m=(0.8, 4.0), pattern_tile_px=(211, 165), projector_power_dn=1350.0,
         reference_distance_error_m=(0.0045, 0.007),
     ),
 }

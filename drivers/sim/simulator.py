@@ -98,7 +98,8 @@ class Render:
       mixed pixels or background.
     - ``shadow``: bool ``(H, W)`` every sample of the pixel is in projector shadow
       (or outside the pattern) while lying on an object.
-    - ``depth_m``: float64 ``(H, W)`` true z of the pixel centre's ray (inf on a miss).
+    - ``depth_m``: float64 ``(H, W)`` true z over the pixel (harmonic mean of its samples;
+      inf where nothing is hit).
     """
 
     signal_dn: np.ndarray
@@ -159,6 +160,23 @@ class Simulator:
     def truth(self, index: int) -> list[dict]:
         """Ground truth of frame ``index``: one dict per object (see :func:`truth_of`)."""
         return [truth_of(o) for o in self.scene.objects_for_shot(self.shot_of(index))]
+
+    def labels(self, index: int) -> np.ndarray:
+        """Truth mask image of frame ``index``: int ``(H, W)``, the index (into ``truth(index)``)
+        of the object that covers the whole pixel, −1 on mixed pixels and background."""
+        return self.noise_free(self.shot_of(index), True).labels
+
+    def object_mask(self, index: int, name: str) -> np.ndarray:
+        """Bool ``(H, W)``: pixels of frame ``index`` entirely covered by object ``name``."""
+        names = [t["name"] for t in self.truth(index)]
+        if name not in names:
+            raise KeyError(f"no object {name!r} in the scene (objects: {', '.join(names)})")
+        return self.labels(index) == names.index(name)
+
+    def shadow_mask(self, index: int) -> np.ndarray:
+        """Bool ``(H, W)``: pixels on an object whose every sample gets no projector light
+        (projector shadow, back-facing, or outside the pattern)."""
+        return self.noise_free(self.shot_of(index), True).shadow
 
     def render(self, index: int, emitter: bool | None = None,
                device_timestamp_s: float | None = None) -> Frame:
@@ -353,5 +371,6 @@ class Simulator:
                 self.reference_image(), fb_px_m=self.unit.fb_firmware,
                 z0_m=self.unit.z0_firmware_m, range_m=p.range_m, window_px=p.match_window_px,
                 min_zncc=p.min_zncc, max_second_ratio=p.max_second_ratio,
-                min_texture_dn=p.min_texture_dn, subpixel_steps=p.subpixel_steps)
+                min_texture_dn=p.min_texture_dn, subpixel_steps=p.subpixel_steps,
+                window_sigma_px=p.match_sigma_px)
         return self._engine
