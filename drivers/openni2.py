@@ -28,9 +28,13 @@ and the serial number. Where a device cannot stream IR and depth at once
 each ``read()`` then returns a frame with only IR or only depth, in turn, and
 ``extra["alternating"] = True``.
 
-Debian's Dummy driver crashes the process at unload (segfault) unless at
-least 50 ms pass after a stream's ``stop()``; this module waits for that
-itself — on ``close()`` and at interpreter exit — so callers need not know.
+Debian's Dummy driver crashes the process (segfault) at unload unless at
+least 50 ms pass after a stream's ``stop()``, and when a stream is stopped
+right after ``start()`` (before its frame thread has run). This module
+guards both itself — a stream runs at least ``START_GUARD_S`` before it is
+stopped, and ``UNLOAD_GUARD_S`` passes after a stop before streams are
+closed or the library unloads (on ``close()`` and at interpreter exit) — so
+callers need not know.
 """
 
 from __future__ import annotations
@@ -75,6 +79,7 @@ except ImportError as exc:  # the registry turns this into "backend unavailable"
 __all__ = [
     "EMITTER_PROPERTIES",
     "LIBRARY_PATH",
+    "START_GUARD_S",
     "UNLOAD_GUARD_S",
     "OpenNI2Camera",
     "find_library",
@@ -86,6 +91,9 @@ log = logging.getLogger(__name__)
 
 #: time to let pass between a stream's stop() and unloading the library (the Dummy needs 50 ms)
 UNLOAD_GUARD_S = 0.1
+#: time to let pass between a stream's start() and its stop() (the Dummy crashes when stopped
+#: before its frame thread has run; 20 ms was enough in tests, this leaves a margin)
+START_GUARD_S = 0.1
 
 # Device property ids (OniProperties.h, PS1080.h, Orbbec's OpenNI2 extension).
 ONI_DEVICE_PROPERTY_SERIAL_NUMBER = 3
@@ -343,6 +351,7 @@ class OpenNI2Camera(Camera):
         self._alternating = False
         self._alt_index = 0
         self._active: list[str] = []
+        self._started_at = 0.0
 
     # -- state -----------------------------------------------------------------------------
     @property
@@ -557,6 +566,7 @@ class OpenNI2Camera(Camera):
                     f"{self.uri}: starting the {kind} stream: {_message(exc)}", status=_status(exc)
                 ) from exc
             self._active.append(kind)
+            self._started_at = time.monotonic()
 
     def _begin_alternating(self, why: str) -> None:
         log.warning(
@@ -572,9 +582,14 @@ class OpenNI2Camera(Camera):
     def _switch_to(self, kind: str) -> None:
         self._stop_active()
         _check(f"{self.uri}: starting the {kind} stream", self._streams[kind].start)
+        self._started_at = time.monotonic()
         self._active = [kind]
 
     def _stop_active(self) -> None:
+        if self._active:
+            remaining = self._started_at + START_GUARD_S - time.monotonic()
+            if remaining > 0:
+                time.sleep(remaining)
         for kind in self._active:
             try:
                 self._streams[kind].stop()

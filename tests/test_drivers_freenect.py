@@ -271,13 +271,12 @@ class FakeFreenect:
         if not self.events:
             time.sleep(0.01)
             return 0
+        if self.events[0][0] == "idle":  # stays until the test replaces the events
+            time.sleep(0.01)
+            return 0
         ev = self.events.pop(0)
         if ev[0] == "fail":
             return -1
-        if ev[0] == "idle":
-            time.sleep(0.01)
-            self.events.insert(0, ev)
-            return 0
         self.cb[ev[0]](ev[1], ev[2])
         return 0
 

@@ -442,6 +442,20 @@ def test_initialisation_failure_is_device_not_found(monkeypatch):
         ni._ensure_initialized()
 
 
+def test_dummy_quick_start_stop_cycles_do_not_crash():
+    """Stopping the Dummy right after start() segfaults; the driver's start guard prevents it."""
+    code = textwrap.dedent("""
+        from drivers.registry import open_device
+        for _ in range(8):
+            with open_device("openni2://Dummy"):
+                pass
+        print("done", flush=True)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, (r.returncode, r.stderr[-2000:])
+    assert r.stdout.strip() == "done"
+
+
 @pytest.mark.parametrize("close", [True, False])
 def test_dummy_does_not_crash_the_process_at_exit(close):
     """The Dummy segfaults at unload < 50 ms after stop(); the driver's guard prevents it."""
