@@ -209,11 +209,10 @@ def main(argv: list[str] | None = None) -> int:
         dists = np.array([f["distance_m"] for f in all_fits]) * 1000
         print(f"\nleast-squares plane error over {len(all_fits)} surfaces: normal mean "
               f"{angles.mean():.2f}° (max {angles.max():.2f}°), distance mean "
-              f"{dists.mean():.1f} mm "
-              f"(max {dists.max():.1f} mm)")
+              f"{dists.mean():.1f} mm (max {dists.max():.1f} mm)")
     print(f"IR | depth of the box frame: {png}")
-    print(f"true calibrations: {out / 'calibration_true_calibration'}, "
-          f"{out / 'box_true_calibration'}")
+    cals = ", ".join(str(out / f"{name}_true_calibration") for name, _, _ in DEMO_SCENES)
+    print(f"true calibrations: {cals}")
     print(f"done in {time.monotonic() - t0:.1f} s; inspect with: slcapture info {out / 'box'}")
     summary = {"out": str(out), "png": str(png), "planes": [
         {"name": f["name"], "angle_deg": f["angle_deg"], "distance_m": f["distance_m"]}
