@@ -107,7 +107,9 @@ class Frame:
         for name in ("ir", "depth"):
             img = getattr(self, name)
             if img is not None and (img.dtype != np.uint16 or img.ndim != 2):
-                raise ValueError(f"frame {name} must be a 2-D uint16 array, got {img.dtype} {img.shape}")
+                raise ValueError(
+                    f"frame {name} must be a 2-D uint16 array, got {img.dtype} {img.shape}"
+                )
 
     def depth_m(self) -> np.ndarray:
         """Depth in metres as float64, NaN where invalid."""
@@ -155,7 +157,8 @@ def parse_uri(uri: str) -> tuple[str, str, dict[str, str]]:
 
 
 class Camera(abc.ABC):
-    """One device. Subclasses implement the ``_open``/``_start``/``_read``/``_stop``/``_close`` hooks.
+    """One device. Subclasses implement the ``_open``/``_start``/``_read``/``_stop``/``_close``
+    hooks.
 
     The public methods check the lifecycle state and raise ``StreamError`` for
     calls in the wrong state; ``read`` drops frames whose device timestamp
@@ -216,7 +219,8 @@ class Camera(abc.ABC):
 
     @abc.abstractmethod
     def _read(self, timeout_s: float) -> Frame:
-        """Return the next frame with ``sequence`` and ``host_monotonic_ns`` filled in by ``_stamp``."""
+        """Return the next frame, built by ``_stamp`` (which fills ``sequence`` and
+        ``host_monotonic_ns``)."""
 
     @abc.abstractmethod
     def _stop(self) -> None: ...

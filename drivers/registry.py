@@ -45,13 +45,16 @@ def unavailable_backends() -> dict[str, str]:
 
 
 def open_device(uri: str) -> Camera:
-    """A closed ``Camera`` for ``uri``; call ``open()``/``start()`` or use it as a context manager."""
+    """A closed ``Camera`` for ``uri``; call ``open()``/``start()`` or use it as a context
+    manager."""
     _load_backends()
     scheme, _, _ = parse_uri(uri)
     backends = registered_backends()
     if scheme not in backends:
         if scheme in _unavailable:
-            raise DeviceNotFound(f"{uri}: the {scheme} backend is unavailable ({_unavailable[scheme]})")
+            raise DeviceNotFound(
+                f"{uri}: the {scheme} backend is unavailable ({_unavailable[scheme]})"
+            )
         raise DeviceNotFound(
             f"{uri}: unknown scheme {scheme!r}; known: {', '.join(sorted(BACKEND_MODULES))}"
         )

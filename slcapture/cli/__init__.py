@@ -31,7 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="slcapture",
-        description="Capture, calibrate and refine geometric primitives with structured-light cameras.",
+        description="Capture, calibrate and refine geometric primitives with structured-light "
+                    "cameras.",
     )
     parser.add_argument("--version", action="version", version=f"slcapture {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log debug messages to stderr")
