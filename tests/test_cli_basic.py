@@ -112,6 +112,14 @@ def test_errors_go_to_stderr(tmp_path, capsys, argv, message):
     assert "Traceback" not in err and out == ""
 
 
+def test_record_into_unwritable_place(tmp_path, capsys):
+    write_recording(tmp_path / "src", n=1)
+    (tmp_path / "file").write_text("x")
+    code, _, err = run(capsys, "record", "--device", f"replay://{tmp_path / 'src'}",
+                         "--out", str(tmp_path / "file" / "rec"), "--frames", "1")
+    assert code == 2 and "cannot write the recording" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("bad", [["--frames", "0"], ["--frames", "x"], ["--timeout", "-1"],
                                  ["--timeout", "x"], ["--emitter", "maybe"]])
 def test_record_argument_errors(tmp_path, capsys, bad):

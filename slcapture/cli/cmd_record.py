@@ -72,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
                      emitter=emitter, overwrite=args.overwrite)
     except FileExistsError as exc:
         raise CliError(str(exc)) from None
+    except OSError as exc:  # the disk, not the device: devices raise CaptureError
+        raise CliError(f"cannot write the recording {args.out}: {exc}") from None
     finally:
         bar.close()
     rec = load_recording(out)
