@@ -262,3 +262,4 @@ def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
     for key in cli:
         if key != "elapsed_s":
             assert api[key] == cli[key], key
+

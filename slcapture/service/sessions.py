@@ -210,6 +210,12 @@ def delete_shot(services: Services, sid: str, shot_id: str) -> dict:
 
 def submit_solve(services: Services, sid: str, options: dict) -> dict:
     _session(services, sid)
+    from slcapture.service.calibration import calibration_options
+
+    try:
+        calibration_options(options)
+    except ValueError as exc:
+        raise ApiError(422, "invalid_request", str(exc)) from None
     n = len(_shots(services, sid))
     if n < 2:
         raise ApiError(422, "too_few_shots",

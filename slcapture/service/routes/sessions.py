@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
@@ -32,7 +34,14 @@ class ShotCreate(BaseModel):
 
 
 class SolveBody(BaseModel):
-    max_iterations: int | None = Field(None, ge=1, le=200)
+    """Options of ``core.calibrate.CalibrationOptions`` (defaults: the library's)."""
+
+    pattern_scale: float | None = Field(None, gt=0, le=4)
+    center_iterations: int | None = Field(None, ge=0, le=100)
+    alternation_iterations: int | None = Field(None, ge=0, le=50)
+    free: list[Literal["center", "rotation", "focal"]] | None = Field(None, min_length=1)
+    stride_px: int | None = Field(None, ge=1, le=16)
+    blur_levels_px: list[float] | None = Field(None, min_length=1, max_length=6)
 
 
 @router.post("/v1/calibration-sessions", status_code=201)
