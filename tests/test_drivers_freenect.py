@@ -372,3 +372,29 @@ def test_live_queue_latest_wins():
         f = cam.read(2.0)
     assert f.extra["grabber_dropped"] >= 1 and f.extra["device_ticks"] > 10
     assert not any(t.name == "freenect-0" for t in threading.enumerate())  # grabber joined
+
+
+def test_library_errors(monkeypatch, tmp_path):
+    monkeypatch.delenv("FAKENECT_PATH", raising=False)
+    monkeypatch.setattr(fn_mod, "REAL_LIBRARY", None)
+    with pytest.raises(DeviceNotFound, match="libfreenect is not installed"):
+        FreenectCamera("freenect://0").open()
+    with pytest.raises(fn_mod.FreenectLibraryError, match="cannot load"):
+        fn_mod.Freenect(str(tmp_path / "libnothing.so"), fake=False)
+    monkeypatch.setattr(fn_mod, "REAL_LIBRARY", str(tmp_path / "libnothing.so"))
+    with pytest.raises(DeviceNotFound, match="cannot load"):
+        FreenectCamera("freenect://0").open()
+
+
+def test_real_library_calls_fail_cleanly_without_a_kinect():
+    if fn_mod.REAL_LIBRARY is None:
+        pytest.skip("libfreenect not installed")
+    lib = fn_mod.Freenect(fn_mod.REAL_LIBRARY, fake=False)
+    try:
+        assert lib.num_devices() == 0 and lib.serials() == []
+        with pytest.raises(fn_mod.FreenectLibraryError, match=r"freenect_open_device\(0\) failed"):
+            lib.open_device(0)
+        with pytest.raises(fn_mod.FreenectLibraryError, match="no such depth mode"):
+            lib.set_depth_mode(99)
+    finally:
+        lib.unload()

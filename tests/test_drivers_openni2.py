@@ -311,6 +311,22 @@ def test_missing_sensors():
         OpenNI2Camera("openni2://", api=FakeApi(dev)).open()
 
 
+def test_stream_not_created():
+    dev = astra()
+    dev.create_depth_stream = lambda: None
+    with pytest.raises(CaptureError, match="did not create its depth stream"):
+        OpenNI2Camera("openni2://", api=FakeApi(dev)).open()
+
+
+def test_library_lookup(monkeypatch, tmp_path):
+    lib = tmp_path / "libOpenNI2.so.0"
+    lib.write_bytes(b"")
+    monkeypatch.setenv("SLCAPTURE_OPENNI2_LIB", str(lib))
+    assert ni.find_library() == str(lib)
+    monkeypatch.setattr(ni, "_library_candidates", lambda: [str(tmp_path / "missing.so")])
+    assert ni.find_library() is None
+
+
 def test_uri_errors():
     for uri, match in [("openni2://?fps=3", "unknown parameter"),
                        ("openni2://?streams=color", "expected a list of ir, depth"),

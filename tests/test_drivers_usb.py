@@ -77,6 +77,21 @@ def test_libusb_missing(monkeypatch):
     assert not ok and "apt-get install libusb-1.0-0" in why
 
 
+def test_enumeration_failure(monkeypatch):
+    import usb.core as usb_core
+
+    def fail(*a, **k):
+        raise usb_core.USBError("Access denied (insufficient permissions)", errno=13)
+
+    monkeypatch.setattr(usb_core, "find", fail)
+    ok, why = usb.usb_backend_status()
+    if not ok:
+        pytest.skip(why)
+    with pytest.raises(usb.UsbUnavailable, match="USB enumeration failed") as exc:
+        usb.discover()
+    assert exc.value.status == 13
+
+
 def _rule_ids(text: str) -> list[tuple[int, int | None]]:
     out = []
     for line in text.splitlines():
