@@ -395,15 +395,23 @@ def pair_residuals(
     if not jacobian:
         return r[ok], None, ok
     gu, gv = sample(grad_k[0])[ok], sample(grad_k[1])[ok]
-    # d(u, v)/dX for the camera projection: numerically through distortion, exact for none
+    # d(u, v)/dX of the camera projection: analytic for a pinhole, central differences
+    # through a distortion model
     xk = x_k[ok]
-    eps = 1e-6 * np.maximum(np.abs(xk[:, 2]), 1e-3)
-    duv = np.empty((len(xk), 2, 3))
-    for a in range(3):
-        dx = np.zeros(3)
-        dx[a] = 1.0
-        duv[:, :, a] = (camera.project(xk + dx * eps[:, None])
-                        - camera.project(xk - dx * eps[:, None])) / (2 * eps[:, None])
+    duv = np.zeros((len(xk), 2, 3))
+    if camera.distortion.is_identity:
+        iz = 1.0 / xk[:, 2]
+        duv[:, 0, 0] = camera.fx * iz
+        duv[:, 0, 2] = -camera.fx * xk[:, 0] * iz * iz
+        duv[:, 1, 1] = camera.fy * iz
+        duv[:, 1, 2] = -camera.fy * xk[:, 1] * iz * iz
+    else:
+        eps = 1e-6 * np.maximum(np.abs(xk[:, 2]), 1e-3)
+        for a in range(3):
+            dx = np.zeros(3)
+            dx[a] = 1.0
+            duv[:, :, a] = (camera.project(xk + dx * eps[:, None])
+                            - camera.project(xk - dx * eps[:, None])) / (2 * eps[:, None])
     dk = dvec[ok]
     one_s = (1.0 - s[ok])
     # dX_k/dc = (1 - s) (I - D n^T / (n.D))

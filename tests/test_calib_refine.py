@@ -19,6 +19,7 @@ from core.calib_refine import (
     shot_residuals,
     update_pattern,
 )
+from core.camera import CameraModel, Distortion
 from core.render import camera_rays, trace_rays
 from core.transforms import RigidTransform
 
@@ -73,10 +74,14 @@ def test_shot_residual_jacobian_through_normalisation(scene):
         assert np.linalg.norm(fd - j[:, 3]) / np.linalg.norm(j[:, 3]) < 0.1
 
 
-def test_pair_residual_jacobian_matches_finite_differences(scene):
+@pytest.mark.parametrize("distorted", [False, True])
+def test_pair_residual_jacobian_matches_finite_differences(scene, distorted):
     """On a smooth image with exact gradients, the analytic dr/dc equals central differences."""
     cal, shots = scene
     cam = cal.camera
+    if distorted:
+        cam = CameraModel(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
+                          Distortion("brown", (-0.1, 0.03, 0.001, 0.0)))
     vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
     img_k = (2.0 + np.sin(uu / 25.0) * np.cos(vv / 30.0)).astype(np.float32)
     gk = ((np.cos(uu / 25.0) * np.cos(vv / 30.0) / 25.0).astype(np.float32),
