@@ -413,7 +413,11 @@ class FreenectCamera(Camera):
             kind, ticks, image, ir = self._queue.popleft()
             self._cond.notify_all()
         t = self._ticks(ticks)
-        extra = {"device_ticks": int(ticks), "grabber_dropped": self._grabber_dropped}
+        extra = {
+            "device_ticks": int(ticks),
+            "grabber_dropped": self._grabber_dropped,
+            "intrinsics_source": "preset:kinect_v1",  # libfreenect reports no intrinsics
+        }
         if kind == "ir":
             return self._stamp(
                 ir=(image & 0x03FF).astype(np.uint16),

@@ -181,6 +181,7 @@ def test_fakenect_plays_dump_in_mm_and_ends(monkeypatch, tmp_path, capfd):
             assert f.ir is None and f.depth.shape == (480, 640) and f.depth.dtype == np.uint16
             np.testing.assert_array_equal(f.depth, table[raw])
             assert f.extra["depth_conversion"] == "standard"
+            assert f.extra["intrinsics_source"] == "preset:kinect_v1"
             assert f.camera.shape == (480, 640) and f.camera.fx == pytest.approx(580.0)
         assert [f.device_timestamp_s for f in frames] == pytest.approx([10 / 60e6, 2_000_010 / 60e6,
                                                                         4_000_010 / 60e6])
