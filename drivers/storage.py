@@ -399,6 +399,16 @@ class RecordingWriter:
             frames=tuple(self._entries), extra=self.extra,
         )
 
+    def flush(self) -> Path:
+        """Write ``recording.json`` of the frames so far now (atomically); the writer stays open.
+
+        A long capture that flushes now and then loses at most the frames since
+        the last flush if the process dies.
+        """
+        if self._closed:
+            raise ValueError(f"{self.path}: flush() after close()")
+        return write_recording_meta(self.path, self.meta())
+
     def close(self) -> Path | None:
         """Write ``recording.json`` (once); returns its path, or None when nothing can be written
         (no camera given and no frame added)."""

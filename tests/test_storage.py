@@ -292,6 +292,20 @@ def test_writer_failing_midway_leaves_readable_recording(tmp_path, monkeypatch):
     np.testing.assert_array_equal(rec.load_frame(0).ir, make_frame(0).ir)
 
 
+def test_flush_writes_a_readable_recording_midway(tmp_path):
+    w = RecordingWriter(tmp_path / "r", camera=CAM)
+    w.add(make_frame(0))
+    assert w.flush() == tmp_path / "r" / "recording.json"
+    w.add(make_frame(1))
+    assert len(load_recording(tmp_path / "r")) == 1  # as of the flush
+    w.close()
+    assert len(load_recording(tmp_path / "r")) == 2
+    with pytest.raises(ValueError, match=r"flush\(\) after close\(\)"):
+        w.flush()
+    with pytest.raises(ValueError, match="no camera"):
+        RecordingWriter(tmp_path / "empty").flush()
+
+
 def test_write_recording_meta_adds_a_plane(tmp_path):
     import dataclasses
 
