@@ -261,3 +261,9 @@ def test_demo_runs_end_to_end(tmp_path, monkeypatch, capsys):
     from drivers.storage import load_calibration
 
     assert load_calibration(tmp_path / "box_true_calibration").camera.width == 640
+    # the simulator's recording is one that `slcapture info` reads and replay:// plays
+    code, out, err = run(capsys, "info", str(tmp_path / "box"), "--json")
+    assert code == 0 and json.loads(out)["truth_frames"] == [0], err
+    code, out, err = run(capsys, "record", "--device", f"replay://{tmp_path / 'box'}", "--out",
+                         str(tmp_path / "copy"), "--frames", "1")
+    assert code == 0 and "recorded 1 frames" in out, err
