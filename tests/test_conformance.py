@@ -152,6 +152,8 @@ def test_stream_stop_close_reopen(source):
     assert not cam.is_open and not cam.is_streaming
     for f in frames:
         _check_frame(f, model)
+        if source.name in ("openni2", "freenect"):  # real drivers say where intrinsics came from
+            assert f.extra["intrinsics_source"].startswith(("device:", "preset:"))
     assert [f.sequence for f in frames] == list(range(N_READ))
     for a, b in itertools.pairwise(frames):
         assert b.device_timestamp_s > a.device_timestamp_s

@@ -15,10 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-fn_mod = pytest.importorskip("drivers._freenect_ctypes")
-freenect = pytest.importorskip("drivers.freenect")
-
-from drivers.base import (  # noqa: E402
+from drivers import _freenect_ctypes as fn_mod
+from drivers.base import (
     CaptureError,
     DeviceBusy,
     DeviceNotFound,
@@ -26,12 +24,23 @@ from drivers.base import (  # noqa: E402
     StreamError,
     StreamTimeout,
 )
-from drivers.freenect import (  # noqa: E402
-    FreenectCamera,
-    check_fakenect_dump,
-    raw_to_mm_registration,
-    raw_to_mm_standard,
-)
+
+# Importable without libfreenect so that other modules can use the dump helpers below.
+try:
+    from drivers import freenect
+    from drivers.freenect import (
+        FreenectCamera,
+        check_fakenect_dump,
+        raw_to_mm_registration,
+        raw_to_mm_standard,
+    )
+except ImportError as exc:
+    freenect = None
+    _MISSING = str(exc)
+else:
+    _MISSING = ""
+
+pytestmark = pytest.mark.skipif(freenect is None, reason=f"freenect unavailable: {_MISSING}")
 
 HAVE_FAKENECT = os.path.isfile(fn_mod.FAKENECT_LIBRARY)
 needs_fakenect = pytest.mark.skipif(not HAVE_FAKENECT, reason=f"fakenect not installed "
