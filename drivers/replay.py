@@ -22,6 +22,7 @@ directory (``replay://fixtures/recordings/wall``).
 
 from __future__ import annotations
 
+import copy
 import time
 from pathlib import Path
 from urllib.parse import unquote
@@ -178,7 +179,7 @@ class ReplayCamera(Camera):
         except FormatError as exc:
             raise _broken(exc) from exc
         self._position += 1
-        extra = dict(entry.extra)
+        extra = copy.deepcopy(entry.extra)  # a reader may change its frame, not the recording
         return self._stamp(
             ir=ir, depth=depth, depth_unit_m=self._recording.depth_unit_m,
             device_timestamp_s=ts, emitter=entry.emitter, camera=self._recording.camera,

@@ -70,6 +70,13 @@ def test_plays_frames_then_ends(tmp_path):
     assert issubclass(EndOfStream, StreamError)
 
 
+def test_frames_do_not_share_extra_with_the_recording(tmp_path):
+    write_recording(tmp_path / "r", n=1)
+    with open_device(f"replay://{tmp_path / 'r'}?loop=1") as cam:
+        cam.read().extra["sim_truth"][0]["name"] = "changed"
+        assert cam.read().extra["sim_truth"][0]["name"] == "wall"
+
+
 def test_restart_begins_again(tmp_path):
     write_recording(tmp_path / "r")
     cam = open_device(f"replay://{tmp_path / 'r'}")
