@@ -74,9 +74,7 @@ def parse_frame_spec(spec: str | None, n_frames: int) -> list[int]:
             else:
                 out.add(int(part))
         except ValueError:
-            raise CliError(
-                f"--frames: expected positions like 1,3,5-9, got {part!r}"
-            ) from None
+            raise CliError(f"--frames: expected positions like 1,3,5-9, got {part!r}") from None
     bad = sorted(i for i in out if not 0 <= i < n_frames)
     if bad:
         raise CliError(f"--frames: position(s) {bad} outside the recording's 0-{n_frames - 1}")
@@ -98,12 +96,14 @@ def load_camera_file(path: str | Path) -> CameraModel:
 @dataclass(frozen=True)
 class ShotSource:
     """Where a calibration shot came from: recording position of the dot frame, plane origin,
-    and (with a checkerboard) the board corners in the emitter-off frame."""
+    (with a checkerboard) the board corners in the emitter-off frame, and the
+    dot frame's depth in metres (NaN = invalid) if it has one."""
 
     position: int
     plane_from: str
     corners: np.ndarray | None = None
     off_position: int | None = None
+    depth_m: np.ndarray | None = None
 
 
 def gather_shots(
@@ -137,8 +137,13 @@ def gather_shots(
                 log.debug("frame %d: using emitter-off frame %d for its checkerboard", pos, off)
             corners = find_checkerboard(rec.load_ir(off), board)
             if corners is None:
-                log.warning("frame %d: no %dx%d checkerboard in frame %d; skipped",
-                            pos, board.cols, board.rows, off)
+                log.warning(
+                    "frame %d: no %dx%d checkerboard in frame %d; skipped",
+                    pos,
+                    board.cols,
+                    board.rows,
+                    off,
+                )
                 continue
             plane: Plane = board_plane(board_pose(corners, board, camera))
             origin = "checkerboard"
@@ -160,7 +165,7 @@ def gather_shots(
             log.warning("frame %d: fewer than 500 pixels show the known plane; skipped", pos)
             continue
         shots.append(CalibrationShot(frame.ir, plane, mask, name=f"frame {pos}"))
-        sources.append(ShotSource(pos, origin, corners, off))
+        sources.append(ShotSource(pos, origin, corners, off, depth_m))
     return shots, sources
 
 
@@ -210,10 +215,19 @@ def _free(text: str) -> tuple[str, ...]:
 
 
 def add_board_arguments(p: argparse.ArgumentParser, required: bool) -> None:
-    p.add_argument("--checkerboard", metavar="COLSxROWS", required=required,
-                   help="checkerboard inner corners, e.g. 8x6")
-    p.add_argument("--square-m", type=_square, metavar="S", required=required,
-                   help="checkerboard square size in metres")
+    p.add_argument(
+        "--checkerboard",
+        metavar="COLSxROWS",
+        required=required,
+        help="checkerboard inner corners, e.g. 8x6",
+    )
+    p.add_argument(
+        "--square-m",
+        type=_square,
+        metavar="S",
+        required=required,
+        help="checkerboard square size in metres",
+    )
 
 
 def board_from_args(args: argparse.Namespace) -> Checkerboard | None:
@@ -229,26 +243,53 @@ def board_from_args(args: argparse.Namespace) -> Checkerboard | None:
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
-        "calibrate", help="calibrate the projector and its dot pattern from a recording",
+        "calibrate",
+        help="calibrate the projector and its dot pattern from a recording",
         description="Calibrate the camera-projector pair and the unknown dot pattern (paper §4) "
-                    "from emitter-on IR frames of known planes; writes DIR/calibration.json "
-                    "and DIR/pattern.png.",
+        "from emitter-on IR frames of known planes; writes DIR/calibration.json "
+        "and DIR/pattern.png.",
     )
     p.add_argument("recording", metavar="REC", help="calibration recording directory")
     p.add_argument("--out", required=True, metavar="DIR", help="directory to write")
     p.add_argument("--frames", metavar="SPEC", help="recording positions to use, e.g. 1,3,5-11")
     add_board_arguments(p, required=False)
-    p.add_argument("--camera", metavar="CAMERA.json",
-                   help="camera intrinsics from slcapture calibrate-camera")
-    p.add_argument("--pattern-scale", type=_square, default=1.0, metavar="X",
-                   help="pattern resolution relative to the camera's (default 1)")
-    p.add_argument("--alternation", type=int, default=CalibrationOptions.alternation_iterations,
-                   metavar="N", help="eq. 5-6 alternation iterations (default %(default)s)")
-    p.add_argument("--free", type=_free, default=("center",), metavar="LIST",
-                   help="projector parameters the alternation refines (default center)")
+    p.add_argument(
+        "--camera", metavar="CAMERA.json", help="camera intrinsics from slcapture calibrate-camera"
+    )
+    p.add_argument(
+        "--pattern-scale",
+        type=_square,
+        default=1.0,
+        metavar="X",
+        help="pattern resolution relative to the camera's (default 1)",
+    )
+    p.add_argument(
+        "--alternation",
+        type=int,
+        default=CalibrationOptions.alternation_iterations,
+        metavar="N",
+        help="eq. 5-6 alternation iterations (default %(default)s)",
+    )
+    p.add_argument(
+        "--free",
+        type=_free,
+        default=("center",),
+        metavar="LIST",
+        help="projector parameters the alternation refines (default center)",
+    )
+    p.add_argument(
+        "--wall-quality",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="measure each wall's flatness deviation with the new calibration (default on)",
+    )
     p.add_argument("--json", action="store_true", help="print the quality block to stdout")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
-                   help="progress bars on stderr (default on)")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="progress bars on stderr (default on)",
+    )
     p.set_defaults(handler=run)
 
 
@@ -271,11 +312,13 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.alternation < 0:
         raise CliError(f"--alternation must be >= 0, got {args.alternation}")
-    options = CalibrationOptions(pattern_scale=args.pattern_scale,
-                                 alternation_iterations=args.alternation, free=args.free)
+    options = CalibrationOptions(
+        pattern_scale=args.pattern_scale, alternation_iterations=args.alternation, free=args.free
+    )
     bar = _Bar(args.progress)
     try:
-        cal = calibrate(camera, shots, options, progress=bar)
+        depths = [s.depth_m for s in sources] if args.wall_quality else None
+        cal = calibrate(camera, shots, options, progress=bar, depths_m=depths)
     except CalibrationError as exc:
         raise CliError(str(exc)) from None
     finally:
@@ -286,8 +329,9 @@ def run(args: argparse.Namespace) -> int:
     quality["plane_source"] = sorted({s.plane_from for s in sources})
     if args.camera:
         quality["camera_file"] = str(args.camera)
-    cal = type(cal)(cal.camera, cal.projector, cal.camera_to_projector, cal.pattern,
-                    quality=quality)
+    cal = type(cal)(
+        cal.camera, cal.projector, cal.camera_to_projector, cal.pattern, quality=quality
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     path = save_calibration(cal, out)
@@ -305,4 +349,10 @@ def run(args: argparse.Namespace) -> int:
             f"  pattern         {cal.projector.width}x{cal.projector.height}, "
             f"coverage {100 * quality['pattern_coverage']:.1f} %"
         )
+        if "fd_refined_mean_mm" in quality:
+            fd_ls, fd_ref = quality["fd_least_squares_mean_mm"], quality["fd_refined_mean_mm"]
+            print(
+                f"  walls           flatness deviation of the depth {fd_ls:.2f} mm "
+                f"(least squares), {fd_ref:.2f} mm (refined plane)"
+            )
     return 0
