@@ -15,6 +15,9 @@ URIs:
 - ``openni2://2bc5/0401@1/7`` — a device by its OpenNI2 URI (what
   ``slcapture devices`` prints).
 
+``.oni`` files are refused: Debian's libOpenNI2 plays them without
+delivering frames; use ``slcapture record`` and ``replay://`` instead.
+
 Query parameters: ``streams=ir,depth`` (default: every one of IR and depth
 the device has), ``ir_mode=WxH@FPS``, ``depth_mode=WxH@FPS`` (default 640 ×
 480 @ 30 where offered, else the device's current mode), ``emitter=on|off``
@@ -311,6 +314,11 @@ class OpenNI2Camera(Camera):
             raise DeviceNotFound(f"{uri}: not an openni2:// URI")
         self._api = api if api is not None else openni2
         self._device_uri = rest or None
+        if rest.lower().endswith(".oni"):
+            raise CaptureError(
+                f"{uri}: .oni playback is not supported (Debian's libOpenNI2 delivers no frames "
+                "from .oni files); record with `slcapture record` and play with replay://"
+            )
         known = {"streams", "ir_mode", "depth_mode", "emitter", "alternate"}
         unknown = sorted(set(query) - known)
         if unknown:

@@ -16,7 +16,9 @@ these sources, so they run over the real driver classes with fakes of their
 native layers (OpenNI2 bindings, libfreenect, cv2.VideoCapture).
 
 A backend is skipped only where the machine cannot provide it (library not
-installed); the terminal summary lists what was exercised.
+installed); the terminal summary lists what was exercised. A real camera
+joins the same tests with ``SLCAPTURE_TEST_DEVICE=openni2://`` (or any URI;
+marker ``hardware``).
 """
 
 from __future__ import annotations
@@ -103,12 +105,23 @@ def sources(tmp_path_factory):
     return out
 
 
-BACKENDS = ["sim", "replay", "openni2", "freenect"]
+#: a real camera joins the suite when SLCAPTURE_TEST_DEVICE=URI is set (marker: hardware)
+HARDWARE_URI = os.environ.get("SLCAPTURE_TEST_DEVICE", "")
+_BAD = {"openni2": "openni2://no-such-device", "freenect": "freenect://99",
+        "uvc": "uvc:///dev/no-such-video", "sim": "sim://no-such-sensor"}
+BACKENDS = ["sim", "replay", "openni2", "freenect",
+            pytest.param("hardware", marks=pytest.mark.hardware)]
 
 
 @pytest.fixture(params=BACKENDS)
 def source(request, sources, monkeypatch) -> Source:
     name = request.param
+    if name == "hardware":
+        if not HARDWARE_URI:
+            pytest.skip("no camera attached for the suite: set SLCAPTURE_TEST_DEVICE=URI")
+        scheme = HARDWARE_URI.split("://", 1)[0]
+        _record(request.config, f"hardware {scheme}", f"exercised ({HARDWARE_URI})")
+        return Source(scheme, HARDWARE_URI, _BAD.get(scheme, f"{scheme}://no-such-device"))
     why = _available(name)
     if why is None and isinstance(sources[name], str):
         why = sources[name]

@@ -337,6 +337,8 @@ def test_uri_errors():
             OpenNI2Camera(uri, api=FakeApi(astra()))
     with pytest.raises(DeviceNotFound, match="not an openni2"):
         OpenNI2Camera("sim://astra")
+    with pytest.raises(CaptureError, match=r"\.oni playback is not supported"):
+        OpenNI2Camera("openni2:///data/session.oni")
     assert parse_mode("320x240", "m") == (320, 240, None)
     with pytest.raises(ValueError, match="must be positive"):
         parse_mode("0x240@30", "m")
