@@ -123,6 +123,22 @@ class Block:
     half_extents_m: np.ndarray  # (3,)
 
     def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        # cull with the bounding sphere first: the slab test then runs on few rays
+        out = np.full(d.shape[0], np.inf)
+        cand = np.isfinite(Ball(self.center_m, float(np.linalg.norm(self.half_extents_m)))
+                           .hit(o, d))
+        if o.ndim == 1:
+            inside = bool(np.all(np.abs((o - self.center_m) @ self.rotation)
+                                 <= self.half_extents_m))
+            if inside:
+                cand[:] = True
+        if not np.any(cand):
+            return out
+        sub = self._slabs(o if o.ndim == 1 else o[cand], d[cand])
+        out[cand] = sub
+        return out
+
+    def _slabs(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
         ol = (o - self.center_m) @ self.rotation
         dl = rows_times(d, self.rotation)
         h = self.half_extents_m
@@ -173,8 +189,12 @@ class Hits:
     local: np.ndarray
 
 
-def trace(shapes: list[Shape], origin: np.ndarray, directions: np.ndarray) -> Hits:
-    """Nearest hit of rays ``origin (3,) + t * directions (N, 3)`` over ``shapes``."""
+def trace(shapes: list[Shape], origin: np.ndarray, directions: np.ndarray,
+          need_local: list[bool] | None = None) -> Hits:
+    """Nearest hit of rays ``origin (3,) + t * directions (N, 3)`` over ``shapes``.
+
+    ``need_local[k]`` False skips the object coordinates of shape ``k`` (left NaN).
+    """
     d = np.asarray(directions, dtype=np.float64)
     o = np.asarray(origin, dtype=np.float64).reshape(3)
     n = d.shape[0]
@@ -198,7 +218,8 @@ def trace(shapes: list[Shape], origin: np.ndarray, directions: np.ndarray) -> Hi
         flip = _dot(nk, d[sel]) > 0
         nk[flip] = -nk[flip]
         normals[sel] = nk
-        local[sel] = shape.local(points[sel])
+        if need_local is None or need_local[k]:
+            local[sel] = shape.local(points[sel])
     return Hits(t=t_best, index=index, points=points, normals=normals, local=local)
 
 

@@ -20,6 +20,7 @@ noise (seeded by ``seed`` and the frame index) and runs its own block matching.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 
@@ -49,6 +50,11 @@ from drivers.sim.scene import Material, Scene, SceneObject
 __all__ = ["Render", "Simulator", "shape_of", "truth_of"]
 
 DEPTH_UNIT_M = 0.001
+
+# factory reference images by (preset, unit, projector power): a unit has one reference,
+# whichever scene it looks at (bounded: a reference image is 1.2 MB)
+_REFERENCES: dict[tuple, np.ndarray] = {}
+_MAX_REFERENCES = 8
 
 
 def shape_of(obj: SceneObject) -> Shape:
@@ -137,6 +143,7 @@ class Simulator:
         self.ambient_dn = float(light.get("ambient_dn", base.ambient_dn))
         self.emitter_off_gain = float(light.get("emitter_off_gain", base.emitter_off_gain))
         self._rays: np.ndarray | None = None
+        self._vignetting: np.ndarray | None = None
         self._cache: dict[tuple, Render] = {}
         self._engine: DepthEngine | None = None
 
@@ -260,6 +267,14 @@ class Simulator:
             self._rays = self.camera.unproject(np.stack([uu, vv], axis=-1)).reshape(-1, 3)
         return self._rays
 
+    def _camera_vignetting(self) -> np.ndarray:
+        """cos^p of each supersampled ray's angle to the optical axis (rays have z = 1)."""
+        if self._vignetting is None:
+            rays = self._camera_rays()
+            cos_c = 1.0 / np.sqrt(np.einsum("ij,ij->i", rays, rays))
+            self._vignetting = cos_c**self.preset.camera_vignetting_power
+        return self._vignetting
+
     def noise_free(self, shot: int | None, emitter: bool) -> Render:
         """The cached noise-free render of a shot (``None``: the static scene)."""
         key = (shot, emitter)
@@ -276,16 +291,22 @@ class Simulator:
         h, w = self.camera.height, self.camera.width
         rays = self._camera_rays()
         shapes = [shape_of(o) for o in objects]
-        hits = trace(shapes, np.zeros(3), rays)
+        textured = [o.material.texture is not None for o in objects]
+        hits = trace(shapes, np.zeros(3), rays, need_local=textured)
         hit = hits.index >= 0
         pts = hits.points[hit]
         nrm = hits.normals[hit]
         albedo = np.zeros(int(hit.sum()))
         idx_hit = hits.index[hit]
+        local_hit = hits.local[hit] if any(textured) else None
         for k, o in enumerate(objects):
             sel = idx_hit == k
-            if np.any(sel):
-                albedo[sel] = albedo_at(o.material, hits.local[hit][sel])
+            if not np.any(sel):
+                continue
+            if textured[k]:
+                albedo[sel] = albedo_at(o.material, local_hit[sel])
+            else:
+                albedo[sel] = o.material.albedo
         irradiance = np.full(len(pts), ambient_dn)
         lit = np.zeros(len(pts), dtype=bool)
         if emitter and len(pts):
@@ -297,10 +318,8 @@ class Simulator:
             shadow = occluded(shapes, c_p, pts)
             lit = inside & ~shadow & (cos_i > 0)
             irradiance += np.where(lit, power_dn * pattern_value * cos_i / r2, 0.0)
-        # camera vignetting: cos^p of the ray angle (rays have z = 1)
-        cos_c = 1.0 / np.linalg.norm(rays[hit], axis=-1)
         signal_ss = np.zeros(len(rays), dtype=np.float32)
-        signal_ss[hit] = albedo * irradiance * cos_c**p.camera_vignetting_power
+        signal_ss[hit] = albedo * irradiance * self._camera_vignetting()[hit]
         signal = cv2.resize(signal_ss.reshape(h * s, w * s), (w, h), interpolation=cv2.INTER_AREA)
         inv_z_ss = np.zeros(len(rays), dtype=np.float32)
         inv_z_ss[hit] = 1.0 / hits.t[hit]
@@ -313,7 +332,7 @@ class Simulator:
         lab = hits.index.reshape(h, s, w, s)
         first = lab[:, 0, :, 0]
         same = np.all(lab == first[:, None, :, None], axis=(1, 3))
-        labels = np.where(same, first, -1)
+        labels = np.where(same, first, -1).astype(np.int16)
         unlit = np.ones(len(rays), dtype=bool)
         if emitter:
             unlit[np.flatnonzero(hit)[lit]] = False
@@ -354,6 +373,11 @@ class Simulator:
     def reference_image(self) -> np.ndarray:
         """The factory reference IR image (float32): a white wall at the unit's TRUE reference pose,
         dark room, averaged exposures (a quarter of the frame noise)."""
+        key = (self.preset, self.unit.seed, json.dumps(self.unit.deviations, sort_keys=True),
+               self.projector_power_dn)
+        cached = _REFERENCES.get(key)
+        if cached is not None:
+            return cached
         wall = SceneObject("factory_wall", "plane",
                            {"normal": self.unit.reference_normal,
                             "distance_m": self.unit.reference_distance_m}, Material(albedo=1.0))
@@ -361,8 +385,12 @@ class Simulator:
         rng = np.random.default_rng([self.unit.seed, 0xFAC7])
         p = self.preset
         ref = sensor_readout(rend.signal_dn, rng, p.electrons_per_dn, p.read_noise_dn,
-                             p.saturation_dn, noise_scale=0.25)
-        return ref.astype(np.float32)
+                             p.saturation_dn, noise_scale=0.25).astype(np.float32)
+        ref.setflags(write=False)
+        if len(_REFERENCES) >= _MAX_REFERENCES:
+            _REFERENCES.pop(next(iter(_REFERENCES)))
+        _REFERENCES[key] = ref
+        return ref
 
     def depth_engine(self) -> DepthEngine:
         if self._engine is None:
