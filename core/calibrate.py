@@ -321,19 +321,22 @@ def calibrate(
             raise CalibrationError(f"{len(shots)} shots but {len(depths_m)} depth images")
         walls = wall_quality(cal, shots, depths_m, progress=progress)
         quality["walls"] = walls
-        fds = [w["fd_refined"]["fd_mm"] for w in walls if "fd_refined" in w]
-        if fds:
-            quality["fd_refined_mean_mm"] = float(np.mean(fds))
-            quality["fd_least_squares_mean_mm"] = float(
-                np.mean([w["fd_least_squares"]["fd_mm"] for w in walls if "fd_refined" in w]))
+        measured = [w for w in walls if "fd_refined" in w]
+        if measured:
+            for key in ("fd_least_squares", "fd_refined"):
+                for f in ("fd_mm", "fd_p99_mm"):
+                    quality[f"{key}_mean_{f}"] = float(np.mean([w[key][f] for w in measured]))
     quality["elapsed_s"] = time.monotonic() - t0
     return Calibration(cal.camera, cal.projector, cal.camera_to_projector, cal.pattern,
                        quality=quality)
 
 
-def _fd_dict(fd) -> dict:
+def _fd_dict(points: np.ndarray, plane: Plane) -> dict:
+    """The second seed's FD (extremes) and its robust 99th-percentile variant, in millimetres."""
+    fd = flatness_deviation(points, plane)
+    robust = flatness_deviation(points, plane, percentile=99.0)
     return {"fd_mm": 1e3 * fd.fd_m, "e_pos_mm": 1e3 * fd.e_pos_m, "e_neg_mm": 1e3 * fd.e_neg_m,
-            "rms_mm": 1e3 * fd.rms_m, "n_points": fd.n_points}
+            "fd_p99_mm": 1e3 * robust.fd_m, "rms_mm": 1e3 * fd.rms_m, "n_points": fd.n_points}
 
 
 def wall_quality(
@@ -349,8 +352,10 @@ def wall_quality(
     depth points inside the shot's mask (eroded by ``erode_px``), their
     least-squares plane, and that plane refined against the IR image with the
     new calibration (``core.refine``). Reports the second seed's flatness
-    deviation (``FD = |e⁺max| + |e⁻max|``, with both parts) of the points
-    against the least-squares plane and against the refined plane, and both
+    deviation (``FD = |e⁺max| + |e⁻max|``, with both parts, and the robust
+    99th-percentile variant — extremes are dominated by a few stray depth
+    pixels) of the points against the least-squares plane and against the
+    refined plane, and both
     planes' errors against the shot's known plane. Shots without depth give
     ``{"name": ..., "depth": false}``.
     """
@@ -375,8 +380,8 @@ def wall_quality(
         out.append({
             "name": s.name,
             "depth": True,
-            "fd_least_squares": _fd_dict(flatness_deviation(pts, ls)),
-            "fd_refined": _fd_dict(flatness_deviation(pts, res.refined)),
+            "fd_least_squares": _fd_dict(pts, ls),
+            "fd_refined": _fd_dict(pts, res.refined),
             "least_squares_error": {"angle_deg": e_ls.angle_deg,
                                     "distance_mm": 1e3 * e_ls.distance_m},
             "refined_error": {"angle_deg": e_ref.angle_deg,

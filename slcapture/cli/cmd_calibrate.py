@@ -349,10 +349,12 @@ def run(args: argparse.Namespace) -> int:
             f"  pattern         {cal.projector.width}x{cal.projector.height}, "
             f"coverage {100 * quality['pattern_coverage']:.1f} %"
         )
-        if "fd_refined_mean_mm" in quality:
-            fd_ls, fd_ref = quality["fd_least_squares_mean_mm"], quality["fd_refined_mean_mm"]
+        if "fd_refined_mean_fd_mm" in quality:
             print(
-                f"  walls           flatness deviation of the depth {fd_ls:.2f} mm "
-                f"(least squares), {fd_ref:.2f} mm (refined plane)"
+                "  walls           flatness deviation of the depth (extremes / 99th pct): "
+                f"{quality['fd_least_squares_mean_fd_mm']:.2f} / "
+                f"{quality['fd_least_squares_mean_fd_p99_mm']:.2f} mm against the least-squares "
+                f"plane, {quality['fd_refined_mean_fd_mm']:.2f} / "
+                f"{quality['fd_refined_mean_fd_p99_mm']:.2f} mm against the refined plane"
             )
     return 0
