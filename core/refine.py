@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 
 import cv2
 import numpy as np
@@ -40,6 +41,7 @@ from core.render import (
     camera_rays,
     depth_jacobian,
     primitive_step,
+    shadowed_by,
     trace_rays,
 )
 from core.sensor import Calibration
@@ -50,6 +52,7 @@ __all__ = [
     "FULL_RES_MAX_PIXELS",
     "METHODS",
     "MIN_PIXELS",
+    "SILHOUETTE_LEVELS",
     "RefineError",
     "RefineResult",
     "reference_cost",
@@ -73,10 +76,29 @@ most of the time).
 
 FULL_RES_MAX_PIXELS = 100_000
 
+SILHOUETTE_LEVELS: tuple[tuple[float, float, float, int], ...] = (
+    (0.25, 4.0, 2.0, 8), (0.5, 1.0, 1.0, 8))
+"""With a ``background`` plane: ``(scale, pattern blur σ, image blur σ, iterations)`` levels
+first, whose image-space blur makes the silhouette (primitive against background) smooth
+enough for a forward-difference Jacobian; then ``FAST_LEVELS``' full-resolution level."""
+
+
+def _fd_steps(primitive: Primitive, focal_px: float) -> np.ndarray:
+    """Forward-difference steps (step parameters) that move the image by about half a pixel."""
+    if isinstance(primitive, Plane):
+        return np.full(3, 0.5 * primitive.distance_m / focal_px)
+    z = max(float(primitive.center_m[2]), 0.1)
+    h = 0.5 * z / focal_px
+    if isinstance(primitive, Sphere):
+        return np.full(4, h)
+    return np.array([h] * 3 + [h / (0.5 * float(np.max(primitive.size_m)))] * 3 + [h] * 3)
+
+
 PAPER_MAX_ITERATIONS = 60
 PAPER_TOLERANCE = 1e-5
 
 _SIZE_AUTO_MARGIN_PX = 16  # without a mask: the initial silhouette grown by this much
+_LM_TRIES = 6  # damped steps tried per iteration before the level gives up
 
 
 class RefineError(ValueError):
@@ -184,7 +206,8 @@ class _Level:
 
     def __init__(self, calibration: Calibration, ir: np.ndarray, region: np.ndarray,
                  scale: float, sigma_px: float, window: int, erode_px: int,
-                 min_pixels: int) -> None:
+                 min_pixels: int, background: Plane | None = None,
+                 image_sigma_px: float = 0.0) -> None:
         cam = calibration.camera if scale == 1.0 else calibration.camera.scaled(scale)
         self.camera: CameraModel = cam
         self.scale = scale
@@ -199,6 +222,11 @@ class _Level:
             reg = cv2.resize(reg, size, interpolation=cv2.INTER_AREA)
         if sigma_px > 0:
             img = cv2.GaussianBlur(img, (0, 0), sigma_px * scale)
+        # an image-space blur of both views (on top of the pattern's): it turns the
+        # silhouette's steps into slopes that finite differences can follow
+        self.image_sigma = image_sigma_px * scale
+        if self.image_sigma > 0:
+            img = cv2.GaussianBlur(img, (0, 0), self.image_sigma)
         region_l = reg > 0.999
         ys, xs = np.nonzero(region_l)
         if len(ys) == 0:
@@ -227,6 +255,60 @@ class _Level:
                                        calibration.camera_to_projector, pattern)
         # (valid, n, cost weights, normalised observation) of the last evaluation
         self._cache: tuple | None = None
+        self.background = None
+        if background is not None:
+            # the fixed background, rendered once: value, validity and points of every ray
+            bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
+            self.background = (bt.value, bt.valid, bt.points_c)
+
+    def render(self, primitive: Primitive, gradient: bool):
+        """``(trace, valid image, virtual image)`` of the primitive, over the background if any."""
+        tr = trace_rays(self.calibration, primitive, self.bundle, self.lookup, gradient)
+        valid, value = tr.valid, tr.value
+        if self.background is not None:
+            b_value, b_valid, b_points = self.background
+            seen = b_valid & ~tr.hit
+            idx = np.flatnonzero(seen)
+            lit = ~shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)
+            seen[idx[~lit]] = False
+            valid = valid | seen
+            value = np.where(seen, b_value, value)
+        vimg = self._image(value, np.float32)
+        if self.image_sigma > 0:
+            vimg = cv2.GaussianBlur(vimg, (0, 0), self.image_sigma)
+        return tr, self._image(valid, bool), vimg
+
+    def _weights(self, valid: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        if self._cache is not None and np.array_equal(self._cache[0], valid):
+            return self._cache[1:]
+        cmask = erode_mask(valid, self.erode_px)
+        n = int(np.count_nonzero(cmask))
+        if n < self.min_pixels:
+            raise _TooFewPixels(n)
+        w = cmask.astype(np.float32)
+        obs_n = normalize_local_mean(self.observed, self.window, valid)
+        self._cache = (valid, n, w, obs_n)
+        return n, w, obs_n
+
+    def evaluate_fd(self, primitive: Primitive, steps: np.ndarray) -> _Eval:
+        """Cost, and ``JᵀJ``, ``Jᵀr`` from forward differences of ``V'`` (step parameters
+        moved by ``steps``), all over the pixels valid at ``primitive``."""
+        _, valid, vimg = self.render(primitive, False)
+        n, w, obs_n = self._weights(valid)
+        v_n = normalize_local_mean(vimg, self.window, valid)
+        res = ((obs_n - v_n) * w).reshape(-1)
+        jac = np.zeros((len(steps), res.size), dtype=np.float32)
+        for k, h in enumerate(steps):
+            e = np.zeros(len(steps))
+            e[k] = h
+            try:
+                moved = primitive_step(primitive, e)
+            except ValueError:
+                continue
+            _, _, vk = self.render(moved, False)
+            jac[k] = ((normalize_local_mean(vk, self.window, valid) - v_n) * w).reshape(-1) / h
+        return _Eval(primitive, float(np.dot(res, res)) / n, n,
+                     (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64))
 
     def _image(self, values: np.ndarray, dtype) -> np.ndarray:
         """Per-ray values ``(N,)`` or ``(P, N)`` → crop images ``(H, W)`` / ``(P, H, W)``."""
@@ -238,23 +320,16 @@ class _Level:
         return out.reshape(lead + self.shape)
 
     def evaluate(self, primitive: Primitive, jacobian: bool) -> _Eval:
-        tr = trace_rays(self.calibration, primitive, self.bundle, self.lookup, jacobian)
-        valid = self._image(tr.valid, bool)
-        vimg = self._image(tr.value, np.float32)
-        if self._cache is not None and np.array_equal(self._cache[0], valid):
-            _, n, w, obs_n = self._cache
-        else:
-            cmask = erode_mask(valid, self.erode_px)
-            n = int(np.count_nonzero(cmask))
-            if n < self.min_pixels:
-                raise _TooFewPixels(n)
-            w = cmask.astype(np.float32)
-            obs_n = normalize_local_mean(self.observed, self.window, valid)
-            self._cache = (valid, n, w, obs_n)
+        """Cost, and with ``jacobian`` ``JᵀJ`` and ``Jᵀr`` of the analytic Jacobian."""
+        if jacobian and self.image_sigma > 0:
+            raise ValueError("an image-blurred level has no analytic Jacobian: use evaluate_fd")
+        tr, valid, vimg = self.render(primitive, jacobian)
+        n, w, obs_n = self._weights(valid)
         if not jacobian:
             v_n = normalize_local_mean(vimg, self.window, valid)
             res = ((obs_n - v_n) * w).reshape(-1)
             return _Eval(primitive, float(np.dot(res, res)) / n, n)
+        # background pixels do not move with θ: their rows of the Jacobian are 0
         jac = self._image(depth_jacobian(self.calibration, primitive, tr), np.float32)
         v_n, j_n = normalize_local_mean_jacobian(vimg, jac, self.window, valid)
         res = ((obs_n - v_n) * w).reshape(-1)
@@ -343,9 +418,10 @@ def _prior_residual(primitive: Primitive, initial: Primitive) -> np.ndarray:
     return diff / sigma
 
 
-def _lm(level: _Level, start: _Eval, max_iterations: int, history: list[float],
+def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
         initial: Primitive, rel_tol: float = 1e-4) -> tuple[_Eval, int, str]:
-    """Levenberg–Marquardt on ``Σ r² + w |(θ − θ0)/σ|²`` (``w``: the starting per-pixel cost)."""
+    """Levenberg–Marquardt on ``Σ r² + w |(θ − θ0)/σ|²`` (``w``: the starting per-pixel cost,
+    ``θ0`` = ``initial``); ``evaluate(primitive)`` gives cost, ``JᵀJ`` and ``Jᵀr``."""
     cur = start
     lam = 1e-3
     iterations = 0
@@ -366,10 +442,10 @@ def _lm(level: _Level, start: _Eval, max_iterations: int, history: list[float],
         g = cur.gradient - w * e * inv_sigma
         d = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-30))
         accepted = None
-        while lam < 1e8:
+        for _try in range(_LM_TRIES):
             try:
                 delta = np.linalg.solve(a + lam * np.diag(d), g)
-                cand = level.evaluate(primitive_step(cur.primitive, delta), jacobian=True)
+                cand = evaluate(primitive_step(cur.primitive, delta))
             except (ValueError, np.linalg.LinAlgError, _TooFewPixels):
                 lam *= 10.0
                 continue
@@ -472,7 +548,8 @@ def refine(
     erode_px: int = 3,
     max_iterations: int | None = None,
     tolerance: float = PAPER_TOLERANCE,
-    levels: tuple[tuple[float, float, int], ...] | None = None,
+    levels: tuple[tuple, ...] | None = None,
+    background: Plane | None = None,
 ) -> RefineResult:
     """Refine ``initial`` so that its virtual view matches the IR image.
 
@@ -497,18 +574,27 @@ def refine(
     if erode_px < 0:
         raise RefineError(f"erode_px must be >= 0, got {erode_px}")
     region = mask if mask is not None else _auto_region(calibration, initial)
+    if background is not None and not isinstance(background, Plane):
+        raise RefineError(f"background must be a Plane, got {type(background).__name__}")
     if levels is None:
         large = int(np.count_nonzero(region)) > FULL_RES_MAX_PIXELS
-        levels = tuple(lv for lv in FAST_LEVELS if not (large and lv[0] == 1.0))
-    elif not levels or any(len(lv) != 3 or not 0 < lv[0] <= 1 or lv[1] < 0 or lv[2] < 1
-                           for lv in levels):
-        raise RefineError(
-            "levels must be a non-empty sequence of (scale in (0, 1], blur sigma >= 0 px, "
-            f"iterations >= 1), got {levels!r}"
-        )
+        chosen = SILHOUETTE_LEVELS if background is not None else ()
+        chosen += tuple((s, b, 0.0, n) for s, b, n in FAST_LEVELS
+                        if not (large and s == 1.0) and not (background is not None and s < 1.0))
+        levels = chosen
+    else:
+        levels = tuple(tuple(lv) if len(lv) == 4 else (lv[0], lv[1], 0.0, lv[2]) if len(lv) == 3
+                       else () for lv in levels)
+        if not levels or any(len(lv) != 4 or not 0 < lv[0] <= 1 or lv[1] < 0 or lv[2] < 0
+                             or int(lv[3]) < 1 for lv in levels):
+            raise RefineError(
+                "levels must be a non-empty sequence of (scale in (0, 1], blur sigma >= 0 px, "
+                f"[image blur sigma >= 0 px,] iterations >= 1), got {levels!r}"
+            )
     try:
         ref = _Level(calibration, ir, region, 1.0, 0.0, window, erode_px, MIN_PIXELS)
-        start = ref.evaluate(initial, jacobian=method == "fast" and levels[-1][:2] == (1.0, 0.0))
+        start = ref.evaluate(initial, jacobian=method == "fast" and background is None
+                             and levels[0][:3] == (1.0, 0.0, 0.0))
     except _TooFewPixels as exc:
         n = exc.args[0] if exc.args else 0
         if n == 0 and _behind_camera(initial):
@@ -533,28 +619,33 @@ def refine(
             tolerance, history)
     else:
         current = start.primitive
-        final = start
+        final, final_is_reference = start, True
         reason = "max_iterations"
-        for scale, sigma, max_it in levels:
-            if (scale, sigma) == (1.0, 0.0):
-                lev, ev = ref, (start if current is initial else ref.evaluate(current, True))
-            else:
-                try:
+        for scale, sigma, image_sigma, max_it in levels:
+            try:
+                if (scale, sigma, image_sigma) == (1.0, 0.0, 0.0) and background is None:
+                    lev = ref
+                    ev = start if current is initial else ref.evaluate(current, True)
+                else:
                     lev = _Level(calibration, ir, region, scale, sigma, window, erode_px,
-                                 MIN_PIXELS)
-                    ev = lev.evaluate(current, jacobian=True)
-                except _TooFewPixels:
-                    continue  # too small at this scale: start finer
-            ev, it, reason = _lm(lev, ev, max_it, history, initial)
-            level_log.append({"scale": scale, "sigma_px": sigma, "iterations": it,
-                              "cost": ev.cost, "stop_reason": reason})
+                                 MIN_PIXELS, background, image_sigma)
+                    ev = None
+                if image_sigma > 0:
+                    steps = _fd_steps(current, lev.camera.fx)
+                    evaluate = partial(lev.evaluate_fd, steps=steps)
+                else:
+                    evaluate = partial(lev.evaluate, jacobian=True)
+                ev = evaluate(current) if ev is None else ev
+            except _TooFewPixels:
+                continue  # too small at this scale: start finer
+            ev, it, reason = _lm(evaluate, ev, max_it, history, current)
+            level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
+                              "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it
             current = ev.primitive
-            final = ev
-        if final.primitive is not initial and levels[-1][:2] != (1.0, 0.0):
+            final, final_is_reference = ev, lev is ref
+        if final is not start and not final_is_reference:
             final = ref.evaluate(final.primitive, jacobian=False)
-        elif levels[-1][:2] != (1.0, 0.0):
-            final = start
     refined = final.primitive
     if not np.all(np.isfinite(refined.to_params())) or not np.isfinite(final.cost):
         raise RefineError(f"the refinement of the {initial.kind} diverged")

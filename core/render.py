@@ -46,6 +46,7 @@ __all__ = [
     "primitive_step",
     "projector_jacobian",
     "render_virtual_view",
+    "shadowed_by",
     "trace_rays",
 ]
 
@@ -203,7 +204,7 @@ class Trace:
     the pattern pixel (0 where invalid), ``valid`` the validity mask, ``value``
     the pattern intensity and ``grad_u, grad_v`` its derivatives with respect to
     ``(u, v)`` (float32, 0 where invalid; ``None`` when traced without gradient);
-    ``bundle`` the rays.
+    ``bundle`` the rays; ``hit`` whether the ray meets the primitive at all (lit or not).
     """
 
     bundle: RayBundle
@@ -218,6 +219,7 @@ class Trace:
     value: np.ndarray
     grad_u: np.ndarray | None
     grad_v: np.ndarray | None
+    hit: np.ndarray
 
     @property
     def rays(self) -> np.ndarray:
@@ -240,9 +242,9 @@ class Trace:
 
 
 def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
-         center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """``(t, normals, lit)``: first hit along the rays (``t`` 0 on a miss) and whether the
-    surface there faces the projector centre ``center_p`` (camera frame)."""
+         center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+    """``(t, normals, hit, lit)``: first hit along the rays (``t`` 0 on a miss), whether there
+    is one, and whether the surface there faces the projector centre ``center_p``."""
     if isinstance(primitive, Plane):
         n, d = primitive.normal, primitive.distance_m
         s = b.rx * n[0]
@@ -253,9 +255,8 @@ def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
         t = d / s
         t[~hit] = 0.0
         # the face the camera sees is −n; it is lit when the projector is on the camera's side
-        if not n @ center_p < d:
-            hit[:] = False
-        return t, None, hit
+        lit = hit if n @ center_p < d else np.zeros_like(hit)
+        return t, None, hit, lit
     if isinstance(primitive, Sphere):
         c, rho = primitive.center_m, primitive.radius_m
         bb = b.rx * c[0]
@@ -274,14 +275,48 @@ def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
         x = b.rays * t[:, None]
         normals = (x - c) / rho
         lit = hit & (np.einsum("ij,ij->i", normals, center_p - x) > 0.0)
-        return t, normals, lit
-    t, normals = primitive.intersect(np.zeros(3), b.rays)
-    hit = np.isfinite(t)
-    t = np.where(hit, t, 0.0)
-    normals = np.nan_to_num(normals)
+        return t, normals, hit, lit
+    if isinstance(primitive, Cuboid):
+        return _hit_cuboid(primitive, b, center_p)
+    raise TypeError(f"cannot render a {type(primitive).__name__}")
+
+
+def _hit_cuboid(box: Cuboid, b: RayBundle,
+                center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Slab intersection of rays from the camera centre with a cuboid, component-wise."""
+    rot = box.rotation
+    h = box.half_extents
+    o = -(box.center_m @ rot)  # the camera centre in box coordinates
+    n_rays = len(b)
+    t_enter = np.full(n_rays, -np.inf)
+    t_exit = np.full(n_rays, np.inf)
+    face = np.zeros(n_rays, dtype=np.intp)
+    sign = np.zeros(n_rays)
+    for k in range(3):
+        dk = b.rx * rot[0, k] + b.ry * rot[1, k] + b.rz * rot[2, k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dk
+            t1 = (-h[k] - o[k]) * inv
+            t2 = (h[k] - o[k]) * inv
+        parallel = dk == 0.0
+        if parallel.any():  # a ray parallel to the slab: all or nothing
+            inside = abs(o[k]) <= h[k]
+            t1[parallel] = -np.inf if inside else np.inf
+            t2[parallel] = np.inf if inside else -np.inf
+        lo = np.minimum(t1, t2)
+        hi = np.maximum(t1, t2)
+        later = lo > t_enter
+        t_enter[later] = lo[later]
+        face[later] = k
+        sign[later] = -np.sign(dk[later])  # the face a ray enters faces against it
+        np.minimum(t_exit, hi, out=t_exit)
+    hit = (t_exit >= t_enter) & (t_enter > 1e-9)
+    t = np.where(hit, t_enter, 0.0)
+    normals = rot.T[face] * sign[:, None]
+    normals[~hit] = 0.0
     x = b.rays * t[:, None]
     lit = hit & (np.einsum("ij,ij->i", normals, center_p - x) > 0.0)
-    return t, normals, lit
+    return t, normals, hit, lit
 
 
 def trace_rays(
@@ -313,7 +348,7 @@ def trace_rays(
     else:
         b = RayBundle.make(rays, rot)
     tx, ty, tz = calibration.camera_to_projector.translation_m
-    t, normals, valid = _hit(primitive, b, calibration.projector_center_c)
+    t, normals, hit, valid = _hit(primitive, b, calibration.projector_center_c)
     xp = b.qx * t
     xp += tx
     yp = b.qy * t
@@ -337,7 +372,18 @@ def trace_rays(
     if gradient:
         gu[invalid] = 0.0
         gv[invalid] = 0.0
-    return Trace(b, t, xp, yp, zp, normals, u, v, valid, value, gu, gv)
+    return Trace(b, t, xp, yp, zp, normals, u, v, valid, value, gu, gv, hit)
+
+
+def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
+                center_p: np.ndarray) -> np.ndarray:
+    """Whether ``primitive`` blocks the segment from each point ``(N, 3)`` to the projector
+    centre ``center_p`` (camera frame): the projector shadow it casts. ``(N,)`` bool."""
+    points_c = np.asarray(points_c, dtype=np.float64).reshape(-1, 3)
+    if len(points_c) == 0:
+        return np.zeros(0, dtype=bool)
+    t, _ = primitive.intersect(points_c, center_p - points_c)
+    return (t > 1e-9) & (t < 1.0 - 1e-9)
 
 
 def render_virtual_view(
