@@ -8,7 +8,10 @@
 
 Without ``--init`` the initial estimate comes from the frame's depth image
 (``core.detect``, inside ``--mask`` where given): plane segmentation and a
-least-squares fit, sphere RANSAC, box on a floor. ``--json`` prints exactly
+least-squares fit, sphere RANSAC, box on a floor. For spheres and cuboids the
+background plane (the detector's, or with ``--init`` the largest plane of the
+depth outside the primitive) is rendered too, so that the silhouette counts
+(``fast`` only; ``paper`` renders the primitive alone). ``--json`` prints exactly
 ``RefineResult.to_json()`` on stdout; logs go to stderr. ``--overlay`` writes
 the IR image with the initial (blue) and refined (green) outline as a PNG.
 """
@@ -25,8 +28,9 @@ import numpy as np
 
 from core.detect import DetectionError, detect_primitive
 from core.overlay import BLUE, GREEN, draw_overlay
-from core.primitives import PRIMITIVE_KINDS, primitive_from_json
+from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, RefineResult, refine
+from core.render import render_virtual_view
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
 from slcapture.cli.cmd_detect import read_mask_png
@@ -68,8 +72,12 @@ def _read_init(path: str, kind: str):
         data = json.loads(p.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CliError(f"init {p}: not valid JSON ({exc})") from exc
-    if isinstance(data, dict) and "primitive" in data and isinstance(data["primitive"], dict):
-        data = data["primitive"]  # accept the output of `slcapture detect --json` as well
+    if isinstance(data, dict):
+        # accept the --json output of `slcapture detect` and `slcapture refine` as well
+        for key in ("detected", "refined"):
+            if isinstance(data.get(key), dict):
+                data = data[key]
+                break
     try:
         return primitive_from_json(data, kind=kind)
     except ValueError as exc:
@@ -85,6 +93,19 @@ def _finite_json(value):
     if isinstance(value, list | tuple):
         return [_finite_json(v) for v in value]
     return value
+
+
+def _background_plane(frame, cam, cal, initial) -> Plane | None:
+    """The largest plane of the depth image outside the primitive's silhouette (grown by
+    10 px): the wall behind a sphere or the floor under a box; None if there is none."""
+    _, seen = render_virtual_view(cal, initial)
+    grown = cv2.dilate(seen.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
+    depth_m = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
+    try:
+        return detect_primitive("plane", depth_m, cam, ~grown).primitive
+    except DetectionError as exc:
+        log.info("no background plane found (%s): refining the %s alone", exc, initial.kind)
+        return None
 
 
 def run(args) -> int:
@@ -122,8 +143,16 @@ def run(args) -> int:
                            f"{args.frame} ({exc}); give --init") from exc
         initial = det.primitive
         source = "depth detection"
+        background = det.extra.get("background_plane", det.extra.get("floor_plane"))
     log.info("initial %s from %s: %s", args.primitive, source, json.dumps(initial.to_json()))
-    result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method)
+    if args.init and initial.kind != "plane" and frame.depth is not None:
+        background = _background_plane(frame, cam, cal, initial)
+    elif args.init or initial.kind == "plane":
+        background = None
+    if background is not None:
+        log.info("background plane from depth: %s", json.dumps(background.to_json()))
+    result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method,
+                                  background=background)
     log.info("refined in %d iterations, %.3f s (%s); cost %.5f -> %.5f", result.iterations,
              result.elapsed_s, result.stop_reason, result.cost_initial, result.cost_final)
     if args.overlay:
