@@ -87,12 +87,17 @@ def wall_figures(units: list[int], sensor: str) -> None:
             frame = sim.render(0)
             inner = np.zeros(frame.camera.shape, bool)
             inner[40:-40, 40:-40] = True
+            valid = np.isfinite(frame.depth_m())[inner].mean()
+            if valid < 0.5:
+                lo, hi = sim.preset.range_m
+                print(f"  unit {unit} z {z:.1f} m: valid {valid:.3f} (outside the {lo}-{hi} m "
+                      "range: no depth)")
+                continue
             pts = _points(frame, inner)
             fit = Plane.fit(pts)
             rms = 1000 * np.sqrt(np.mean(fit.signed_distance(pts) ** 2))
             ang = np.degrees(np.arccos(min(1.0, fit.normal[2])))
             dev = sim.unit.deviations
-            valid = np.isfinite(frame.depth_m())[inner].mean()
             tilt = np.hypot(*dev["reference_tilt_deg"])
             print(f"  unit {unit} z {z:.1f} m: valid {valid:.3f}  rms {rms:4.2f} mm  normal "
                   f"{ang:4.2f} deg  distance {1000 * (fit.distance_m - z):+6.1f} mm   "

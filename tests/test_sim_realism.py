@@ -233,3 +233,58 @@ def test_kinect_preset_uses_its_range(simulate):
     d = frames[0].depth_m()
     assert np.isfinite(d[BORDER_PX:-BORDER_PX, BORDER_PX:-BORDER_PX]).mean() > 0.95
     assert abs(np.nanmedian(d) - 1.2) < 0.03
+
+
+def test_textured_board_plane_and_texture(simulate):
+    # tolerance: LSQ plane on the board's depth off by 0.05-2.5 deg and 0.5-25 mm
+    # (paper, six textured boards: 1.32 deg, 7.6 mm); the texture shows with the emitter off
+    frames, _, sim = simulate("textured_board")
+    board_mask = cv2.erode(sim.object_mask(0, "board").astype(np.uint8),
+                           np.ones((9, 9), np.uint8)) > 0
+    truth = sim.truth(0)[1]["primitive"]
+    d = frames[0].depth_m()
+    assert np.isfinite(d[board_mask]).mean() > 0.95
+    fit = Plane.fit(_points(frames[0], board_mask))
+    ang = np.degrees(np.arccos(min(1.0, abs(fit.normal @ truth.normal))))
+    assert 0.05 <= ang <= 2.5 and 0.0005 <= abs(fit.distance_m - truth.distance_m) <= 0.025
+    off = sim.render(0, emitter=False)
+    assert not off.emitter
+    wall_mask = sim.object_mask(0, "wall") & ~cv2.dilate(
+        sim.object_mask(0, "board").astype(np.uint8), np.ones((21, 21), np.uint8)).astype(bool)
+    # band-pass: texture scale, neither pixel noise nor the vignetting gradient
+    ir = off.ir.astype(np.float32)
+    band = cv2.GaussianBlur(ir, (0, 0), 2.0) - cv2.GaussianBlur(ir, (0, 0), 12.0)
+    assert band[board_mask].std() > 3 * band[wall_mask].std()
+
+
+def test_lens_distortion_is_rendered(tmp_path, fixtures_dir):
+    """A unit with Brown distortion: the checkerboard corners land where the distorted camera
+    model projects them (the renderer traces rays through the distorted model)."""
+    import json
+
+    from drivers.sim import Simulator, load_scene
+
+    doc = json.loads((fixtures_dir / "scenes" / "calibration_sequence.json").read_text())
+    doc["unit"] = {"seed": 5, "distortion": [-0.3, 0.1, 0.0, 0.0]}
+    doc["shots"] = doc["shots"][1:2]  # 0.9 m
+    path = tmp_path / "distorted.json"
+    path.write_text(json.dumps(doc))
+    sim = Simulator(load_scene(path))
+    off = sim.render(0)
+    assert not off.emitter and off.camera.distortion.model == "brown"
+    img8 = cv2.normalize(off.ir.astype(np.float32), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    found, corners = cv2.findChessboardCorners(img8, (8, 6))
+    assert found
+    board = sim.truth(0)[1]["board"]
+    rot, centre = np.array(board["rotation"]), np.array(board["center_m"])
+    g = np.array([[(i - 3.5) * 0.05, (j - 2.5) * 0.05, 0.0] for j in range(6) for i in range(8)])
+    pts = g @ rot.T + centre
+    dist = np.linalg.norm(corners.reshape(-1, 2)[:, None] - off.camera.project(pts)[None], axis=-1)
+    assert np.median(dist.min(axis=1)) < 1.0
+    # ... and not where the undistorted pinhole would
+    from core.camera import CameraModel
+
+    c = off.camera
+    pinhole = CameraModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
+    dist0 = np.linalg.norm(corners.reshape(-1, 2)[:, None] - pinhole.project(pts)[None], axis=-1)
+    assert np.max(dist0.min(axis=1)) > 2.0
