@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from core.camera import CameraModel
-from core.pointcloud import points_from_depth
+from core.pointcloud import cached_ray_image, points_from_depth
 from core.primitives import Cuboid, Plane, Sphere
 from core.ransac import fit_sphere, fixed_normal_plane, ransac_plane, ransac_sphere
 from core.segment import Segmentation, depth_noise_m, segment_planes
@@ -418,7 +418,14 @@ def detect_box(
     # length and width: minimum-area rectangle of the top's points in the top plane
     e1, e2 = _plane_basis(n)
     origin = top.centroid_m - (top.centroid_m @ n - d_top) * n
-    rect = _top_rectangle(points, top.mask, camera, origin, e1, e2)
+    # the top's pixels where their rays meet the fitted top plane: the in-plane positions
+    # then carry no per-pixel depth noise (the plane comes from thousands of points)
+    rays = cached_ray_image(camera)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hit = d_top / np.einsum("hwi,i->hw", rays, n)
+    on_plane = rays * t_hit[..., None]
+    depth_valid = np.isfinite(points[..., 2])  # before mask and ROI: where depth exists
+    rect = _top_rectangle(on_plane, top.mask, depth_valid, camera, origin, e1, e2)
     length, width, a_len, top_centre = rect
     if a_len[0] < 0:  # point the length axis to increasing u (camera x)
         a_len = -a_len
@@ -444,15 +451,29 @@ def detect_box(
     return Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
 
 
-def _top_rectangle(points, top_mask, camera: CameraModel, origin, e1, e2):
+def _outer_contour(mask: np.ndarray) -> np.ndarray:
+    """Pixels ``(K, 2)`` as ``(u, v)`` of the outer contour of ``mask``'s largest region."""
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL,
+                                   cv2.CHAIN_APPROX_NONE)
+    return max(contours, key=len)[:, 0, :]
+
+
+def _top_rectangle(points, top_mask, depth_valid, camera: CameraModel, origin, e1, e2,
+                   gap_px: int = 12):
     """Length, width, length axis (3,) and centre (3,) of the box top.
 
-    The orientation is that of ``cv2.minAreaRect`` of all the top's points in
-    the plane coordinates ``(e1, e2)`` about ``origin``. Each side is then
-    placed robustly: the outer contour pixels of the top's mask are assigned
-    to the nearest side and the side sits at their median coordinate plus
-    half a pixel footprint (contour pixel centres lie on average half a pixel
-    inside the true edge), so single stray points do not inflate the box.
+    ``points`` ``(H, W, 3)``: every pixel's ray meeting the top plane;
+    ``depth_valid`` ``(H, W)``: where the device measured depth at all. The
+    orientation is that of ``cv2.minAreaRect`` of the top's points in the plane
+    coordinates ``(e1, e2)`` about ``origin``. Each side is then placed from
+    the outer contour pixels of the top's mask assigned to it (medians, so
+    stray points do not move it): at the contour plus half a pixel footprint
+    (pixel centres lie on average half a pixel inside the region they sample)
+    plus half the *gap*, the median number of invalid-depth pixels met
+    stepping outwards from the contour pixels (at most ``gap_px``). Where the
+    depth stream gave up at the edge (block-matching windows straddling it,
+    the projector's shadow) the edge may lie anywhere in that gap; its middle
+    is the unbiased guess.
     """
     def to_plane(p):
         rel = p - origin
@@ -462,40 +483,47 @@ def _top_rectangle(points, top_mask, camera: CameraModel, origin, e1, e2):
     # cv2.minAreaRect wants float32 points (N, 2)
     (rcx, rcy), (rw, rh), angle_deg = cv2.minAreaRect(top_xy.astype(np.float32))
     ang = np.deg2rad(angle_deg)
-    ax = np.array([np.cos(ang), np.sin(ang)])  # rect's first side, in (e1, e2)
-    ay = np.array([-np.sin(ang), np.cos(ang)])
+    axes2 = (np.array([np.cos(ang), np.sin(ang)]), np.array([-np.sin(ang), np.cos(ang)]))
     centre = np.array([rcx, rcy], dtype=np.float64)
-
-    contours, _ = cv2.findContours(top_mask.astype(np.uint8), cv2.RETR_EXTERNAL,
-                                   cv2.CHAIN_APPROX_NONE)
-    contour = max(contours, key=len)[:, 0, :]  # (K, 2) as (u, v)
-    cpts = points[contour[:, 1], contour[:, 0]]
-    cpts = cpts[np.all(np.isfinite(cpts), axis=1)]
-    cxy = to_plane(cpts) - centre
-    cu, cv_ = cxy @ ax, cxy @ ay
     half = np.array([max(rw, 1e-6), max(rh, 1e-6)]) / 2.0
-    along_x = np.abs(cu) / half[0] >= np.abs(cv_) / half[1]
 
-    # pixel footprint on the plane along each rect axis, at the rect centre
+    contour = _outer_contour(top_mask)
+    xy = to_plane(points[contour[:, 1], contour[:, 0]])
+    ok = np.all(np.isfinite(xy), axis=1)
+    contour, xy = contour[ok], xy[ok] - centre
+    coords = np.stack([xy @ axes2[0], xy @ axes2[1]], axis=1)
+    along = np.where(np.abs(coords[:, 0]) / half[0] >= np.abs(coords[:, 1]) / half[1], 0, 1)
+
     c3 = origin + centre[0] * e1 + centre[1] * e2
+    c_px = camera.project(c3)
+    h_img, w_img = top_mask.shape
+    steps = np.arange(1, gap_px + 1)
     eps = 1e-3
-    foot = []
-    for a2 in (ax, ay):
-        a3 = a2[0] * e1 + a2[1] * e2
-        duv = camera.project(np.stack([c3, c3 + eps * a3]))
-        foot.append(eps / max(float(np.linalg.norm(duv[1] - duv[0])), 1e-12))
-    sides = []
-    for coord, sel, fallback, fp in ((cu, along_x, half[0], foot[0]),
-                                     (cv_, ~along_x, half[1], foot[1])):
-        hi = coord[sel & (coord > 0)]
-        lo = coord[sel & (coord < 0)]
-        top_edge = float(np.median(hi)) + fp / 2 if len(hi) >= 3 else fallback
-        bot_edge = float(np.median(lo)) - fp / 2 if len(lo) >= 3 else -fallback
-        sides.append((bot_edge, top_edge))
-    ext = [sides[0][1] - sides[0][0], sides[1][1] - sides[1][0]]
-    mid = centre + ax * (sides[0][0] + sides[0][1]) / 2 + ay * (sides[1][0] + sides[1][1]) / 2
+    offsets = []  # per axis: (negative side, positive side) offsets from the rect centre
+    for axis in range(2):
+        a3 = axes2[axis][0] * e1 + axes2[axis][1] * e2
+        duv = camera.project(c3 + eps * a3) - c_px
+        foot = eps / max(float(np.linalg.norm(duv)), 1e-12)  # metres per pixel along a3
+        dir_px = duv / max(float(np.linalg.norm(duv)), 1e-12)
+        pos_neg = []
+        for sign in (1.0, -1.0):
+            sel = (along == axis) & (sign * coords[:, axis] > 0)
+            if sel.sum() < 3:
+                pos_neg.append(half[axis])
+                continue
+            # invalid pixels met stepping outwards (image direction of the side's normal)
+            walk = contour[sel, None, :] + sign * steps[None, :, None] * dir_px
+            wu = np.clip(np.round(walk[..., 0]).astype(int), 0, w_img - 1)
+            wv = np.clip(np.round(walk[..., 1]).astype(int), 0, h_img - 1)
+            gap = np.cumprod(~depth_valid[wv, wu], axis=1).sum(axis=1)
+            edge = float(np.median(sign * coords[sel, axis]))
+            pos_neg.append(edge + foot * (0.5 + float(np.median(gap)) / 2.0))
+        offsets.append((-pos_neg[1], pos_neg[0]))
+    ext = [offsets[0][1] - offsets[0][0], offsets[1][1] - offsets[1][0]]
+    mid = (centre + axes2[0] * (offsets[0][0] + offsets[0][1]) / 2
+           + axes2[1] * (offsets[1][0] + offsets[1][1]) / 2)
     centre3 = origin + mid[0] * e1 + mid[1] * e2
-    axes3 = [ax[0] * e1 + ax[1] * e2, ay[0] * e1 + ay[1] * e2]
+    axes3 = [v[0] * e1 + v[1] * e2 for v in axes2]
     i_len = 0 if ext[0] >= ext[1] else 1
     return float(ext[i_len]), float(ext[1 - i_len]), axes3[i_len], centre3
 

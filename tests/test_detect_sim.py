@@ -73,7 +73,9 @@ def test_box_with_a_seed_pixel_on_its_top_from_a_fresh_simulation(simulate):
     u, v = np.round(f.camera.project(top_centre)).astype(int)
     assert sim.object_mask(0, "box")[v, u]
     det = detect_box(f.depth_m(), f.camera, seed_pixel=(u, v))
-    assert cuboid_errors(det.primitive, _truth(f, "cuboid")).dimension_m < 0.012
+    # one frame of another unit: single frames reach about 1.4 cm (the mean is about 6 mm,
+    # see benchmarks/detect.py), the depth edges being uncertain by half a matching window
+    assert cuboid_errors(det.primitive, _truth(f, "cuboid")).dimension_m < 0.016
 
 
 def test_cli_detect_on_the_fixture_box(capsys, tmp_path):

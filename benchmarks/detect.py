@@ -1,0 +1,250 @@
+"""Benchmark of detection on simulated frames: success rates, errors against ground truth, times.
+
+    .venv/bin/python benchmarks/detect.py [--quick] [--shots N] [--units 7,11] [--seed S]
+
+For each simulated unit (``--units``: unit seeds, i.e. different factory
+calibration errors) it simulates ``--shots`` poses of each scene type with
+the simulator (``drivers.sim``):
+
+- walls: a white wall at 0.7–1.8 m, tilted up to ±20° about x and y;
+- spheres: r = 10.5 cm at 0.75–1.3 m, up to ±12 % of the distance off-axis,
+  0.3–0.6 m before a wall;
+- boxes: 32.4 × 26.4 × 10 cm on a floor 0.75–0.95 m below a camera pitched
+  down 40–50°, any yaw, shifted up to 8 cm on the floor;
+
+and runs ``detect_plane`` / ``detect_sphere`` / ``detect_box`` on the device
+depth of each emitter-on frame. Per scene type it prints the number of
+frames, the success rate (the detector returned a primitive with no gross
+error: plane < 5° and < 5 cm, sphere radius < 1 cm and centre < 3 cm, box
+dimensions < 5 cm and centre < 5 cm), the share within the issue's figures
+(planes ≤ 1° and ≤ 1 cm, spheres ≤ 1 mm in radius, boxes ≤ 1 cm in the sum
+of dimension errors), mean ± std of the errors, and median / max times.
+
+Baseline in the same run (the ratio column): the least-squares fit of the
+device depth inside the object's TRUE pixels eroded by 5 px (planes,
+spheres) — the best a depth-based initialisation can do with perfect
+segmentation; a ratio near 1 means detection loses nothing to it. The
+segmentation time of a full VGA frame and its ratio to one least-squares
+plane fit of all valid points are printed too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from core.detect import DetectionError, detect_box, detect_plane, detect_sphere
+from core.metrics import cuboid_errors, plane_errors, sphere_errors
+from core.pointcloud import points_from_depth
+from core.primitives import Plane
+from core.ransac import fit_sphere
+from core.segment import segment_planes
+from core.transforms import rotvec_to_matrix
+from drivers.sim import Simulator, parse_scene
+
+
+def _scene(name: str, unit: int, objects: list[dict], shots: list[dict]) -> dict:
+    return {"format": "slcapture.scene/1", "name": name, "sensor": "astra",
+            "unit": {"seed": unit}, "objects": objects, "shots": shots}
+
+
+def wall_scene(unit: int, n: int, rng) -> dict:
+    shots = []
+    for d in np.linspace(0.7, 1.8, n):
+        t = np.deg2rad(rng.uniform(-20, 20, 2))
+        normal = rotvec_to_matrix([t[0], t[1], 0.0]) @ [0.0, 0.0, 1.0]
+        shots.append({"object": "wall", "normal": normal.tolist(), "distance_m": float(d)})
+    return _scene("bench_walls", unit, [
+        {"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": 1.0,
+         "material": {"albedo": 0.9}}], shots)
+
+
+def sphere_scenes(unit: int, n: int, rng) -> list[dict]:
+    """One scene per sphere pose (shots move only planes and boards)."""
+    out = []
+    for k, z in enumerate(np.linspace(0.75, 1.3, n)):
+        c = [float(rng.uniform(-0.12, 0.12) * z), float(rng.uniform(-0.1, 0.1) * z), float(z)]
+        out.append({"format": "slcapture.scene/1", "name": f"bench_sphere_{k}",
+                    "sensor": "astra", "unit": {"seed": unit}, "objects": [
+                        {"name": "wall", "type": "plane", "normal": [0, 0, 1],
+                         "distance_m": float(z + rng.uniform(0.3, 0.6)),
+                         "material": {"albedo": 0.8}},
+                        {"name": "ball", "type": "sphere", "center_m": c, "radius_m": 0.105,
+                         "material": {"albedo": 0.9}}]})
+    return out
+
+
+def box_scenes(unit: int, n: int, rng) -> list[dict]:
+    """One scene per floor pose (the floor and the box move together)."""
+    size = np.array([0.324, 0.264, 0.10])
+    out = []
+    for k in range(n):
+        pitch = np.deg2rad(rng.uniform(40, 50))
+        normal = np.array([0.0, np.sin(pitch), np.cos(pitch)])  # floor, away from the camera
+        d = float(rng.uniform(0.75, 0.95))
+        up = -normal
+        e1 = np.array([1.0, 0.0, 0.0])
+        e2 = np.cross(up, e1)
+        yaw = rng.uniform(-np.pi / 2, np.pi / 2)
+        a1 = np.cos(yaw) * e1 + np.sin(yaw) * e2
+        a2 = np.cross(up, a1)
+        shift = rng.uniform(-0.08, 0.08, 2)
+        foot = np.array([0.0, 0.0, d / normal[2]]) + shift[0] * e1 + shift[1] * e2
+        out.append({"format": "slcapture.scene/1", "name": f"bench_box_{k}", "sensor": "astra",
+                    "unit": {"seed": unit}, "objects": [
+                        {"name": "floor", "type": "plane", "normal": normal.tolist(),
+                         "distance_m": d, "material": {"albedo": 0.55}},
+                        {"name": "box", "type": "box", "center_m": (foot + up * 0.05).tolist(),
+                         "rotation": np.stack([a1, a2, up], axis=1).tolist(),
+                         "size_m": size.tolist(), "material": {"albedo": 0.8}}]})
+    return out
+
+
+def _frames(sim: Simulator):
+    if sim.scene.shots:
+        return [2 * k + 1 for k in range(len(sim.scene.shots))]  # the emitter-on frames
+    return [0]
+
+
+def _truth(sim: Simulator, index: int, kind: str) -> tuple[int, dict]:
+    """Index (into ``sim.truth``, as in ``sim.labels``) and truth of the object of ``kind``."""
+    return next((i, t) for i, t in enumerate(sim.truth(index)) if t["kind"] == kind)
+
+
+def _eroded(mask: np.ndarray, px: int) -> np.ndarray:
+    return cv2.erode(mask.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
+
+
+class Stats:
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.n = 0
+        self.ok = 0
+        self.within = 0
+        self.e1: list[float] = []
+        self.e2: list[float] = []
+        self.base1: list[float] = []
+        self.times: list[float] = []
+
+    def add(self, e1, e2, gross_ok: bool, within: bool, elapsed: float, base1=None) -> None:
+        self.n += 1
+        self.times.append(elapsed)
+        if e1 is None:
+            return
+        self.ok += gross_ok
+        self.within += within
+        if gross_ok:
+            self.e1.append(e1)
+            self.e2.append(e2)
+            if base1 is not None:
+                self.base1.append(base1)
+
+
+def _ms(s: list[float]) -> str:
+    return f"{statistics.mean(s):.2f} ± {statistics.pstdev(s):.2f}" if s else "-"
+
+
+def run(units: list[int], shots: int, seed: int) -> dict[str, Stats]:
+    rng = np.random.default_rng(seed)
+    stats = {k: Stats(k) for k in ("plane", "sphere", "cuboid")}
+    seg_times, lsq_times = [], []
+    t_start = time.perf_counter()
+    for unit in units:
+        sims = [("plane", Simulator(parse_scene(wall_scene(unit, shots, rng), "walls"), seed))]
+        sims += [("sphere", Simulator(parse_scene(doc, doc["name"]), seed))
+                 for doc in sphere_scenes(unit, shots, rng)]
+        sims += [("cuboid", Simulator(parse_scene(doc, doc["name"]), seed))
+                 for doc in box_scenes(unit, shots, rng)]
+        for kind, sim in sims:
+            for index in _frames(sim):
+                frame = sim.render(index)
+                depth, cam = frame.depth_m(), frame.camera
+                label, truth = _truth(sim, index, kind)
+                points, valid = points_from_depth(depth, cam)
+                true_px = _eroded(sim.labels(index) == label, 5) & valid
+                t0 = time.perf_counter()
+                try:
+                    if kind == "plane":
+                        det = detect_plane(depth, cam)
+                    elif kind == "sphere":
+                        det = detect_sphere(depth, cam)
+                    else:
+                        det = detect_box(depth, cam)
+                except DetectionError as exc:
+                    stats[kind].add(None, None, False, False, time.perf_counter() - t0)
+                    print(f"  unit {unit} {sim.scene.name} frame {index}: {exc}", file=sys.stderr)
+                    continue
+                elapsed = time.perf_counter() - t0
+                est, tr = det.primitive, truth["primitive"]
+                if kind == "plane":
+                    ang, dist = plane_errors(est, tr)
+                    base = plane_errors(Plane.fit(points[true_px]), tr).angle_deg
+                    stats[kind].add(ang, dist * 1000, ang < 5 and dist < 0.05,
+                                    ang <= 1.0 and dist <= 0.01, elapsed, base)
+                    t1 = time.perf_counter()
+                    segment_planes(points, valid)
+                    seg_times.append(time.perf_counter() - t1)
+                    t1 = time.perf_counter()
+                    Plane.fit(points[valid])
+                    lsq_times.append(time.perf_counter() - t1)
+                elif kind == "sphere":
+                    e = sphere_errors(est, tr)
+                    base = sphere_errors(fit_sphere(points[true_px]), tr).radius_m * 1000
+                    stats[kind].add(e.radius_m * 1000, e.center_m * 1000,
+                                    e.radius_m < 0.01 and e.center_m < 0.03,
+                                    e.radius_m <= 0.001, elapsed, base)
+                else:
+                    e = cuboid_errors(est, tr)
+                    stats[kind].add(e.dimension_m * 1000, e.center_m * 1000,
+                                    e.dimension_m < 0.05 and e.center_m < 0.05,
+                                    e.dimension_m <= 0.01, elapsed)
+    wall_s = time.perf_counter() - t_start
+    names = {"plane": ("walls", "normal [deg]", "distance [mm]"),
+             "sphere": ("spheres", "radius [mm]", "centre [mm]"),
+             "cuboid": ("boxes", "dims sum [mm]", "centre [mm]")}
+    print(f"# detection on {sum(s.n for s in stats.values())} simulated frames, "
+          f"units {units}, seed {seed} ({wall_s:.0f} s)")
+    print(f"{'scene':8} {'n':>3} {'success':>8} {'in fig.':>8}  {'error 1':>24}  "
+          f"{'error 2':>22}  {'vs true-mask LSQ':>16}  {'time med/max [ms]':>18}")
+    for kind, s in stats.items():
+        label, m1, m2 = names[kind]
+        ratio = (f"{statistics.mean(s.e1) / statistics.mean(s.base1):.2f}x"
+                 if s.base1 and statistics.mean(s.base1) > 0 else "-")
+        times = (f"{1000 * statistics.median(s.times):.0f} / {1000 * max(s.times):.0f}"
+                 if s.times else "-")
+        print(f"{label:8} {s.n:>3} {100 * s.ok / max(s.n, 1):>7.0f}% "
+              f"{100 * s.within / max(s.n, 1):>7.0f}%  {m1 + ' ' + _ms(s.e1):>24}  "
+              f"{m2 + ' ' + _ms(s.e2):>22}  {ratio:>16}  {times:>18}")
+    if seg_times:
+        seg, lsq = statistics.median(seg_times), statistics.median(lsq_times)
+        print(f"segmentation of a VGA frame: median {1000 * seg:.0f} ms, max "
+              f"{1000 * max(seg_times):.0f} ms ({seg / lsq:.1f}x one least-squares plane fit "
+              f"of all valid points, {1000 * lsq:.0f} ms)")
+    return stats
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="one unit, 2 shots per scene type")
+    p.add_argument("--shots", type=int, default=4, help="poses per scene type and unit")
+    p.add_argument("--units", default="7,11", help="comma-separated unit seeds")
+    p.add_argument("--seed", type=int, default=0, help="noise and pose seed")
+    args = p.parse_args(argv)
+    units = [int(u) for u in args.units.split(",")]
+    shots = args.shots
+    if args.quick:
+        units, shots = units[:1], 2
+    run(units, shots, args.seed)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
