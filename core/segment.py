@@ -317,51 +317,56 @@ def _assign_pixels(points, valid, cell_labels, cell_px, g_normal, g_d, tol_fn):
     """Per-pixel segment label (H, W), −1 for none.
 
     Pixels of a cell whose 5×5 cell neighbourhood is one segment are tested
-    against that plane only; the others against every segment around them.
+    against that plane only (cell by cell, without gathers); the others
+    against every segment of the cells around them, segment by segment.
     """
     h, w = valid.shape
     rows, cols = cell_labels.shape
+    k = len(g_d)
     padded = np.pad(cell_labels, _REACH, constant_values=-1)
-    # the candidate labels of every cell, (rows*cols, 9)
-    offsets = sorted(((dy, dx) for dy in range(-_REACH, _REACH + 1)
-                      for dx in range(-_REACH, _REACH + 1)), key=lambda o: abs(o[0]) + abs(o[1]))
+    # the candidate labels of every cell, (rows * cols, (2 * _REACH + 1)²)
     cand = np.stack([padded[_REACH + dy: _REACH + dy + rows, _REACH + dx: _REACH + dx + cols]
-                     .ravel() for dy, dx in offsets], axis=1)
-    uniform = np.all(cand == cand[:, :1], axis=1) & (cand[:, 0] >= 0)
-    anyseg = np.any(cand >= 0, axis=1)
+                     .ravel() for dy in range(-_REACH, _REACH + 1)
+                     for dx in range(-_REACH, _REACH + 1)], axis=1)
+    own = cell_labels.ravel()
+    uniform = np.all(cand == own[:, None], axis=1) & (own >= 0)
+    out = np.full((h, w), -1, dtype=np.int64)
+
+    # interior cells: one plane per cell, computed on the (rows, cell, cols, cell) view
+    hc, wc = rows * cell_px, cols * cell_px
+    lab_c = np.where(uniform, own, 0).reshape(rows, cols)
+    p5 = np.where(valid[..., None], points, 0.0)[:hc, :wc].reshape(rows, cell_px, cols, cell_px, 3)
+    n_c = g_normal[lab_c]
+    dist5 = np.abs(np.einsum("aibjk,abk->aibj", p5, n_c) - g_d[lab_c][:, None, :, None])
+    ok5 = (valid[:hc, :wc].reshape(rows, cell_px, cols, cell_px)
+           & uniform.reshape(rows, 1, cols, 1) & (dist5 < tol_fn(p5[..., 2])))
+    out[:hc, :wc] = np.where(ok5, lab_c[:, None, :, None], -1).reshape(hc, wc)
+
+    # boundary cells (and the margins right and below the last full cells)
     cv = np.minimum(np.arange(h) // cell_px, rows - 1)
     cu = np.minimum(np.arange(w) // cell_px, cols - 1)
-    cellpix = (cv[:, None] * cols + cu[None, :]).ravel()
-    vflat = valid.ravel()
-    pts = points.reshape(-1, 3)
-    out = np.full(h * w, -1, dtype=np.int64)
-
-    iu = np.flatnonzero(vflat & uniform[cellpix])
-    if len(iu):
-        lab = cand[cellpix[iu], 0]
-        p = pts[iu]
-        dist = np.abs(np.einsum("ij,ij->i", p, g_normal[lab]) - g_d[lab])
-        ok = dist < tol_fn(p[:, 2])
-        out[iu[ok]] = lab[ok]
-
-    ib = np.flatnonzero(vflat & ~uniform[cellpix] & anyseg[cellpix])
-    if len(ib):
-        p = pts[ib]
+    cellpix = cv[:, None] * cols + cu[None, :]
+    interior = np.zeros((h, w), dtype=bool)
+    interior[:hc, :wc] = True
+    member = np.zeros((rows * cols, k + 1), dtype=bool)
+    np.put_along_axis(member, np.where(cand >= 0, cand, k), True, axis=1)
+    member = member[:, :k]
+    boundary = valid & ~(interior & uniform[cellpix]) & member.any(axis=1)[cellpix]
+    vb, ub = np.nonzero(boundary)
+    if len(vb):
+        p = points[vb, ub]
         tol = tol_fn(p[:, 2])
-        best = np.full(len(ib), np.inf)
-        lab_b = np.full(len(ib), -1, dtype=np.int64)
-        nrm = np.vstack([g_normal, np.zeros((1, 3))])
-        dd = np.concatenate([g_d, [np.inf]])
-        cells_b = cellpix[ib]
-        for k in range(cand.shape[1]):
-            c = cand[cells_b, k]
-            idx = np.where(c >= 0, c, len(g_d))
-            dist = np.abs(np.einsum("ij,ij->i", p, nrm[idx]) - dd[idx])
-            better = (dist < best) & (dist < tol)
-            best = np.where(better, dist, best)
-            lab_b = np.where(better, idx, lab_b)
-        out[ib] = lab_b
-    return out.reshape(h, w)
+        cells_b = cellpix[vb, ub]
+        best = np.full(len(vb), np.inf)
+        lab_b = np.full(len(vb), -1, dtype=np.int64)
+        for seg in np.flatnonzero(member[np.unique(cells_b)].any(axis=0)):
+            sel = np.flatnonzero(member[cells_b, seg])
+            dist = np.abs(p[sel] @ g_normal[seg] - g_d[seg])
+            better = (dist < best[sel]) & (dist < tol[sel])
+            best[sel[better]] = dist[better]
+            lab_b[sel[better]] = seg
+        out[vb, ub] = lab_b
+    return out
 
 
 def _finish(points, pix_labels, k, min_support) -> Segmentation:
