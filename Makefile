@@ -15,7 +15,10 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/python -m slcapture.demo
 
-# the REST service and workbench page on http://127.0.0.1:8000 (a simulated Astra by default)
+# the REST service and workbench page on http://127.0.0.1:8000: a simulated station (box on a
+# floor) and a simulated workbench (checkerboard poses); SERVE_ARGS replaces them
+SERVE_ARGS ?= --device 'sim://astra?scene=box_on_floor' \
+              --device 'sim://astra?scene=calibration_sequence'
 serve: $(STAMP)
 	$(BIN)/python -m slcapture serve $(SERVE_ARGS)
 

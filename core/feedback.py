@@ -10,6 +10,9 @@
 - ``canonical_box(cuboid)``: a box in the dimensioning convention
   (``size_m = (l, w, h)`` with ``l ≥ w``, the third axis the height).
 - ``floor_change(tared, now)``: how far a floor plane moved since the tare.
+- ``plane_depth_disagreement(plane, depth_m, camera, pixels)``: how far a
+  plane (e.g. a board's, from its corners) lies from the measured depth at
+  some pixels — a check against a wrong board pose.
 
 Frames: camera frame (DESIGN.md); planes ``n · x = d`` with ``d > 0``.
 """
@@ -20,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from core.camera import CameraModel
 from core.primitives import Cuboid, Plane
 
 __all__ = [
@@ -27,6 +31,7 @@ __all__ = [
     "Coverage",
     "canonical_box",
     "floor_change",
+    "plane_depth_disagreement",
     "plane_figures",
     "shot_coverage",
 ]
@@ -137,3 +142,27 @@ def floor_change(tared: Plane, now: Plane) -> tuple[float, float]:
     d_tared, _ = plane_figures(tared)
     d_now, _ = plane_figures(now)
     return angle, d_now - d_tared
+
+
+def plane_depth_disagreement(plane: Plane, depth_m: np.ndarray, camera: CameraModel,
+                             pixels: np.ndarray, quantile: float = 0.9) -> float:
+    """The ``quantile`` of ``|z_depth − z_plane|`` (metres) over ``pixels`` ``(N, 2)``.
+
+    ``z_plane`` is the depth (camera z) where each pixel's ray meets the plane;
+    ``depth_m`` ``(H, W)`` is metres with NaN or 0 invalid; pixels are rounded
+    to the nearest. NaN when no pixel has both a valid depth and a hit.
+    """
+    px = np.rint(np.asarray(pixels, dtype=np.float64).reshape(-1, 2)).astype(int)
+    h, w = camera.shape
+    inside = (px[:, 0] >= 0) & (px[:, 0] < w) & (px[:, 1] >= 0) & (px[:, 1] < h)
+    px = px[inside]
+    if len(px) == 0:
+        return float("nan")
+    rays = camera.unproject(px.astype(np.float64))
+    t, _ = plane.intersect(np.zeros(3), rays)
+    z_plane = t * rays[:, 2]
+    z = np.asarray(depth_m, dtype=np.float64)[px[:, 1], px[:, 0]]
+    ok = np.isfinite(z) & (z > 0) & np.isfinite(z_plane)
+    if not ok.any():
+        return float("nan")
+    return float(np.quantile(np.abs(z[ok] - z_plane[ok]), quantile))

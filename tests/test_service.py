@@ -256,6 +256,24 @@ def test_grabber_latest_wins_and_stop_reasons():
         Grabber(FakeCamera(), rate_hz=0)
 
 
+def test_grabber_reads_on_demand_only():
+    g = Grabber(FakeCamera(), idle_after_s=0.3)
+    g.start()
+    try:
+        time.sleep(0.3)
+        assert g.idle and g.report().frames == 0  # nobody asked: nothing read
+        f = g.wait_frame(timeout_s=3)
+        assert f.sequence == 0 and not g.idle
+        time.sleep(0.8)  # idle again after 0.3 s without readers
+        n = g.report().frames
+        time.sleep(0.3)
+        assert g.idle and g.report().frames == n
+    finally:
+        assert g.stop(2.0).reason == "stopped"
+    with pytest.raises(ValueError, match="idle_after_s"):
+        Grabber(FakeCamera(), idle_after_s=0)
+
+
 def test_grabber_wait_times_out():
     from drivers.base import StreamTimeout
 

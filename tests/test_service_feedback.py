@@ -68,3 +68,22 @@ def test_floor_change():
     angle, dist = floor_change(tared, moved)
     assert angle == pytest.approx(a)
     assert dist == pytest.approx(1.05 / moved.normal[2] - 1.0 / 0.8)
+
+
+def test_plane_depth_disagreement_analytic():
+    from core.camera import CameraModel
+    from core.feedback import plane_depth_disagreement
+
+    cam = CameraModel(64, 48, 60.0, 60.0, 31.5, 23.5)
+    plane = Plane([0, 0, 1], 1.0)
+    px = np.array([[10.0, 10.0], [30.0, 20.0], [50.2, 40.4]])
+    depth = np.full((48, 64), 1.0)
+    assert plane_depth_disagreement(plane, depth, cam, px) == pytest.approx(0.0)
+    assert plane_depth_disagreement(plane, depth + 0.05, cam, px) == pytest.approx(0.05)
+    tilted = Plane([0, np.sin(0.3), np.cos(0.3)], np.cos(0.3))  # through (0, 0, 1)
+    rays = cam.unproject(np.rint(px))
+    z = (tilted.distance_m / (rays @ tilted.normal)) * rays[:, 2]
+    assert plane_depth_disagreement(tilted, depth, cam, px, 0.5) == pytest.approx(
+        np.median(np.abs(1.0 - z)))
+    assert np.isnan(plane_depth_disagreement(plane, np.full((48, 64), np.nan), cam, px))
+    assert np.isnan(plane_depth_disagreement(plane, depth, cam, np.array([[100.0, 5.0]])))

@@ -263,3 +263,36 @@ def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
         if key != "elapsed_s":
             assert api[key] == cli[key], key
 
+
+
+def test_shot_refused_when_the_pose_changes(tmp_path, fixtures_dir):
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    off0, on1 = rec.load_frame(0), rec.load_frame(3)  # the board of pose 0, the dots of pose 1
+    devices = DeviceManager.from_cameras({"bench": ShotCamera([off0, on1])})
+    settings = Settings(data_dir=tmp_path / "data", open_devices=False, frame_timeout_s=0.3)
+    with TestClient(create_app(settings, devices=devices)) as c:
+        sid = c.post("/v1/calibration-sessions", json={
+            "device_id": "bench", "checkerboard": {"cols": 8, "rows": 6, "square_m": 0.05}}
+        ).json()["id"]
+        r = c.post(f"/v1/calibration-sessions/{sid}/shots")
+        assert r.status_code == 409 and r.json()["error"]["code"] == "pose_changed"
+    devices.close()
+
+
+def test_shot_refused_when_the_board_disagrees_with_depth(tmp_path, fixtures_dir):
+    from dataclasses import replace
+
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    off, on = rec.load_frame(0), rec.load_frame(1)
+    far = replace(on, depth=np.where(on.depth > 0, on.depth + 60, 0).astype(np.uint16))  # +6 cm
+    devices = DeviceManager.from_cameras({"bench": ShotCamera([off, far])})
+    with _client(tmp_path, devices) as c:
+        sid = c.post("/v1/calibration-sessions", json={
+            "device_id": "bench", "checkerboard": {"cols": 8, "rows": 6, "square_m": 0.05}}
+        ).json()["id"]
+        r = c.post(f"/v1/calibration-sessions/{sid}/shots")
+        assert r.status_code == 200 and r.json()["accepted"] is False
+        fb = r.json()["feedback"]
+        assert fb["depth_disagreement_m"] == pytest.approx(0.06, abs=0.015)
+        assert "disagrees with the depth" in fb["next"]
+    devices.close()

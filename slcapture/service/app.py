@@ -59,6 +59,10 @@ class Services:
             self.devices = DeviceManager.open(self.settings.devices,
                                               rate_hz=self.settings.grab_rate_hz,
                                               idle_after_s=self.settings.grab_idle_s)
+        if self.settings.sim_calibration:
+            from slcapture.service.workflows import register_simulator_calibrations
+
+            register_simulator_calibrations(self)
 
     def close(self) -> None:
         self.jobs.stop()

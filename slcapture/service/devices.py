@@ -50,14 +50,17 @@ class DeviceHandle:
                            f"device {self.id} ({self.uri}) is not available: {self.error}")
         return self.camera, self.grabber
 
-    def capture(self, *, emitter: bool | None = None, timeout_s: float = 5.0) -> Frame:
-        """A frame taken after this call began (with the emitter switched first if asked)."""
+    def capture(self, *, emitter: bool | None = None, accept=None,
+                timeout_s: float = 5.0) -> Frame:
+        """A frame taken after this call began (with the emitter switched first if asked);
+        ``accept(frame) -> bool`` may refuse frames (see ``Grabber.wait_frame``)."""
         camera, grabber = self.require()
         with self.lock:
             if emitter is not None and camera.emitter != emitter:
                 camera.set_emitter(emitter)
             t0 = time.monotonic_ns()
-            return grabber.wait_frame(newer_than_ns=t0, emitter=emitter, timeout_s=timeout_s)
+            return grabber.wait_frame(newer_than_ns=t0, emitter=emitter, accept=accept,
+                                      timeout_s=timeout_s)
 
 
 class DeviceManager:

@@ -19,6 +19,7 @@ import logging
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from drivers.base import Camera, CaptureError, EndOfStream, Frame, StreamTimeout
@@ -54,7 +55,9 @@ class Grabber:
         if rate_hz is not None and rate_hz <= 0:
             raise ValueError(f"rate_hz must be positive, got {rate_hz}")
         self.camera = camera
-        self._buffer: deque[Frame] = deque(maxlen=buffer_size)
+        # (frame, host monotonic ns when its read began): a setting changed before a read began
+        # (the emitter) holds for that frame, one changed during the read may not
+        self._buffer: deque[tuple[Frame, int]] = deque(maxlen=buffer_size)
         self._cond = threading.Condition()
         self._stop = threading.Event()
         if idle_after_s is not None and idle_after_s <= 0:
@@ -87,32 +90,36 @@ class Grabber:
 
     def touch(self) -> None:
         """Note that a reader wants frames (wakes an idle thread)."""
-        self._last_demand = -float("inf")  # on demand: idle until the first reader
+        self._last_demand = time.monotonic()
         self._demand.set()
 
     def latest(self) -> Frame | None:
         self.touch()
         with self._cond:
-            return self._buffer[-1] if self._buffer else None
+            return self._buffer[-1][0] if self._buffer else None
 
     def wait_frame(self, *, newer_than_ns: int | None = None, emitter: bool | None = None,
+                   accept: Callable[[Frame], bool] | None = None,
                    timeout_s: float = 5.0) -> Frame:
-        """The newest frame received after ``newer_than_ns`` (host monotonic), with that emitter.
+        """The newest frame whose read began after ``newer_than_ns`` (host monotonic), with that
+        emitter state.
 
-        Raises ``StreamTimeout`` after ``timeout_s``, or ``CaptureError`` at once
-        when the thread has ended and no buffered frame fits.
+        ``accept`` may refuse frames further. Raises ``StreamTimeout`` after
+        ``timeout_s``, or ``CaptureError`` at once when the thread has ended and
+        no buffered frame fits.
         """
         self.touch()
         deadline = time.monotonic() + timeout_s
 
-        def fits(f: Frame) -> bool:
-            return ((newer_than_ns is None or f.host_monotonic_ns > newer_than_ns)
-                    and (emitter is None or f.emitter == emitter))
+        def fits(f: Frame, began_ns: int) -> bool:
+            return ((newer_than_ns is None or began_ns > newer_than_ns)
+                    and (emitter is None or f.emitter == emitter)
+                    and (accept is None or accept(f)))
 
         with self._cond:
             while True:
-                for f in reversed(self._buffer):
-                    if fits(f):
+                for f, began_ns in reversed(self._buffer):
+                    if fits(f, began_ns):
                         return f
                 if not self.running:
                     raise CaptureError(
@@ -152,13 +159,14 @@ class Grabber:
                     self._demand.wait(0.5)
                     continue
                 t0 = time.monotonic()
+                began_ns = time.monotonic_ns()
                 try:
                     frame = self.camera.read(self._read_timeout_s)
                 except StreamTimeout:
                     self._timeouts += 1
                     continue
                 with self._cond:
-                    self._buffer.append(frame)
+                    self._buffer.append((frame, began_ns))
                     self._frames += 1
                     self._cond.notify_all()
                 wait = self._period_s - (time.monotonic() - t0)

@@ -17,6 +17,7 @@ to do next). ``solve`` queues a ``calibration_solve`` job over the shots.
 
 from __future__ import annotations
 
+import math
 import shutil
 from dataclasses import replace
 from typing import TYPE_CHECKING
@@ -24,11 +25,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 from sqlalchemy import select
 
-from core.feedback import plane_figures, shot_coverage
+from core.feedback import plane_depth_disagreement, plane_figures, shot_coverage
 from core.formats import jsonable
 from core.intrinsics import Checkerboard, board_plane, board_pose, find_checkerboard
 from core.primitives import Plane, primitive_from_json
-from drivers.base import Frame
+from drivers.base import Frame, StreamTimeout
 from drivers.storage import RecordingWriter, load_recording, save_calibration
 from slcapture.service.db import CalibrationRow, SessionRow, ShotRow, new_id
 from slcapture.service.errors import ApiError
@@ -40,6 +41,8 @@ if TYPE_CHECKING:
     from slcapture.service.devices import DeviceHandle
 
 __all__ = [
+    "DEPTH_CHECK_M",
+    "DEPTH_CHECK_REL",
     "create_session",
     "delete_shot",
     "get_shot",
@@ -49,6 +52,13 @@ __all__ = [
     "submit_solve",
     "take_shot",
 ]
+
+
+#: a board pose whose plane lies farther than max(DEPTH_CHECK_M, DEPTH_CHECK_REL × distance)
+#: from the measured depth at its corners (median) is refused: the planar pose ambiguity of a
+#: far or oblique board, or a board that moved (the factory depth error is about 1 cm)
+DEPTH_CHECK_M = 0.015
+DEPTH_CHECK_REL = 0.008
 
 
 def _session(services: Services, sid: str) -> SessionRow:
@@ -103,6 +113,7 @@ def take_shot(services: Services, handle: DeviceHandle, sid: str,
     timeout = services.settings.frame_timeout_s
     frames = []
     board_found = None
+    disagreement = None
     if reference_plane is not None:
         try:
             plane = primitive_from_json(reference_plane, "plane")
@@ -124,6 +135,20 @@ def take_shot(services: Services, handle: DeviceHandle, sid: str,
                 "coverage": _coverage(shots)}}
         plane = board_plane(board_pose(corners, board, board_frame.camera))
         frames.append(board_frame)
+        if dots.depth is not None:
+            disagreement = plane_depth_disagreement(plane, dots.depth_m(), dots.camera, corners,
+                                                    0.5)
+            if not math.isfinite(disagreement):  # no valid depth at the corners: no check
+                disagreement = None
+            limit = max(DEPTH_CHECK_M, DEPTH_CHECK_REL * plane_figures(plane)[0])
+            if disagreement is not None and disagreement > limit:
+                shots = _shots(services, sid)
+                return False, {"accepted": False, "shot": None, "feedback": {
+                    "board_found": True, "depth_disagreement_m": disagreement,
+                    "next": (f"the board's pose from its corners disagrees with the depth by "
+                             f"{disagreement * 100:.1f} cm (more than {limit * 100:.1f} cm): "
+                             "take the shot again, closer or less oblique, the board still"),
+                    "coverage": _coverage(shots)}}
     else:
         raise ApiError(422, "invalid_request",
                        "this session has no checkerboard: send {\"reference_plane\": {\"normal\": "
@@ -140,6 +165,7 @@ def take_shot(services: Services, handle: DeviceHandle, sid: str,
             writer.add(f)
     distance_m, tilt_rad = plane_figures(plane)
     feedback = {"board_found": board_found, "distance_m": distance_m,
+                "depth_disagreement_m": disagreement,
                 "tilt_deg": float(np.rad2deg(tilt_rad)), "reference_plane": plane.to_json()}
     shot = ShotRow(id=shot_id, session_id=sid, emitter=True, reference_plane=plane.to_json(),
                    feedback=feedback)
@@ -164,23 +190,25 @@ def _same_pose(a: Frame, b: Frame) -> bool:
     return bool(pa.normal @ pb.normal > np.cos(1e-3) and abs(pa.distance_m - pb.distance_m) < 1e-3)
 
 
-def _board_and_dots(handle: DeviceHandle, timeout_s: float, attempts: int = 8
-                    ) -> tuple[Frame, Frame]:
+def _board_and_dots(handle: DeviceHandle, timeout_s: float) -> tuple[Frame, Frame]:
     """An emitter-off frame and then an emitter-on frame of one pose (the emitter is left on).
 
     A device that reports each frame's plane (the simulator steps through its
-    poses) is asked again until both frames show the same one.
+    poses) is waited on until an emitter-on frame shows the board frame's pose.
     """
-    for _ in range(attempts):
-        board = handle.capture(emitter=False, timeout_s=timeout_s)
-        dots = handle.capture(emitter=True, timeout_s=timeout_s)
-        if board.ir is None or dots.ir is None:
-            raise ApiError(409, "no_stream", f"device {handle.id} gives no IR image")
-        if _same_pose(board, dots):
-            return board, dots
-    raise ApiError(409, "pose_changed",
-                   f"the pose changed between the emitter-off and emitter-on frames in "
-                   f"{attempts} attempts: hold the board still during a shot")
+    board = handle.capture(emitter=False, timeout_s=timeout_s)
+    if board.ir is None:
+        raise ApiError(409, "no_stream", f"device {handle.id} gives no IR image")
+    try:
+        dots = handle.capture(emitter=True, accept=lambda f: _same_pose(board, f),
+                              timeout_s=3 * timeout_s)
+    except StreamTimeout:
+        raise ApiError(409, "pose_changed",
+                       "the pose changed between the emitter-off and emitter-on frames: hold "
+                       "the board still during a shot") from None
+    if dots.ir is None:
+        raise ApiError(409, "no_stream", f"device {handle.id} gives no IR image")
+    return board, dots
 
 
 def list_shots(services: Services, sid: str) -> list[dict]:

@@ -54,7 +54,10 @@ class Settings(BaseSettings):
     grab_rate_hz: float = Field(5.0, gt=0, description="upper bound of the grabber's frame rate")
     grab_idle_s: float | None = Field(
         10.0, gt=0, description="pause a grabber after this long without readers (None: never)")
-    frame_timeout_s: float = Field(5.0, gt=0)
+    frame_timeout_s: float = Field(15.0, gt=0, description="longest wait for a new frame")
+    sim_calibration: bool = Field(
+        True, description="register a simulated device's true calibration and activate it "
+                          "when the device has none (the demo works out of the box)")
     open_devices: bool = Field(True, description="open the configured devices at start-up")
     start_jobs: bool = Field(True, description="run the job worker thread")
 

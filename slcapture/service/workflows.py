@@ -13,7 +13,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
 from core.formats import calibration_to_dict, jsonable
-from drivers.storage import RecordingWriter, load_calibration, load_recording, read_json
+from drivers.storage import (
+    RecordingWriter,
+    load_calibration,
+    load_recording,
+    read_json,
+    save_calibration,
+)
 from slcapture.service.db import CalibrationRow, DeviceCalibrationRow, RecordingRow, new_id, utcnow
 from slcapture.service.errors import ApiError
 from slcapture.service.files import find_member_dir, move_into_place, safe_extract_zip, spool_upload
@@ -141,6 +147,33 @@ def activate_calibration(services: Services, device_id: str, cal_id: str) -> Non
             db.add(DeviceCalibrationRow(device_id=device_id, calibration_id=cal_id))
         else:
             row.calibration_id, row.activated_at = cal_id, utcnow()
+
+
+def register_simulator_calibrations(services: Services) -> list[str]:
+    """For each simulated device without an active calibration: store the simulator's true
+    calibration (source ``simulator``) and activate it. Returns the device ids it served."""
+    from drivers.sim.camera import SimCamera
+
+    done = []
+    for dev_id in services.devices.ids():
+        handle = services.devices.get(dev_id)
+        if not isinstance(handle.camera, SimCamera):
+            continue
+        if active_calibration_id(services, dev_id) is not None:
+            continue
+        cal = handle.camera.simulator.true_calibration()
+        cal_id = new_id("cal")
+        tmp = services.data.tmpdir()
+        try:
+            save_calibration(cal, tmp / "cal")
+            (tmp / "cal").rename(services.data.calibration(cal_id))
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        with services.db.session() as db:
+            db.add(CalibrationRow(id=cal_id, source="simulator"))
+        activate_calibration(services, dev_id, cal_id)
+        done.append(dev_id)
+    return done
 
 
 def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -> dict:
