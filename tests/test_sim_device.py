@@ -134,7 +134,7 @@ def test_simulate_cli_errors(tmp_path, capsys):
     (tmp_path / "full" / "x").write_text("x")
     assert main(["simulate", "white_wall_1.2m", "--out", str(tmp_path / "full")]) == 2
     assert "not empty" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        main(["simulate", "white_wall_1.2m", "--out", "r", "--seed", "-3"])
-    with pytest.raises(SystemExit):
-        main(["simulate", "white_wall_1.2m", "--out", "r", "--frames", "0"])
+    for bad in (["--seed=-3"], ["--seed", "x"], ["--frames", "0"], ["--frames", "many"]):
+        with pytest.raises(SystemExit):
+            main(["simulate", "white_wall_1.2m", "--out", "r", *bad])
+        assert "expected a" in capsys.readouterr().err

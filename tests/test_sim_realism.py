@@ -288,3 +288,22 @@ def test_lens_distortion_is_rendered(tmp_path, fixtures_dir):
     pinhole = CameraModel(c.width, c.height, c.fx, c.fy, c.cx, c.cy)
     dist0 = np.linalg.norm(corners.reshape(-1, 2)[:, None] - pinhole.project(pts)[None], axis=-1)
     assert np.max(dist0.min(axis=1)) > 2.0
+
+
+def test_kinect_depth_levels_are_spaced_like_a_real_kinect(simulate):
+    """The depth values a real Kinect v1 can report (KinectSimulator's distReal, BSD-3) are its
+    disparity quantisation; the simulated Kinect's levels near 1.2 m are spaced alike."""
+    import scipy.io
+
+    from drivers.sim.pattern import KINECT_PATTERN_PATH
+
+    real = scipy.io.loadmat(str(KINECT_PATTERN_PATH.parent / "kinect-distReal.mat"))
+    real_mm = np.sort(real["distReal"].ravel().astype(np.float64))
+    frames, _, _ = simulate("kinect_wall_1.2m")
+    levels = np.unique(frames[0].depth[frames[0].depth > 0]).astype(np.float64)
+    assert len(levels) >= 5
+    ours = np.median(np.diff(levels))
+    near = real_mm[(real_mm > levels.min() - 50) & (real_mm < levels.max() + 50)]
+    theirs = np.median(np.diff(near))
+    # tolerance: within 35 % (both are rounded to whole millimetres)
+    assert abs(ours - theirs) <= 0.35 * theirs, (ours, theirs)

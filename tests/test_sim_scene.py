@@ -117,6 +117,7 @@ BAD_CASES = [
     (_bad(["name"], 3), "name"),
     (_bad(["objects", 3, "center_m"], [0, 0, float("nan")]), "objects[3].center_m"),
     (_bad(["colour"], "red"), "colour"),
+    (_bad(["objects", 2, "center_m"], None, delete=True), "objects[2].center_m"),
 ]
 
 

@@ -74,7 +74,7 @@ class SensorPreset:
     min_zncc: float = 0.6
     max_second_ratio: float = 0.9
     min_texture_dn: float = 1.5
-    subpixel_steps: int = 8
+    subpixel_steps: int = 8  # disparity steps per pixel of the 640 x 480 image
     # per-unit spreads (magnitudes; signs and axes are random)
     spread_fx_rel: float = 0.005
     spread_cxy_px: float = 3.0
@@ -112,6 +112,9 @@ PRESETS: dict[str, SensorPreset] = {
         name="kinect", vendor="Microsoft (simulated)", model="Kinect v1", pattern="kinect",
         fx_nominal=580.0, projector_f_nominal=527.0, reference_distance_nominal_m=1.0,
         range_m=(0.8, 4.0), pattern_tile_px=(211, 165), projector_power_dn=1350.0,
+        # 1/8 px at the 1280 x 1024 sensor the Kinect matches on = 1/16 px at VGA: the depth
+        # levels of a real Kinect (data/kinect-distReal.mat) are spaced z^2 / (16 f b)
+        subpixel_steps=16,
         reference_distance_error_m=(0.0045, 0.007),
     ),
 }
