@@ -420,12 +420,9 @@ def detect_box(
     origin = top.centroid_m - (top.centroid_m @ n - d_top) * n
     # the top's pixels where their rays meet the fitted top plane: the in-plane positions
     # then carry no per-pixel depth noise (the plane comes from thousands of points)
-    rays = cached_ray_image(camera)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_hit = d_top / np.einsum("hwi,i->hw", rays, n)
-    on_plane = rays * t_hit[..., None]
     depth_valid = np.isfinite(points[..., 2])  # before mask and ROI: where depth exists
-    rect = _top_rectangle(on_plane, top.mask, depth_valid, camera, origin, e1, e2)
+    rect = _top_rectangle(_RaysOnPlane(cached_ray_image(camera), n, d_top), top.mask,
+                          depth_valid, camera, origin, e1, e2)
     length, width, a_len, top_centre = rect
     if a_len[0] < 0:  # point the length axis to increasing u (camera x)
         a_len = -a_len
@@ -445,10 +442,22 @@ def detect_box(
     pose = horn_absolute_orientation(local, measured)
     cuboid = Cuboid(pose.translation_m, pose.rotation, np.array([length, width, height]))
 
-    support_mask, rms = _cuboid_support(cuboid, points, valid, top.mask)
+    support_mask, rms = _cuboid_support(cuboid, points, valid, top.mask, camera)
     extra = {"top_plane": top.plane, "floor_plane": floor, "top_support": top.support,
              "floor_support": floor_res.support}
     return Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
+
+
+class _RaysOnPlane:
+    """``obj[v, u]``: where the rays of pixels ``(v, u)`` meet the plane ``n · x = d``."""
+
+    def __init__(self, rays: np.ndarray, normal: np.ndarray, distance_m: float) -> None:
+        self.rays, self.normal, self.distance_m = rays, normal, distance_m
+
+    def __getitem__(self, index) -> np.ndarray:
+        r = self.rays[index]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return r * (self.distance_m / (r @ self.normal))[..., None]
 
 
 def _outer_contour(mask: np.ndarray) -> np.ndarray:
@@ -462,7 +471,7 @@ def _top_rectangle(points, top_mask, depth_valid, camera: CameraModel, origin, e
                    gap_px: int = 12):
     """Length, width, length axis (3,) and centre (3,) of the box top.
 
-    ``points`` ``(H, W, 3)``: every pixel's ray meeting the top plane;
+    ``points[v, u]``: the pixels' rays meeting the top plane;
     ``depth_valid`` ``(H, W)``: where the device measured depth at all. The
     orientation is that of ``cv2.minAreaRect`` of the top's points in the plane
     coordinates ``(e1, e2)`` about ``origin``. Each side is then placed from
@@ -479,7 +488,7 @@ def _top_rectangle(points, top_mask, depth_valid, camera: CameraModel, origin, e
         rel = p - origin
         return np.stack([rel @ e1, rel @ e2], axis=1)
 
-    top_xy = to_plane(points[top_mask])
+    top_xy = to_plane(points[np.nonzero(top_mask)])
     # cv2.minAreaRect wants float32 points (N, 2)
     (rcx, rcy), (rw, rh), angle_deg = cv2.minAreaRect(top_xy.astype(np.float32))
     ang = np.deg2rad(angle_deg)
@@ -568,15 +577,20 @@ def _cuboid_surface_distance(local: np.ndarray, half_extents: np.ndarray) -> np.
     return np.abs(outside + inside)
 
 
-def _cuboid_support(cuboid: Cuboid, points, valid, top_mask):
+def _cuboid_support(cuboid: Cuboid, points, valid, top_mask, camera: CameraModel):
     """Pixels on the box's surface: the top's pixels and any within the noise of a side face."""
-    vv, uu = np.nonzero(valid)
+    # only pixels inside the image of the box (grown by a margin) can be on it
+    h_img, w_img = valid.shape
+    grown = Cuboid(cuboid.center_m, cuboid.rotation, cuboid.size_m + 0.04)
+    corners_px = camera.project(grown.corners())
+    if np.all(np.isfinite(corners_px)):
+        u0, v0 = np.maximum(np.floor(corners_px.min(axis=0)).astype(int), 0)
+        u1, v1 = np.minimum(np.ceil(corners_px.max(axis=0)).astype(int) + 1, [w_img, h_img])
+    else:  # a corner behind the camera: search everywhere
+        u0, v0, u1, v1 = 0, 0, w_img, h_img
+    vv, uu = np.nonzero(valid[v0:v1, u0:u1])
+    vv, uu = vv + v0, uu + u0
     pts = points[vv, uu]
-    # only points within the box's circumscribed sphere (plus a margin) can be on it
-    diff = pts - cuboid.center_m
-    reach = float(np.linalg.norm(cuboid.half_extents)) + 0.05
-    close = np.einsum("ni,ni->n", diff, diff) < reach * reach
-    vv, uu, pts = vv[close], uu[close], pts[close]
     local = _to_local(cuboid, pts)
     dist = _cuboid_surface_distance(local, cuboid.half_extents)
     tol = 3.0 * depth_noise_m(pts[:, 2])

@@ -213,11 +213,13 @@ def fixed_normal_plane(
     """The plane with a given ``normal`` that has the most points within ``threshold_m``.
 
     With the normal fixed the model has one parameter, the distance ``d``, and
-    one point is a minimal sample: this evaluates *every* point's ``d = n·p`` as
-    a hypothesis (exhaustive RANSAC, by sorting and a sliding window, so it is
-    deterministic), optionally restricted to ``min_distance_m ≤ d ≤
-    max_distance_m``, then polishes ``d`` as the mean of the inliers' ``n·p``
-    (the least-squares distance for a fixed normal).
+    one point is a minimal sample, so the search is exhaustive instead of
+    random: every ``d`` on a grid of ``threshold_m / 8`` is scored (a sliding
+    window over the histogram of ``n·p``, deterministic, O(N)), over the
+    points with ``min_distance_m ≤ n·p ≤ max_distance_m``; the best ``d`` is
+    polished as the mean of its inliers' ``n·p`` (the least-squares distance
+    for a fixed normal), three times. ``n_trials`` is the number of grid
+    hypotheses.
     """
     pts = _as_points(points)
     if not (np.isfinite(threshold_m) and threshold_m > 0):
@@ -232,20 +234,25 @@ def fixed_normal_plane(
         keep &= s >= min_distance_m
     if max_distance_m is not None:
         keep &= s <= max_distance_m
-    cand = np.sort(s[keep])
-    if len(cand) == 0:
+    vals = s[keep]
+    if len(vals) == 0:
         raise ValueError("fixed-normal plane search: no points in the allowed distance range")
-    # hypothesis d = cand[i]: inliers are cand within (d - t, d + t)
-    lo = np.searchsorted(cand, cand - threshold_m, side="right")
-    hi = np.searchsorted(cand, cand + threshold_m, side="left")
-    i = int(np.argmax(hi - lo))
-    d = float(cand[i])
+    # every hypothesis d on a grid of t/8: the points within d ± t are a sliding window of
+    # 16 bins over the histogram of n·p (O(N), no sort)
+    bin_m = threshold_m / 8.0
+    lo_m = float(vals.min())
+    counts = np.bincount(((vals - lo_m) / bin_m).astype(np.int64))
+    csum = np.concatenate([[0], np.cumsum(counts)])
+    win = min(16, len(counts))
+    in_window = csum[win:] - csum[:-win]
+    j = int(np.argmax(in_window))
+    d = lo_m + (j + win / 2.0) * bin_m
     for _ in range(3):
         inl = keep & (np.abs(s - d) < threshold_m)
         d = float(s[inl].mean())
     inliers = keep & (np.abs(s - d) < threshold_m)
     plane = Plane(n_vec, d)  # a negative d flips the normal to the DESIGN.md convention
-    return RansacResult(plane, inliers, int(inliers.sum()), len(cand))
+    return RansacResult(plane, inliers, int(inliers.sum()), len(in_window))
 
 
 # -- spheres ------------------------------------------------------------------------------
