@@ -76,11 +76,15 @@ most of the time).
 
 FULL_RES_MAX_PIXELS = 100_000
 
-SILHOUETTE_LEVELS: tuple[tuple[float, float, float, int], ...] = (
-    (0.25, 4.0, 2.0, 8), (0.5, 1.0, 1.0, 8))
-"""With a ``background`` plane: ``(scale, pattern blur σ, image blur σ, iterations)`` levels
-first, whose image-space blur makes the silhouette (primitive against background) smooth
-enough for a forward-difference Jacobian; then ``FAST_LEVELS``' full-resolution level."""
+SILHOUETTE_LEVELS: dict[str, tuple[tuple[float, float, float, int], ...]] = {
+    "sphere": ((0.25, 4.0, 2.0, 8), (0.5, 1.0, 1.0, 8), (1.0, 1.0, 0.0, 3)),
+    "cuboid": ((1.0, 1.0, 1.0, 8),),
+}
+"""With a ``background`` plane, per kind: ``(scale, pattern blur σ, image blur σ,
+iterations)``. Levels with an image-space blur make the silhouette (primitive against
+background) smooth enough for a forward-difference Jacobian — the only place a cuboid's
+far faces show. Cuboids stay at full resolution: on quarter-size images their faces carry
+too little texture and the silhouette pulled them away (measured on self-rendered boxes)."""
 
 
 def _fd_steps(primitive: Primitive, focal_px: float) -> np.ndarray:
@@ -560,7 +564,11 @@ def refine(
     (odd, pixels); ``erode_px`` the erosion of the mask's border; for
     ``paper``, ``max_iterations`` (default 60) and ``tolerance`` (1e-5) of the
     stopping rule; for ``fast``, ``levels`` (default ``FAST_LEVELS``, without its
-    full-resolution level for regions above ``FULL_RES_MAX_PIXELS``).
+    full-resolution level for regions above ``FULL_RES_MAX_PIXELS``; with a
+    ``background`` ``SILHOUETTE_LEVELS``). ``background``: a fixed plane seen where
+    the primitive is not (the wall behind a sphere, the floor under a box), rendered
+    with the primitive's projector shadow so that the silhouette counts (``fast``
+    only: ``paper`` keeps the paper's cost of the primitive alone).
 
     Raises ``RefineError`` (a ``ValueError``) for an image whose size differs
     from the calibration's, an empty or tiny mask, a primitive not in view or
@@ -578,10 +586,11 @@ def refine(
         raise RefineError(f"background must be a Plane, got {type(background).__name__}")
     if levels is None:
         large = int(np.count_nonzero(region)) > FULL_RES_MAX_PIXELS
-        chosen = SILHOUETTE_LEVELS if background is not None else ()
-        chosen += tuple((s, b, 0.0, n) for s, b, n in FAST_LEVELS
-                        if not (large and s == 1.0) and not (background is not None and s < 1.0))
-        levels = chosen
+        if background is not None:
+            levels = SILHOUETTE_LEVELS["cuboid" if initial.kind == "cuboid" else "sphere"]
+        else:
+            levels = tuple((s, b, 0.0, n) for s, b, n in FAST_LEVELS
+                           if not (large and s == 1.0))
     else:
         levels = tuple(tuple(lv) if len(lv) == 4 else (lv[0], lv[1], 0.0, lv[2]) if len(lv) == 3
                        else () for lv in levels)
