@@ -12,9 +12,10 @@ using the simulator's exported true calibration:
   true pixels (eroded by 5 px), as the paper's baseline; the refinement mask
   is the same eroded set;
 - spheres: ``core.detect.detect_sphere`` (background plane removed, RANSAC
-  2.5 mm, as the paper); refined without a mask (the refiner's default);
+  2.5 mm, as the paper); refined without a mask (the refiner's default), with
+  the detector's background plane (``fast`` renders it; ``paper`` does not);
 - boxes: ``core.detect.detect_box`` (top plane, floor with the top's normal,
-  minimum-area rectangle, Horn); refined without a mask.
+  minimum-area rectangle, Horn); refined without a mask, with the detected floor.
 
 Errors against the simulator's ground truth (``core.metrics``); times are
 warm (the first refinement of a camera builds its ray and pattern caches and
@@ -120,6 +121,7 @@ class Case:
     truth: object
     initial: object
     mask: np.ndarray | None
+    background: Plane | None = None
     results: dict = field(default_factory=dict)
 
 
@@ -177,7 +179,9 @@ def build_cases(quick: bool, seed: int) -> list[Case]:
             except DetectionError as exc:
                 print(f"  {doc['name']}: detection failed ({exc}); skipped", file=sys.stderr)
                 continue
-            cases.append(Case(category, kind, frame.ir, cal, truth, det.primitive, None))
+            background = det.extra.get("background_plane", det.extra.get("floor_plane"))
+            cases.append(Case(category, kind, frame.ir, cal, truth, det.primitive, None,
+                              background))
     print(f"# {len(cases)} frames simulated in {time.perf_counter() - t0:.0f} s",
           file=sys.stderr)
     return cases
@@ -203,10 +207,12 @@ def run(cases: list[Case], methods: tuple[str, ...]) -> None:
     warmed = set()
     for case in cases:
         if id(case.calibration) not in warmed:
-            refine(case.ir, case.calibration, case.initial, case.mask, "fast")
+            refine(case.ir, case.calibration, case.initial, case.mask, "fast",
+                   background=case.background)
             warmed.add(id(case.calibration))
         for method in methods:
-            r = refine(case.ir, case.calibration, case.initial, case.mask, method)
+            r = refine(case.ir, case.calibration, case.initial, case.mask, method,
+                       background=case.background)
             case.results[method] = r
         print(f"  {case.category:16s} " + "  ".join(
             f"{m}: {_errors(case, case.results[m].refined)[0]:.3f}/"
