@@ -11,6 +11,8 @@ pattern and the factory reference):
 - ``ir_depth_warm``: a static scene's next frame (cached noise-free render, fresh
   noise, fresh block matching).
 
+Each figure is printed as wall-clock seconds and, in brackets, CPU seconds of the process.
+
 Realism figures (simple least squares inside the truth masks; see tests/test_sim_realism.py):
 white walls at 0.7 / 1.2 / 1.7 m for several units, sphere radius error, box dimension error.
 """
@@ -36,13 +38,16 @@ from drivers.sim import Simulator, load_scene, parse_scene  # noqa: E402
 SCENES = REPO / "fixtures" / "scenes"
 
 
-def _time(fn, repeat: int) -> float:
-    times = []
+def _time(fn, repeat: int) -> tuple[float, float]:
+    """Median wall-clock and CPU seconds (all threads) of ``fn``; on a shared machine the
+    CPU time is the steadier figure."""
+    wall, cpu = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def render_times(repeat: int) -> None:
@@ -61,11 +66,11 @@ def render_times(repeat: int) -> None:
         def ir_depth_warm(sim=sim):
             sim.render(2)
 
-        t_ir = _time(ir_cold, repeat)
-        t_full = _time(ir_depth_cold, repeat)
-        t_warm = _time(ir_depth_warm, repeat)
-        print(f"{scene_name:18s} ir_cold {t_ir:6.3f} s   ir_depth_cold {t_full:6.3f} s   "
-              f"ir_depth_warm {t_warm:6.3f} s   (ratio cold/warm {t_full / t_warm:4.1f})")
+        (t_ir, c_ir), (t_full, c_full), (t_warm, c_warm) = (
+            _time(ir_cold, repeat), _time(ir_depth_cold, repeat), _time(ir_depth_warm, repeat))
+        print(f"{scene_name:16s} wall (cpu) s: ir_cold {t_ir:5.2f} ({c_ir:5.2f})  ir_depth_cold "
+              f"{t_full:5.2f} ({c_full:5.2f})  ir_depth_warm {t_warm:5.2f} ({c_warm:5.2f})  "
+              f"cold/warm {t_full / t_warm:4.1f}")
 
 
 def _points(frame, mask):

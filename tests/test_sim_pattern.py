@@ -122,3 +122,25 @@ def test_depth_engine_argument_errors():
     engine = DepthEngine(ref, fb_px_m=40, z0_m=1, range_m=(0.5, 2))
     with pytest.raises(ValueError, match="reference is"):
         engine.compute(np.zeros((10, 10)))
+
+
+def test_depth_post_filter_drops_jumps_and_speckles_keeps_slopes():
+    engine = DepthEngine(np.zeros((40, 60), np.float32), fb_px_m=42.0, z0_m=1.0,
+                         range_m=(0.5, 3.0))
+    disp = np.zeros((40, 60), np.float32)
+    disp[:, 30:] = 3.0  # a depth step (an object's edge)
+    disp[5:8, 5:8] = 6.0  # a 9-pixel speckle
+    ramp = np.tile(np.arange(60, dtype=np.float32) * 0.1, (10, 1))  # a slanted floor
+    disp[28:38] = ramp
+    out = engine._filter(disp)
+    assert np.isnan(out[15, 29]) and np.isnan(out[15, 30])  # both sides of the jump
+    assert np.isfinite(out[15, 27]) and np.isfinite(out[15, 32])
+    assert np.isnan(out[5:8, 5:8]).all()
+    assert np.isfinite(out[30:36, 2:58]).all()
+    speckles_only = DepthEngine(np.zeros((40, 60), np.float32), fb_px_m=42.0, z0_m=1.0,
+                                range_m=(0.5, 3.0), edge_jump_px=None)._filter(disp)
+    assert np.isnan(speckles_only[5:8, 5:8]).all()
+    assert np.isfinite(speckles_only[15, 29]) and np.isfinite(speckles_only[15, 30])
+    keep = DepthEngine(np.zeros((40, 60), np.float32), fb_px_m=42.0, z0_m=1.0,
+                       range_m=(0.5, 3.0), edge_jump_px=None, speckle_px=0)._filter(disp)
+    np.testing.assert_array_equal(keep, disp)

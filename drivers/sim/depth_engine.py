@@ -93,16 +93,12 @@ class DepthEngine:
         out = disparity.copy()
         valid = np.isfinite(out)
         if self.edge_jump_px is not None:
-            filled_hi = np.where(valid, out, -1e6).astype(np.float32)
-            filled_lo = np.where(valid, out, 1e6).astype(np.float32)
+            # max and min over the valid 3x3 neighbours (an invalid neighbour is not a jump)
             kernel = np.ones((3, 3), np.uint8)
-            hi = cv2.dilate(filled_hi, kernel)
-            lo = cv2.erode(filled_lo, kernel)
-            jump = np.maximum(np.abs(hi - out), np.abs(out - lo))
-            # only jumps between valid pixels count (an invalid neighbour is not a jump)
-            hi_v = cv2.dilate(np.where(valid, out, -1e6).astype(np.float32), kernel) > -1e5
-            lo_v = cv2.erode(np.where(valid, out, 1e6).astype(np.float32), kernel) < 1e5
-            edge = valid & hi_v & lo_v & (jump > self.edge_jump_px)
+            hi = cv2.dilate(np.where(valid, out, -1e6).astype(np.float32), kernel)
+            lo = cv2.erode(np.where(valid, out, 1e6).astype(np.float32), kernel)
+            with np.errstate(invalid="ignore"):
+                edge = valid & ((hi - out > self.edge_jump_px) | (out - lo > self.edge_jump_px))
             out[edge] = np.nan
         if self.speckle_px:
             steps = self.subpixel_steps

@@ -100,14 +100,23 @@ class Ball:
         # |o + t d - c|^2 = r^2  →  a t^2 + 2 b t + c = 0
         oc = o - self.center_m
         a = _dot(d, d)
-        b = _dot(oc, d)
-        c = _dot(oc, oc) - self.radius_m**2
+        if oc.ndim == 1:  # one origin: matrix-vector products, c is a scalar
+            b = d @ oc
+            c = np.full(len(d), float(oc @ oc) - self.radius_m**2)
+        else:
+            b = _dot(oc, d)
+            c = _dot(oc, oc) - self.radius_m**2
         disc = b * b - a * c
-        root = np.sqrt(np.maximum(disc, 0.0))
-        t1 = (-b - root) / a
-        t2 = (-b + root) / a
-        t = np.where(t1 > _EPS_T, t1, np.where(t2 > _EPS_T, t2, np.inf))
-        return np.where(disc >= 0, t, np.inf)
+        out = np.full(len(d), np.inf)
+        m = disc >= 0
+        if not np.any(m):
+            return out
+        root = np.sqrt(disc[m])
+        am, bm = a[m], b[m]
+        t1 = (-bm - root) / am
+        t2 = (-bm + root) / am
+        out[m] = np.where(t1 > _EPS_T, t1, np.where(t2 > _EPS_T, t2, np.inf))
+        return out
 
     def normal_at(self, p: np.ndarray) -> np.ndarray:
         return (p - self.center_m) / self.radius_m
@@ -202,9 +211,8 @@ def trace(shapes: list[Shape], origin: np.ndarray, directions: np.ndarray,
     index = np.full(n, -1, dtype=np.int64)
     for k, shape in enumerate(shapes):
         t = shape.hit(o, d)
-        closer = t < t_best
-        t_best = np.where(closer, t, t_best)
-        index[closer] = k
+        index[t < t_best] = k
+        np.minimum(t_best, t, out=t_best)
     hit = index >= 0
     points = o + np.where(hit, t_best, 0.0)[:, None] * d
     normals = np.full((n, 3), np.nan)
@@ -232,7 +240,7 @@ def occluded(shapes: list[Shape], origin: np.ndarray, targets: np.ndarray,
     """
     o = np.asarray(origin, dtype=np.float64).reshape(3)
     d = np.asarray(targets, dtype=np.float64) - o
-    length = np.linalg.norm(d, axis=-1)
+    length = np.sqrt(_dot(d, d))
     limit = 1.0 - tolerance_m / np.maximum(length, 1e-12)
     blocked = np.zeros(d.shape[0], dtype=bool)
     for shape in shapes:
