@@ -281,35 +281,43 @@ def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
     raise TypeError(f"cannot render a {type(primitive).__name__}")
 
 
+def _slabs(box: Cuboid, origins_local: tuple, dirs_local: tuple, n: int):
+    """Slab test in box coordinates: ``(t_enter, t_exit, face axis, face sign)`` per ray.
+
+    ``origins_local`` / ``dirs_local``: per axis a scalar or an ``(n,)`` array.
+    """
+    h = box.half_extents
+    t_enter = np.full(n, -np.inf)
+    t_exit = np.full(n, np.inf)
+    face = np.zeros(n, dtype=np.intp)
+    sign = np.zeros(n)
+    for k in range(3):
+        dk, ok = dirs_local[k], origins_local[k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dk
+            t1 = (-h[k] - ok) * inv
+            t2 = (h[k] - ok) * inv
+        parallel = dk == 0.0
+        if np.any(parallel):  # a ray parallel to the slab: all or nothing
+            inside = np.abs(ok) <= h[k]
+            t1 = np.where(parallel, np.where(inside, -np.inf, np.inf), t1)
+            t2 = np.where(parallel, np.where(inside, np.inf, -np.inf), t2)
+        lo = np.minimum(t1, t2)
+        later = lo > t_enter
+        face = np.where(later, k, face)
+        sign = np.where(later, -np.sign(dk), sign)  # the face a ray enters faces against it
+        np.maximum(t_enter, lo, out=t_enter)
+        np.minimum(t_exit, np.maximum(t1, t2), out=t_exit)
+    return t_enter, t_exit, face, sign
+
+
 def _hit_cuboid(box: Cuboid, b: RayBundle,
                 center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Slab intersection of rays from the camera centre with a cuboid, component-wise."""
     rot = box.rotation
-    h = box.half_extents
     o = -(box.center_m @ rot)  # the camera centre in box coordinates
-    n_rays = len(b)
-    t_enter = np.full(n_rays, -np.inf)
-    t_exit = np.full(n_rays, np.inf)
-    face = np.zeros(n_rays, dtype=np.intp)
-    sign = np.zeros(n_rays)
-    for k in range(3):
-        dk = b.rx * rot[0, k] + b.ry * rot[1, k] + b.rz * rot[2, k]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / dk
-            t1 = (-h[k] - o[k]) * inv
-            t2 = (h[k] - o[k]) * inv
-        parallel = dk == 0.0
-        if parallel.any():  # a ray parallel to the slab: all or nothing
-            inside = abs(o[k]) <= h[k]
-            t1[parallel] = -np.inf if inside else np.inf
-            t2[parallel] = np.inf if inside else -np.inf
-        lo = np.minimum(t1, t2)
-        hi = np.maximum(t1, t2)
-        later = lo > t_enter
-        t_enter[later] = lo[later]
-        face[later] = k
-        sign[later] = -np.sign(dk[later])  # the face a ray enters faces against it
-        np.minimum(t_exit, hi, out=t_exit)
+    dirs = tuple(b.rx * rot[0, k] + b.ry * rot[1, k] + b.rz * rot[2, k] for k in range(3))
+    t_enter, t_exit, face, sign = _slabs(box, tuple(o), dirs, len(b))
     hit = (t_exit >= t_enter) & (t_enter > 1e-9)
     t = np.where(hit, t_enter, 0.0)
     normals = rot.T[face] * sign[:, None]
@@ -382,7 +390,15 @@ def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
     points_c = np.asarray(points_c, dtype=np.float64).reshape(-1, 3)
     if len(points_c) == 0:
         return np.zeros(0, dtype=bool)
-    t, _ = primitive.intersect(points_c, center_p - points_c)
+    d = center_p - points_c
+    if isinstance(primitive, Cuboid):
+        rot = primitive.rotation
+        o = (points_c - primitive.center_m) @ rot
+        dl = d @ rot
+        t_enter, t_exit, _, _ = _slabs(primitive, tuple(o.T), tuple(dl.T), len(points_c))
+        # the segment (0 < t < 1) meets the box: entry before its end, exit after its start
+        return (t_exit >= t_enter) & (t_enter < 1.0 - 1e-9) & (t_exit > 1e-9)
+    t, _ = primitive.intersect(points_c, d)
     return (t > 1e-9) & (t < 1.0 - 1e-9)
 
 

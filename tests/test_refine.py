@@ -105,6 +105,16 @@ def test_analytic_gradient_of_the_cost_matches_finite_differences(synthetic_plan
         assert -2 * ev.gradient[k] / ev.n == pytest.approx(fd, rel=0.05, abs=1e-3)
 
 
+def test_image_blurred_levels_have_no_analytic_jacobian(synthetic_plane):
+    cal, truth, ir = synthetic_plane
+    region = np.ones(cal.camera.shape, bool)
+    level = _Level(cal, ir.astype(np.float32), region, 1.0, 1.0, 11, 3, 100, None, 1.0)
+    with pytest.raises(ValueError, match="no analytic Jacobian"):
+        level.evaluate(truth, jacobian=True)
+    fd = level.evaluate_fd(truth, np.full(3, 1e-4))
+    assert fd.normal.shape == (3, 3) and np.all(np.isfinite(fd.gradient))
+
+
 def test_result_json_is_the_cli_object(synthetic_plane):
     cal, truth, ir = synthetic_plane
     r = refine(ir, cal, _tilted(truth, 0.5, 5.0))

@@ -11,13 +11,16 @@ from hypothesis import strategies as st
 from core.camera import CameraModel
 from core.primitives import Cuboid, Plane, Sphere
 from core.render import (
+    PatternLookup,
     RayBundle,
     bilinear_with_gradient,
     camera_rays,
     depth_jacobian,
+    pattern_lookup,
     primitive_step,
     projector_jacobian,
     render_virtual_view,
+    shadowed_by,
     trace_rays,
 )
 from core.sensor import Calibration, Projector
@@ -235,3 +238,44 @@ def test_cuboid_step_rotates_about_the_centre_on_the_left():
     np.testing.assert_allclose(moved.rotation, rotvec_to_matrix([0, 0, 0.2]) @ box.rotation)
     np.testing.assert_allclose(moved.center_m, box.center_m + np.array([0, 0, 0.05]))
     np.testing.assert_allclose(moved.size_m, box.size_m + np.array([0.01, 0, 0]))
+
+
+def test_projector_shadows_of_boxes_and_spheres():
+    rng = np.random.default_rng(5)
+    center_p = np.array([0.075, 0.0, 0.0])
+    box = Cuboid([0.0, 0.0, 0.8], rotvec_to_matrix([0.2, 0.4, 0.1]), [0.2, 0.15, 0.1])
+    ball = Sphere([0.0, 0.0, 0.8], 0.1)
+    points = np.column_stack([rng.uniform(-0.4, 0.4, 4000), rng.uniform(-0.4, 0.4, 4000),
+                              np.full(4000, 1.3)])
+    for prim in (box, ball):
+        got = shadowed_by(prim, points, center_p)
+        t, _ = prim.intersect(points, center_p - points)  # the reference: first hit
+        np.testing.assert_array_equal(got, (t > 1e-9) & (t < 1.0))
+        assert 50 < got.sum() < 3950
+    # points between the box and the projector are not shadowed
+    assert not shadowed_by(box, np.array([[0.07, 0.0, 0.3]]), center_p).any()
+    assert shadowed_by(box, np.zeros((0, 3)), center_p).shape == (0,)
+
+
+def test_lookup_and_trace_misuse_raise():
+    cal = _calibration(_smooth_pattern())
+    rays = camera_rays(cal.camera).reshape(-1, 3)
+    with pytest.raises(TypeError, match="cannot render"):
+        trace_rays(cal, "plane", rays)
+    with pytest.raises(ValueError, match="at least 2x2"):
+        PatternLookup(np.ones((1, 5), np.float32))
+    tr = trace_rays(cal, Plane([0, 0, 1], 1.0), rays, gradient=False)
+    assert tr.grad_u is None
+    with pytest.raises(ValueError, match="without gradient"):
+        depth_jacobian(cal, Plane([0, 0, 1], 1.0), tr)
+
+
+def test_pattern_lookup_equals_the_plain_bilinear_lookup():
+    img = _smooth_pattern(4, shape=(30, 40))
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 39, 500), rng.uniform(0, 29, 500)
+    a = PatternLookup(img).sample(u, v)
+    b = bilinear_with_gradient(img, u, v)
+    for x, y in zip(a, b, strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    assert pattern_lookup(img) is pattern_lookup(img)
