@@ -55,6 +55,9 @@ DEPTH_UNIT_M = 0.001
 # whichever scene it looks at (bounded: a reference image is 1.2 MB)
 _REFERENCES: dict[tuple, np.ndarray] = {}
 _MAX_REFERENCES = 8
+# supersampled camera rays by (camera model, supersampling): 29 MB each at VGA and 2 x 2
+_RAYS: dict[tuple, np.ndarray] = {}
+_MAX_RAYS = 4
 
 
 def shape_of(obj: SceneObject) -> Shape:
@@ -258,13 +261,23 @@ class Simulator:
     # -- rendering ------------------------------------------------------------------------
 
     def _camera_rays(self) -> np.ndarray:
+        """Rays (z = 1) through the ``s × s`` sub-pixel centres, ``(H·s·W·s, 3)``, row-major
+        over the supersampled grid (shared between simulators of the same camera)."""
         if self._rays is None:
             s = self.preset.supersample
-            h, w = self.camera.height, self.camera.width
-            u = (np.arange(w * s) + 0.5) / s - 0.5
-            v = (np.arange(h * s) + 0.5) / s - 0.5
-            uu, vv = np.meshgrid(u, v)
-            self._rays = self.camera.unproject(np.stack([uu, vv], axis=-1)).reshape(-1, 3)
+            key = (self.camera, s)
+            rays = _RAYS.get(key)
+            if rays is None:
+                h, w = self.camera.height, self.camera.width
+                u = (np.arange(w * s) + 0.5) / s - 0.5
+                v = (np.arange(h * s) + 0.5) / s - 0.5
+                uu, vv = np.meshgrid(u, v)
+                rays = self.camera.unproject(np.stack([uu, vv], axis=-1)).reshape(-1, 3)
+                rays.setflags(write=False)
+                if len(_RAYS) >= _MAX_RAYS:
+                    _RAYS.pop(next(iter(_RAYS)))
+                _RAYS[key] = rays
+            self._rays = rays
         return self._rays
 
     def _camera_vignetting(self) -> np.ndarray:
