@@ -16,9 +16,11 @@ and their count.
 - ``detect_box`` (§7.9): the top plane (the segment under a seed pixel, or the
   segment nearest the camera among those parallel to and above the floor),
   the floor by a search with its normal fixed to the top's, length and width
-  from the minimum-area rectangle of the top's points in the top plane, the
-  height as the distance between the two planes, and the pose by Horn's
-  closed-form absolute orientation from the eight corners.
+  from the minimum-area rectangle of the top's points in the top plane (its
+  sides then placed robustly from the top's contour, see
+  ``_top_rectangle``), the height as the distance between the two planes,
+  and the pose by Horn's closed-form absolute orientation from the eight
+  corners.
 
 Box convention (a right-handed ``Cuboid``): ``size_m = (l, w, h)`` with
 ``l ≥ w``; the rotation's columns are the length axis, the width axis and

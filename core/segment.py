@@ -2,8 +2,8 @@
 
 In the spirit of Holz et al. (the segmentation the paper uses for its
 initial planes): local planes from integral statistics, merged into segments
-of one plane each, and a least-squares fit per segment. Vectorised so that a
-VGA frame takes well under 150 ms:
+of one plane each, and a least-squares fit per segment. Vectorised (a VGA
+frame in about 80 ms on one core of the reference machine):
 
 1. **Cells.** The image is cut into ``cell_px × cell_px`` cells; each cell's
    first and second moments give its least-squares plane (smallest
@@ -13,10 +13,15 @@ VGA frame takes well under 150 ms:
    ``σ(z) = noise_m + noise_per_m2 · z²`` (structured light: disparity noise,
    so depth noise grows with z²), and the plane is seen at less than
    ``max_incidence_rad`` from its normal.
-2. **Growing.** Neighbouring planar cells are linked when their normals differ
-   by less than ``max_angle_rad`` and each cell's centroid lies within
-   ``2 σ(z)`` of the other's plane; the connected components are the
-   candidate segments.
+2. **Growing.** Each planar cell grows with the plane of the planar cells in
+   its 3 × 3 cell neighbourhood (9× the points: far cells, whose depth comes
+   in coarse 1/8-px disparity steps, get usable normals); cells whose
+   neighbourhood is not one plane (creases, depth edges) do not grow, so a
+   region cannot turn round a box's edge. Neighbouring growing cells are
+   linked when their normals differ by less than ``max_angle_rad`` plus each
+   normal's own uncertainty ``atan(rms / in-plane spread)`` and each cell's
+   centroid lies within ``2 σ(z)`` of the other's plane; the connected
+   components are the candidate segments.
 3. **Pruning and merging.** Each component is refitted from the summed moments
    of its cells; cells whose centroid is farther than ``2 σ(z)`` from it (or
    whose normal is off by more than ``max_angle_rad``) are dropped and the
