@@ -133,6 +133,18 @@ def sphere_figures(seeds: list[int]) -> None:
           f" +- {np.std(np.abs(errs)):.2f} mm)")
 
 
+def board_figures() -> None:
+    sim = Simulator(load_scene(SCENES / "textured_board.json"))
+    frame = sim.render(0)
+    mask = cv2.erode(sim.object_mask(0, "board").astype(np.uint8), np.ones((9, 9))) > 0
+    truth = sim.truth(0)[1]["primitive"]
+    fit = Plane.fit(_points(frame, mask))
+    ang = np.degrees(np.arccos(min(1.0, abs(fit.normal @ truth.normal))))
+    print(f"textured board 0.6 x 0.45 m at 1.15 m, tilted 23 deg: LSQ plane normal {ang:.2f} deg,"
+          f" distance {1000 * (fit.distance_m - truth.distance_m):+.1f} mm (paper, six boards: "
+          "1.32 deg, 7.6 mm)")
+
+
 def box_figures(seeds: list[int]) -> None:
     trimmed_sums, raw_sums = [], []
     for seed in seeds:
@@ -177,6 +189,7 @@ def main() -> int:
         wall_figures([0, 1, 2], "astra")
         wall_figures([1], "kinect")
         sphere_figures([0, 1, 2])
+        board_figures()
         box_figures([0, 1, 2])
     return 0
 
