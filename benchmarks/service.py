@@ -60,7 +60,8 @@ def percentile(values: list[float], q: float) -> float:
 
 
 def run_station(client: httpx.Client, station: str, n: int, rec_id: str, cal_id: str,
-                latencies: list[float], sent: dict, errors: list[str]) -> None:
+                latencies: list[float], replays: list[float], sent: dict,
+                errors: list[str]) -> None:
     for i in range(n):
         key = f"{station}-{i}"
         body = {"recording_id": rec_id, "frame": i % 2, "calibration_id": cal_id,
@@ -73,7 +74,9 @@ def run_station(client: httpx.Client, station: str, n: int, rec_id: str, cal_id:
             continue
         sent[key] = r.json()["id"]
         if i % 10 == 9:  # a retry must return the first result
+            t1 = time.perf_counter()
             again = client.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": key})
+            replays.append(time.perf_counter() - t1)
             if again.status_code != 200 or again.json()["id"] != sent[key]:
                 errors.append(f"{key}: the retry gave {again.status_code} "
                               f"{again.json().get('id')} instead of {sent[key]}")
@@ -81,12 +84,14 @@ def run_station(client: httpx.Client, station: str, n: int, rec_id: str, cal_id:
 
 def phase(base: str, stations: int, requests: int, rec_id: str, cal_id: str, tag: str):
     latencies: list[float] = []
+    replays: list[float] = []
     sent: dict[str, str] = {}
     errors: list[str] = []
     clients = [httpx.Client(base_url=base, timeout=120) for _ in range(stations)]
     threads = [threading.Thread(target=run_station,
                                 args=(clients[k], f"{tag}{k}", requests, rec_id, cal_id,
-                                      latencies, sent, errors)) for k in range(stations)]
+                                      latencies, replays, sent, errors))
+               for k in range(stations)]
     t0 = time.perf_counter()
     for t in threads:
         t.start()
@@ -95,7 +100,7 @@ def phase(base: str, stations: int, requests: int, rec_id: str, cal_id: str, tag
     wall = time.perf_counter() - t0
     for c in clients:
         c.close()
-    return latencies, sent, errors, wall
+    return latencies, replays, sent, errors, wall
 
 
 def check_stored(base: str, stations: int, tag: str, sent: dict) -> list[str]:
@@ -154,11 +159,15 @@ def main() -> int:
                 c.post("/v1/dimensioning", json={"recording_id": rec_id, "frame": 1,
                                                  "calibration_id": cal_id}).raise_for_status()
             print(f"box {warm.json()['size_m']} m (truth 0.324 x 0.264 x 0.100)")
-            lat_b, sent_b, err_b, wall_b = phase(base, 1, args.baseline, rec_id, cal_id, "base")
+            lat_b, _, sent_b, err_b, wall_b = phase(base, 1, args.baseline, rec_id, cal_id, "base")
             report("baseline, 1 station", lat_b, wall_b)
-            lat, sent, errors, wall = phase(base, args.stations, args.requests, rec_id, cal_id,
-                                            "st")
+            lat, replays, sent, errors, wall = phase(base, args.stations, args.requests, rec_id,
+                                                     cal_id, "st")
             report(f"load, {args.stations} stations x {args.requests}", lat, wall)
+            if replays:
+                print(f"idempotent replays under load (HTTP + database, no maths): "
+                      f"{len(replays)}, p50 {statistics.median(replays) * 1000:.0f} ms, "
+                      f"p95 {percentile(replays, 95) * 1000:.0f} ms")
             p95 = percentile(lat, 95)
             print(f"p95 loaded / p95 baseline: {p95 / percentile(lat_b, 95):.2f}; "
                   f"target p95 <= 1 s: {'met' if p95 <= 1.0 else 'NOT met'}")

@@ -13,6 +13,7 @@ tests can swap a device with ``app.dependency_overrides[get_devices]``.
 from __future__ import annotations
 
 import logging
+import threading
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -50,6 +51,9 @@ class Services:
         self.db = Database(settings.database_url)
         self.db.create_all()
         self.caches = Caches(self)
+        #: bounds the CPU-heavy work (detection, refinement) to the cores: requests beyond it
+        #: queue here instead of thrashing the cores and each other
+        self.compute = threading.BoundedSemaphore(settings.compute_slots)
         self.jobs = JobQueue(self.db, job_kinds(self))
         self._own_devices = devices is None
         self.devices = devices if devices is not None else DeviceManager([])

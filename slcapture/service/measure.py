@@ -134,6 +134,13 @@ def dimension(services: Services, *, frame_source, calibration: Calibration, sta
     started = time.perf_counter()
     frame = frame_source()
     _check_camera(frame, calibration)
+    with services.compute:
+        return _dimension(services, frame, calibration, station_id, roi, idempotency_key, fp,
+                          cache_key, started)
+
+
+def _dimension(services, frame, calibration, station_id, roi, idempotency_key, fp, cache_key,
+               started) -> dict:
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
     try:
@@ -195,7 +202,8 @@ def dimension(services: Services, *, frame_source, calibration: Calibration, sta
 def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
     """Store the plane of the empty floor in ``frame`` for ``station_id``."""
     try:
-        det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi))
+        with services.compute:
+            det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi))
     except DetectionError as exc:
         raise ApiError(422, "no_floor_found", f"no floor plane found: {exc}") from None
     floor = det.primitive
@@ -246,6 +254,11 @@ def refinement(services: Services, *, frame: Frame, calibration: Calibration, ki
                init: dict | None, mask: np.ndarray | None, roi, method: str) -> dict:
     """Refine one primitive in a frame; the ``slcapture refine --json`` object plus ids."""
     _check_camera(frame, calibration)
+    with services.compute:
+        return _refinement(services, frame, calibration, kind, init, mask, roi, method)
+
+
+def _refinement(services, frame, calibration, kind, init, mask, roi, method) -> dict:
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR")
     if init is not None:

@@ -12,6 +12,7 @@ the data directory, one simulated Astra looking at a box on a floor.
 from __future__ import annotations
 
 import ipaddress
+import os
 from pathlib import Path
 
 from pydantic import Field, field_validator
@@ -58,6 +59,9 @@ class Settings(BaseSettings):
     sim_calibration: bool = Field(
         True, description="register a simulated device's true calibration and activate it "
                           "when the device has none (the demo works out of the box)")
+    compute_slots: int = Field(
+        default_factory=lambda: os.cpu_count() or 1, gt=0,
+        description="measurements computed at once; more wait their turn (no thrashing)")
     open_devices: bool = Field(True, description="open the configured devices at start-up")
     start_jobs: bool = Field(True, description="run the job worker thread")
 
