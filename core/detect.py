@@ -347,12 +347,13 @@ def _box_corner_signs() -> np.ndarray:
                     dtype=np.float64)
 
 
-def _top_segment(seg: Segmentation, seed, min_height_m: float, parallel_cos: float):
+def _top_segment(seg: Segmentation, seed, min_height_m: float, parallel_cos: float,
+                 min_support: int):
     if seed is not None:
         return _segment_under(seg, seed)
-    floor0 = seg.segments[0]
-    n0 = floor0.plane.normal
-    family = [s for s in seg.segments if s.plane.normal @ n0 > parallel_cos]
+    n0 = seg.segments[0].plane.normal
+    family = [s for s in seg.segments
+              if s.plane.normal @ n0 > parallel_cos and s.support >= min_support]
     d_max = max(s.plane.distance_m for s in family)
     above = [s for s in family if s.plane.distance_m < d_max - min_height_m]
     if not above:
@@ -360,7 +361,7 @@ def _top_segment(seg: Segmentation, seed, min_height_m: float, parallel_cos: flo
             "no box top found: no planar segment lies parallel to and at least "
             f"{min_height_m * 100:.0f} cm above the floor (give a seed pixel on the box top)"
         )
-    return min(above, key=lambda s: s.plane.distance_m)
+    return min(above, key=lambda s: float(np.linalg.norm(s.centroid_m)))
 
 
 def detect_box(
@@ -373,14 +374,16 @@ def detect_box(
     min_height_m: float = 0.02,
     floor_threshold_m: float | None = None,
     parallel_angle_rad: float = np.deg2rad(10.0),
+    min_top_support: int = 500,
     **segment_kwargs,
 ) -> Detection:
     """A box standing on a floor (paper §7.9), as a ``Cuboid`` (convention in the module docstring).
 
     ``seed_pixel`` (u, v) on the box top selects the top plane; without it
-    the top is the segment nearest the camera among the segments parallel
-    (within ``parallel_angle_rad``) to the largest one and at least
-    ``min_height_m`` above the farthest of them. The floor is the plane
+    the top is the segment whose centroid is nearest the camera among the
+    segments of at least ``min_top_support`` pixels parallel (within
+    ``parallel_angle_rad``) to the largest one and at least ``min_height_m``
+    above the farthest of them. The floor is the plane
     with the top's normal, at least ``min_height_m`` beyond it, that most
     points not on the top lie within ``floor_threshold_m`` of (default:
     three times the noise model at the floor's median depth).
@@ -392,7 +395,8 @@ def detect_box(
     seg = segment_planes(points, valid, **segment_kwargs)
     if not seg.segments:
         raise DetectionError("no planar segment found in the depth image")
-    top = _top_segment(seg, seed, min_height_m, float(np.cos(parallel_angle_rad)))
+    top = _top_segment(seg, seed, min_height_m, float(np.cos(parallel_angle_rad)),
+                       min_top_support)
     n = top.plane.normal
     d_top = top.plane.distance_m
 

@@ -205,8 +205,19 @@ def test_detect_box_with_a_seed_on_the_top_of_one_of_two_boxes():
     seed = np.round(VGA.project(far.center_m - 0.05 * floor.normal)).astype(int)
     det = detect_box(depth, VGA, seed_pixel=tuple(seed))
     assert cuboid_errors(det.primitive, far).dimension_m < 0.01
-    auto = detect_box(depth, VGA)  # the taller box is nearest the camera above the floor
+    auto = detect_box(depth, VGA)  # without a seed: the top nearest the camera
     assert cuboid_errors(auto.primitive, near).dimension_m < 0.01
+
+
+def test_without_a_seed_the_nearest_top_wins_over_a_higher_one_farther_away():
+    floor = floor_plane()
+    from test_detect_synth import box_on
+    # offsets along the floor's first axis move away from the camera
+    near = box_on(floor, yaw_rad=0.3, offset_m=(-0.2, 0.0), size_m=(0.2, 0.15, 0.08))
+    tall_far = box_on(floor, yaw_rad=-0.2, offset_m=(0.45, 0.1), size_m=(0.25, 0.2, 0.3))
+    depth = sl_depth(depth_from_primitives(VGA, [floor, near, tall_far]), seed=16)
+    det = detect_box(depth, VGA)
+    assert cuboid_errors(det.primitive, near).dimension_m < 0.01
 
 
 def test_detect_box_errors():
