@@ -103,7 +103,7 @@ class Render:
     """A noise-free render at pixel resolution.
 
     - ``signal_dn``: float32 ``(H, W)`` expected IR signal after blur (DN, unclipped).
-    - ``labels``: int ``(H, W)`` index of the object covering the whole pixel, −1 for
+    - ``labels``: int16 ``(H, W)`` index of the object covering the whole pixel, −1 for
       mixed pixels or background.
     - ``shadow``: bool ``(H, W)`` every sample of the pixel is in projector shadow
       (or outside the pattern) while lying on an object.
