@@ -78,7 +78,7 @@ FULL_RES_MAX_PIXELS = 100_000
 
 SILHOUETTE_LEVELS: dict[str, tuple[tuple[float, float, float, int], ...]] = {
     "sphere": ((0.25, 4.0, 2.0, 8), (0.5, 1.0, 1.0, 8), (1.0, 1.0, 0.0, 3)),
-    "cuboid": ((1.0, 1.0, 1.0, 8),),
+    "cuboid": ((1.0, 1.0, 1.0, 12),),
 }
 """With a ``background`` plane, per kind: ``(scale, pattern blur σ, image blur σ,
 iterations)``. Levels with an image-space blur make the silhouette (primitive against

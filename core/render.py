@@ -398,6 +398,13 @@ def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
         t_enter, t_exit, _, _ = _slabs(primitive, tuple(o.T), tuple(dl.T), len(points_c))
         # the segment (0 < t < 1) meets the box: entry before its end, exit after its start
         return (t_exit >= t_enter) & (t_enter < 1.0 - 1e-9) & (t_exit > 1e-9)
+    if isinstance(primitive, Sphere):
+        # the segment's closest point to the centre lies inside the sphere
+        c = primitive.center_m
+        dd = np.einsum("ij,ij->i", d, d)
+        s = np.clip(np.einsum("ij,ij->i", c - points_c, d) / np.maximum(dd, 1e-300), 0.0, 1.0)
+        gap = points_c + s[:, None] * d - c
+        return np.einsum("ij,ij->i", gap, gap) < primitive.radius_m**2
     t, _ = primitive.intersect(points_c, d)
     return (t > 1e-9) & (t < 1.0 - 1e-9)
 
