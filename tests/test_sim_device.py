@@ -42,6 +42,16 @@ def test_sim_camera_streams_frames_with_truth_and_emitter_control():
     assert not cam.is_open
 
 
+def test_sim_camera_delivers_no_faster_than_fps():
+    from drivers.base import StreamTimeout
+
+    with open_device("sim://astra?fps=0.05") as cam:
+        first = cam.read(timeout_s=5.0)
+        assert first.sequence == 0
+        with pytest.raises(StreamTimeout, match="due in"):
+            cam.read(timeout_s=0.05)  # the next frame is 20 s after the first
+
+
 def test_sim_camera_default_scene_and_kinect_preset():
     cam = open_device("sim://kinect")
     cam.open()

@@ -5,15 +5,26 @@ URIs: ``sim://astra?scene=PATH&seed=S&fps=F`` and ``sim://kinect?scene=PATH``.
 of the repository; without a scene the camera looks at a white wall at 1 m.
 The preset in the URI overrides the scene's ``sensor``. Frame ``i`` of the stream
 is ``Simulator.render(i)`` with the camera's emitter state; device timestamps
-are ``i / fps`` (frames are rendered on demand, not paced in real time).
+are ``i / fps``. Frames are rendered on demand but never delivered faster than
+``fps`` (frame ``i`` is due ``i / fps`` seconds after ``start()``; a read that
+would have to wait longer than its time-out raises ``StreamTimeout``).
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from core.camera import CameraModel
-from drivers.base import Backend, Camera, DeviceInfo, DeviceNotFound, Frame, parse_uri
+from drivers.base import (
+    Backend,
+    Camera,
+    DeviceInfo,
+    DeviceNotFound,
+    Frame,
+    StreamTimeout,
+    parse_uri,
+)
 from drivers.sim.presets import PRESETS
 from drivers.sim.scene import SCENE_FORMAT, Scene, load_scene, parse_scene
 from drivers.sim.simulator import Simulator
@@ -68,6 +79,7 @@ class SimCamera(Camera):
         self._sim: Simulator | None = None
         self._emitter = True
         self._index = 0
+        self._t_start = 0.0
 
     @property
     def simulator(self) -> Simulator:
@@ -105,9 +117,17 @@ class SimCamera(Camera):
 
     def _start(self) -> None:
         self._index = 0
+        self._t_start = time.monotonic()
 
     def _read(self, timeout_s: float) -> Frame:
         i = self._index
+        wait = self._t_start + i / self._fps - time.monotonic()
+        if wait > timeout_s:
+            time.sleep(max(timeout_s, 0.0))
+            raise StreamTimeout(f"{self.uri}: frame {i} is due in {wait:.3f} s "
+                                f"(fps {self._fps:g}), after the {timeout_s:.3f} s time-out")
+        if wait > 0:
+            time.sleep(wait)
         self._index += 1
         sim = self.simulator
         ir, depth, plane = sim.render_arrays(i, emitter=self._emitter)
