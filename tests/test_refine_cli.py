@@ -159,3 +159,33 @@ def test_frame_without_depth_needs_init(wall_recording, tmp_path, capsys):
     code = main(["refine", rec, "--frame", "0", "--calibration", cal_json,
                  "--primitive", "plane"])
     assert code == 2 and "no depth image" in capsys.readouterr().err
+
+
+def test_detection_failure_and_frames_without_ir(wall_recording, tmp_path, capsys):
+    _, rec, cal_json, _, frame = wall_recording
+    # a bare wall has no box on it
+    code = main(["refine", rec, "--frame", "0", "--calibration", cal_json,
+                 "--primitive", "cuboid"])
+    assert code == 2 and "could not detect the cuboid" in capsys.readouterr().err
+    no_ir = Frame(ir=None, depth=frame.depth, depth_unit_m=frame.depth_unit_m,
+                  device_timestamp_s=0.0, host_monotonic_ns=0, sequence=0, emitter=True,
+                  camera=frame.camera)
+    from drivers.storage import load_calibration
+
+    rec2, _ = _record(tmp_path, no_ir, load_calibration(cal_json), "noir")
+    code = main(["refine", rec2, "--frame", "0", "--calibration", cal_json,
+                 "--primitive", "plane"])
+    assert code == 2 and "has no IR image" in capsys.readouterr().err
+
+
+def test_unencodable_overlay_and_non_finite_output(wall_recording, monkeypatch, capsys):
+    from slcapture.cli import CliError, cmd_refine
+
+    with pytest.raises(CliError, match="non-finite"):
+        cmd_refine._finite_json({"cost": {"final": float("nan")}})
+    assert cmd_refine._finite_json({"a": [1.0, 2]}) == {"a": [1.0, 2]}
+    tmp, rec, cal_json, _, _ = wall_recording
+    monkeypatch.setattr(cmd_refine.cv2, "imencode", lambda *a, **k: (False, None))
+    code = main(["refine", rec, "--frame", "0", "--calibration", cal_json, "--primitive",
+                 "plane", "--overlay", str(tmp / "x.png")])
+    assert code == 2 and "could not encode the overlay" in capsys.readouterr().err
