@@ -272,10 +272,13 @@ def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
         t /= b.norm2
         hit &= t > 1e-9
         t[~hit] = 0.0
-        x = b.rays * t[:, None]
-        normals = (x - c) / rho
-        lit = hit & (np.einsum("ij,ij->i", normals, center_p - x) > 0.0)
-        return t, normals, hit, lit
+        # component-wise: x = t r, facing the projector where (x − c)·(P − x) > 0
+        xs = [b.rx * t, b.ry * t, b.rz * t]
+        facing = np.zeros(len(t))
+        for k in range(3):
+            facing += (xs[k] - c[k]) * (center_p[k] - xs[k])
+        normals = np.stack([(xs[k] - c[k]) / rho for k in range(3)], axis=-1)
+        return t, normals, hit, hit & (facing > 0.0)
     if isinstance(primitive, Cuboid):
         return _hit_cuboid(primitive, b, center_p)
     raise TypeError(f"cannot render a {type(primitive).__name__}")
