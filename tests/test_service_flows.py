@@ -296,3 +296,26 @@ def test_shot_refused_when_the_board_disagrees_with_depth(tmp_path, fixtures_dir
         assert fb["depth_disagreement_m"] == pytest.approx(0.06, abs=0.015)
         assert "disagrees with the depth" in fb["next"]
     devices.close()
+
+
+def test_measurements_in_worker_processes(tmp_path, box_data):
+    """compute_workers > 0: the same measurement from a spawned process; a dead worker is a 503
+    and the next request gets a new pool."""
+    settings = Settings(data_dir=tmp_path / "data", open_devices=False, compute_workers=1)
+    with TestClient(create_app(settings, devices=DeviceManager([]))) as c:
+        rec_id, cal_id = _upload(c, box_data)
+        body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id}
+        r = c.post("/v1/dimensioning", json=body)
+        assert r.status_code == 200, r.text
+        in_process = c.app.state.services.compute.__class__(0, 1).measure_box(
+            c.app.state.services.caches.frame(rec_id, 0),
+            c.app.state.services.caches.calibration(cal_id), None, None)
+        np.testing.assert_allclose(r.json()["size_m"], in_process["refined"]["size_m"],
+                                   atol=1e-9)
+        pool = c.app.state.services.compute._pool
+        for proc in list(pool._processes.values()):
+            proc.kill()
+            proc.join(10)
+        dead = c.post("/v1/dimensioning", json=body)
+        assert dead.status_code == 503 and dead.json()["error"]["code"] == "compute_unavailable"
+        assert c.post("/v1/dimensioning", json=body).status_code == 200

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from slcapture.cli import CliError
 
@@ -23,6 +24,11 @@ def _settings_from_args(args: argparse.Namespace):
             given[key] = value
     if getattr(args, "require_keys", False):
         given["require_keys"] = True
+    workers = getattr(args, "compute_workers", None)
+    if workers is not None:
+        given["compute_workers"] = workers
+    elif args.command == "serve" and "SLCAPTURE_COMPUTE_WORKERS" not in os.environ:
+        given["compute_workers"] = os.cpu_count() or 1
     try:
         return Settings(**given)
     except ValidationError as exc:
@@ -50,6 +56,9 @@ def register(subparsers) -> None:
                    help="device URI to open (repeatable; default sim://astra?scene=box_on_floor)")
     p.add_argument("--require-keys", action="store_true",
                    help="require API keys even on loopback")
+    p.add_argument("--compute-workers", type=int, default=None, metavar="N",
+                   help="processes that measure boxes (default: the CPU count; 0: in the "
+                        "request threads)")
     p.set_defaults(handler=run)
 
 

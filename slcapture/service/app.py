@@ -13,7 +13,6 @@ tests can swap a device with ``app.dependency_overrides[get_devices]``.
 from __future__ import annotations
 
 import logging
-import threading
 from contextlib import asynccontextmanager
 from pathlib import Path
 
@@ -23,6 +22,7 @@ from sqlalchemy import select
 
 from slcapture import __version__
 from slcapture.service.cache import Caches
+from slcapture.service.compute import Compute
 from slcapture.service.db import ApiKeyRow, Database
 from slcapture.service.devices import DeviceManager
 from slcapture.service.errors import install_error_handlers
@@ -51,9 +51,8 @@ class Services:
         self.db = Database(settings.database_url)
         self.db.create_all()
         self.caches = Caches(self)
-        #: bounds the CPU-heavy work (detection, refinement) to the cores: requests beyond it
-        #: queue here instead of thrashing the cores and each other
-        self.compute = threading.BoundedSemaphore(settings.compute_slots)
+        #: where measurements run (a process pool or here) and the bound on heavy work here
+        self.compute = Compute(settings.compute_workers, settings.compute_slots)
         self.jobs = JobQueue(self.db, job_kinds(self))
         self._own_devices = devices is None
         self.devices = devices if devices is not None else DeviceManager([])
@@ -70,6 +69,7 @@ class Services:
 
     def close(self) -> None:
         self.jobs.stop()
+        self.compute.close()
         if self._own_devices:
             self.devices.close()
         self.db.dispose()
@@ -103,6 +103,7 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
             services.jobs.recover()
             if settings.start_jobs:
                 services.jobs.start()
+            services.compute.start()
             services.open_devices()
         except BaseException:
             services.close()

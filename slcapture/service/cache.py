@@ -47,14 +47,13 @@ class LRU:
 
 
 class Caches:
-    """Loaded calibrations, recordings and frames by id; detections by (recording, frame, roi)."""
+    """Loaded calibrations, recordings and frames by id."""
 
     def __init__(self, services: Services) -> None:
         self._services = services
         self._calibrations = LRU(16)
         self._recordings = LRU(64)
         self._frames = LRU(64)
-        self.detections = LRU(256)
 
     def calibration(self, cal_id: str) -> Calibration:
         path = self._services.data.calibration(cal_id)

@@ -25,8 +25,8 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from core.detect import DetectionError, detect_box, detect_plane, detect_primitive
-from core.feedback import canonical_box, floor_change, plane_figures
+from core.detect import DetectionError, detect_plane, detect_primitive
+from core.feedback import floor_change, plane_figures
 from core.formats import jsonable
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import Plane, primitive_from_json
@@ -119,8 +119,9 @@ def _stored(services: Services, key: str, fp: str) -> dict | None:
     return row.result
 
 
-def dimension(services: Services, *, frame_source, calibration: Calibration, station_id,
-              roi, idempotency_key: str | None, body: dict, cache_key=None) -> dict:
+def dimension(services: Services, *, frame_source, calibration: Calibration,
+              calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
+              cache_key=None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
@@ -134,32 +135,13 @@ def dimension(services: Services, *, frame_source, calibration: Calibration, sta
     started = time.perf_counter()
     frame = frame_source()
     _check_camera(frame, calibration)
-    with services.compute:
-        return _dimension(services, frame, calibration, station_id, roi, idempotency_key, fp,
-                          cache_key, started)
-
-
-def _dimension(services, frame, calibration, station_id, roi, idempotency_key, fp, cache_key,
-               started) -> dict:
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
-    try:
-        if cache_key is None:
-            det = detect_box(_depth_m(frame), frame.camera, roi=_roi(roi))
-        else:
-            det = services.caches.detections.get(
-                ("box", cache_key, _roi(roi)),
-                lambda: detect_box(_depth_m(frame), frame.camera, roi=_roi(roi)))
-    except DetectionError as exc:
-        raise ApiError(422, "no_box_found",
-                       f"no box found on the floor: {exc}. Put one box fully in view on the "
-                       "floor, or give a roi around it") from None
-    initial = canonical_box(det.primitive)
-    try:
-        result = refine(frame.ir, calibration, initial, method="fast")
-    except RefineError as exc:
-        raise ApiError(422, "refinement_failed", f"the box could not be refined: {exc}") from None
-    box = canonical_box(result.refined)
+    _depth_m(frame)  # 422 without depth
+    cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
+    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi), cache_key)
+    box = primitive_from_json(got["refined"], "cuboid")
+    floor_plane = Plane(**got["floor"])
     elapsed = time.perf_counter() - started
     m_id = new_id("meas")
     out = {
@@ -168,23 +150,23 @@ def _dimension(services, frame, calibration, station_id, roi, idempotency_key, f
         "size_m": box.size_m.tolist(),
         "center_m": box.center_m.tolist(),
         "rotation": box.rotation.tolist(),
-        "initial": {**initial.to_json(), "support_px": det.support, "rms_m": det.rms_m},
-        "refined": {**box.to_json(), "cost": {"initial": result.cost_initial,
-                                              "final": result.cost_final},
-                    "iterations": result.iterations, "stop_reason": result.stop_reason,
-                    "method": result.method},
+        "initial": {**got["initial"], "support_px": got["support_px"], "rms_m": got["rms_m"]},
+        "refined": {**got["refined"], "cost": {"initial": got["cost_initial"],
+                                               "final": got["cost_final"]},
+                    "iterations": got["iterations"], "stop_reason": got["stop_reason"],
+                    "method": got["method"]},
         "elapsed_s": elapsed,
         "overlay_url": f"/v1/overlays/{m_id}.png",
-        "floor": det.extra["floor_plane"].to_json(),
+        "floor": got["floor"],
     }
     station = _station(services, station_id)
     if station is not None and station.floor is not None:
-        angle, dist = floor_change(Plane(**station.floor), det.extra["floor_plane"])
+        angle, dist = floor_change(Plane(**station.floor), floor_plane)
         out["floor_check"] = {"angle_deg": float(np.rad2deg(angle)), "distance_m": dist,
                               "moved": bool(np.rad2deg(angle) > FLOOR_MOVED_DEG
                                             or abs(dist) > FLOOR_MOVED_M)}
     out = _finite(jsonable(out))
-    _write_overlay(services, m_id, frame, initial, box)
+    atomic_write_bytes(services.data.overlay(m_id), got["overlay_png"])
     row = MeasurementRow(id=m_id, station_id=station_id, idempotency_key=idempotency_key,
                          fingerprint=fp, result=out, created_at=utcnow())
     try:
@@ -202,7 +184,7 @@ def _dimension(services, frame, calibration, station_id, roi, idempotency_key, f
 def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
     """Store the plane of the empty floor in ``frame`` for ``station_id``."""
     try:
-        with services.compute:
+        with services.compute.slot():
             det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi))
     except DetectionError as exc:
         raise ApiError(422, "no_floor_found", f"no floor plane found: {exc}") from None
@@ -254,7 +236,7 @@ def refinement(services: Services, *, frame: Frame, calibration: Calibration, ki
                init: dict | None, mask: np.ndarray | None, roi, method: str) -> dict:
     """Refine one primitive in a frame; the ``slcapture refine --json`` object plus ids."""
     _check_camera(frame, calibration)
-    with services.compute:
+    with services.compute.slot():
         return _refinement(services, frame, calibration, kind, init, mask, roi, method)
 
 

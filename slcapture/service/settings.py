@@ -59,9 +59,12 @@ class Settings(BaseSettings):
     sim_calibration: bool = Field(
         True, description="register a simulated device's true calibration and activate it "
                           "when the device has none (the demo works out of the box)")
+    compute_workers: int = Field(
+        0, ge=0, le=64, description="processes measuring boxes (0: in the request's thread; "
+                                    "'slcapture serve' defaults to the CPU count)")
     compute_slots: int = Field(
         default_factory=lambda: os.cpu_count() or 1, gt=0,
-        description="measurements computed at once; more wait their turn (no thrashing)")
+        description="heavy computations at once in the server process; more wait their turn")
     open_devices: bool = Field(True, description="open the configured devices at start-up")
     start_jobs: bool = Field(True, description="run the job worker thread")
 

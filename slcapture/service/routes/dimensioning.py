@@ -75,7 +75,8 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, _
                        "with PUT /v1/devices/{id}/calibration")
     calibration = services.caches.calibration(cal_id)
     return measure.dimension(services, frame_source=_frame_source(services, devices, body),
-                             calibration=calibration, station_id=station_id, roi=body.roi,
+                             calibration=calibration, calibration_id=cal_id,
+                             station_id=station_id, roi=body.roi,
                              idempotency_key=idempotency_key,
                              body=body.model_dump() | {"calibration_id": cal_id},
                              cache_key=None if body.recording_id is None

@@ -1,0 +1,158 @@
+"""Where the CPU-heavy maths of a measurement runs: in the request's thread or a process pool.
+
+Threads of one process share the GIL, so the pure-Python parts of detection
+and refinement serialise; with ``workers > 0`` measurements run in a pool of
+processes (``spawn``: safe beside the server's threads) and use both cores.
+``measure_box`` is the unit of work — plain data in, plain data out — and
+keeps, per process, the loaded calibrations (the refiner caches its pattern
+tables by the pattern array, so one object per calibration matters) and the
+box detections of recorded frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import threading
+from collections import OrderedDict
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+
+from core.detect import DetectionError, detect_box
+from core.feedback import canonical_box
+from core.overlay import BLUE, GREEN, draw_overlay
+from core.refine import RefineError, refine
+from core.sensor import Calibration
+from drivers.base import Frame
+from drivers.storage import load_calibration
+from slcapture.service.errors import ApiError
+from slcapture.service.imaging import encode_png8
+
+__all__ = ["Compute", "measure_box"]
+
+log = logging.getLogger(__name__)
+
+_CALIBRATIONS: OrderedDict = OrderedDict()
+_DETECTIONS: OrderedDict = OrderedDict()
+_LOCK = threading.Lock()
+
+
+def _remember(cache: OrderedDict, key, value, size: int) -> None:
+    with _LOCK:
+        cache[key] = value
+        cache.move_to_end(key)
+        while len(cache) > size:
+            cache.popitem(last=False)
+
+
+def _recall(cache: OrderedDict, key):
+    with _LOCK:
+        return cache.get(key)
+
+
+def _calibration(ref) -> Calibration:
+    if isinstance(ref, Calibration):
+        return ref
+    cal_id, path = ref
+    cal = _recall(_CALIBRATIONS, cal_id)
+    if cal is None:
+        cal = load_calibration(path)
+        _remember(_CALIBRATIONS, cal_id, cal, 8)
+    return cal
+
+
+def measure_box(frame: Frame, calibration, roi, cache_key=None) -> dict:
+    """The box on the floor of ``frame``: detection (cached by ``cache_key`` when given),
+    refinement as a cuboid and the overlay PNG. ``calibration``: a ``Calibration`` or
+    ``(calibration id, path of its calibration.json)``.
+
+    Returns plain data: ``{"initial", "refined"}`` (``Cuboid`` JSON, ``l ≥ w``),
+    ``support_px``, ``rms_m``, ``floor`` (plane JSON), the refinement's ``cost_initial``,
+    ``cost_final``, ``iterations``, ``stop_reason``, ``method`` and ``overlay_png`` bytes;
+    or ``{"error": (status, code, message)}`` when there is no box or it cannot be refined.
+    """
+    cal = _calibration(calibration)
+    roi = None if roi is None else tuple(int(v) for v in roi)
+    key = None if cache_key is None else ("box", cache_key, roi)
+    det = None if key is None else _recall(_DETECTIONS, key)
+    if det is None:
+        try:
+            det = detect_box(frame.depth_m(), frame.camera, roi=roi)
+        except DetectionError as exc:
+            return {"error": (422, "no_box_found",
+                              f"no box found on the floor: {exc}. Put one box fully in view on "
+                              "the floor, or give a roi around it")}
+        if key is not None:
+            _remember(_DETECTIONS, key, det, 256)
+    initial = canonical_box(det.primitive)
+    try:
+        result = refine(frame.ir, cal, initial, method="fast")
+    except RefineError as exc:
+        return {"error": (422, "refinement_failed", f"the box could not be refined: {exc}")}
+    box = canonical_box(result.refined)
+    canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (box, GREEN)])
+    return {
+        "initial": initial.to_json(), "refined": box.to_json(), "support_px": int(det.support),
+        "rms_m": float(det.rms_m), "floor": det.extra["floor_plane"].to_json(),
+        "cost_initial": result.cost_initial, "cost_final": result.cost_final,
+        "iterations": result.iterations, "stop_reason": result.stop_reason,
+        "method": result.method, "overlay_png": encode_png8(canvas),
+    }
+
+
+def _warm() -> bool:
+    return True
+
+
+class Compute:
+    """Runs ``measure_box`` here (``workers == 0``, at most ``slots`` at once) or in a pool."""
+
+    def __init__(self, workers: int, slots: int) -> None:
+        if workers < 0 or slots < 1:
+            raise ValueError(f"workers must be >= 0 and slots >= 1, got {workers}, {slots}")
+        self.workers = workers
+        self._slots = threading.BoundedSemaphore(slots)
+        self._pool: ProcessPoolExecutor | None = None
+        self._pool_lock = threading.Lock()
+
+    def _executor(self) -> ProcessPoolExecutor:
+        with self._pool_lock:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(
+                    self.workers, mp_context=multiprocessing.get_context("spawn"))
+            return self._pool
+
+    def slot(self) -> threading.BoundedSemaphore:
+        """A context manager bounding in-process heavy work (tare, refinements) to the slots."""
+        return self._slots
+
+    def start(self) -> None:
+        """Start the worker processes now (their imports take a second or two)."""
+        if self.workers:
+            pool = self._executor()
+            for _ in range(self.workers):
+                pool.submit(_warm)
+
+    def measure_box(self, frame: Frame, calibration: Calibration, cal_ref, roi,
+                    cache_key=None) -> dict:
+        if not self.workers:
+            with self._slots:
+                out = measure_box(frame, calibration, roi, cache_key)
+        else:
+            try:
+                out = self._executor().submit(measure_box, frame, cal_ref, roi,
+                                              cache_key).result()
+            except BrokenProcessPool:
+                with self._pool_lock:
+                    self._pool = None  # the next request starts a new pool
+                raise ApiError(503, "compute_unavailable",
+                               "a measurement worker process died; try again") from None
+        if "error" in out:
+            raise ApiError(*out["error"])
+        return out
+
+    def close(self) -> None:
+        with self._pool_lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=True, cancel_futures=True)
+                self._pool = None
