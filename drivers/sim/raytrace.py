@@ -214,20 +214,27 @@ def trace(shapes: list[Shape], origin: np.ndarray, directions: np.ndarray,
         index[t < t_best] = k
         np.minimum(t_best, t, out=t_best)
     hit = index >= 0
-    points = o + np.where(hit, t_best, 0.0)[:, None] * d
+    points = np.where(hit, t_best, 0.0)[:, None] * d
+    if np.any(o != 0.0):
+        points += o
     normals = np.full((n, 3), np.nan)
     local = np.full((n, 3), np.nan)
     for k, shape in enumerate(shapes):
-        sel = index == k
-        if not np.any(sel):
+        sel = np.flatnonzero(index == k)
+        if not len(sel):
             continue
-        nk = np.array(shape.normal_at(points[sel]), dtype=np.float64)
+        p_k, d_k = points[sel], d[sel]
         # face the ray origin (a wall seen from either side, the inside of nothing)
-        flip = _dot(nk, d[sel]) > 0
-        nk[flip] = -nk[flip]
+        if isinstance(shape, InfinitePlane | Rectangle):  # one normal: a matrix-vector product
+            n0 = shape.normal_at(p_k[:1])[0]
+            nk = np.where((d_k @ n0 > 0)[:, None], -n0, n0)
+        else:
+            nk = np.array(shape.normal_at(p_k), dtype=np.float64)
+            flip = _dot(nk, d_k) > 0
+            nk[flip] = -nk[flip]
         normals[sel] = nk
         if need_local is None or need_local[k]:
-            local[sel] = shape.local(points[sel])
+            local[sel] = shape.local(p_k)
     return Hits(t=t_best, index=index, points=points, normals=normals, local=local)
 
 
