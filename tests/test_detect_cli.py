@@ -118,3 +118,12 @@ def test_bad_mask_files(recording, capsys, tmp_path):
     assert main(["detect", str(path), "--primitive", "plane", "--mask", str(colour),
                  "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["support"] <= 200 * 200
+
+
+def test_write_mask_png_reports_an_encoder_failure(monkeypatch, tmp_path):
+    from slcapture.cli import CliError, cmd_detect
+
+    monkeypatch.setattr(cmd_detect.cv2, "imencode", lambda ext, img: (False, None))
+    with pytest.raises(CliError, match="could not encode"):
+        cmd_detect.write_mask_png(tmp_path / "m.png", np.ones((4, 4), bool))
+    assert not (tmp_path / "m.png").exists()
