@@ -486,3 +486,103 @@ def test_job_routes(client):
     assert (got["state"], got["result"], got["error"]) == ("done", {"echo": {"a": 1}}, None)
     job2 = services.jobs.submit("echo", {})
     assert client.delete(f"/v1/jobs/{job2.id}").json()["state"] == "cancelled"
+
+
+# -- error paths ---------------------------------------------------------------------------------
+
+
+class _BusyCamera(FakeCamera):
+    def set_emitter(self, on: bool) -> None:
+        from drivers.base import DeviceBusy
+
+        raise DeviceBusy(f"{self.uri}: the projector is held by another process")
+
+
+class _DepthOnlyCamera(FakeCamera):
+    def _read(self, timeout_s: float):
+        f = super()._read(timeout_s)
+        from dataclasses import replace
+
+        return replace(f, ir=None)
+
+
+def test_device_errors_map_to_4xx_5xx(tmp_path):
+    devices = DeviceManager.from_cameras({"busy": _BusyCamera(), "slow": FakeCamera(period_s=2),
+                                          "depth": _DepthOnlyCamera()})
+    settings = make_settings(tmp_path, frame_timeout_s=0.2)
+    with TestClient(create_app(settings, devices=devices)) as c:
+        assert err(c.put("/v1/devices/busy/emitter", json={"on": False}), 409)["code"] == \
+            "device_busy"
+        sid = c.post("/v1/calibration-sessions", json={"device_id": "slow"}).json()["id"]
+        plane = {"normal": [0, 0, 1], "distance_m": 1.0}
+        assert err(c.post(f"/v1/calibration-sessions/{sid}/shots",
+                          json={"reference_plane": plane}), 504)["code"] == "device_timeout"
+        sid = c.post("/v1/calibration-sessions", json={"device_id": "depth"}).json()["id"]
+        assert err(c.post(f"/v1/calibration-sessions/{sid}/shots",
+                          json={"reference_plane": plane}), 409)["code"] == "no_stream"
+        assert err(c.get("/v1/devices/depth/frame?stream=ir"), 409)["code"] == "no_stream"
+    devices.close()
+
+
+def test_dimensioning_input_errors(tmp_path):
+    cal = small_calibration()
+    save_calibration(cal, tmp_path / "cal")
+    cam = FakeCamera()
+    with cam:
+        frame = cam.read()
+    from dataclasses import replace
+
+    recs = {}
+    for name, f in (("full", frame), ("noir", replace(frame, ir=None)),
+                    ("nodepth", replace(frame, depth=None))):
+        with RecordingWriter(tmp_path / name) as w:
+            w.add(f)
+        recs[name] = tmp_path / name
+    with TestClient(create_app(make_settings(tmp_path))) as c:
+        cal_id = c.post("/v1/calibrations", files={"file": ("c.zip", zip_dir(tmp_path / "cal"))}
+                        ).json()["id"]
+        ids = {k: c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(v))}).json()["id"]
+               for k, v in recs.items()}
+
+        def dim(rec):
+            return c.post("/v1/dimensioning", json={"recording_id": ids[rec],
+                                                    "calibration_id": cal_id})
+
+        assert err(dim("noir"), 422)["code"] == "no_ir"
+        assert err(dim("nodepth"), 422)["code"] == "no_depth"
+        assert err(dim("full"), 422)["code"] == "no_box_found"  # a flat wall at 1 m
+        body = {"recording_id": ids["full"], "calibration_id": cal_id, "primitive": "sphere"}
+        assert err(c.post("/v1/refinements", json=body), 422)["code"] == "nothing_detected"
+        assert err(c.post("/v1/refinements", json={**body, "recording_id": ids["noir"]}),
+                   422)["code"] == "no_ir"
+        import base64
+
+        _, png = cv2.imencode(".png", np.zeros((10, 10), np.uint8))
+        bad = {**body, "mask_png_base64": base64.b64encode(png.tobytes()).decode()}
+        assert "10x10" in err(c.post("/v1/refinements", json=bad), 422)["message"]
+        # a calibration of another camera size
+        big = Calibration(CameraModel(128, 96, 100.0, 100.0, 63.5, 47.5), cal.projector,
+                          cal.camera_to_projector, cal.pattern)
+        save_calibration(big, tmp_path / "big")
+        big_id = c.post("/v1/calibrations", files={"file": ("c.zip", zip_dir(tmp_path / "big"))}
+                        ).json()["id"]
+        r = c.post("/v1/dimensioning", json={"recording_id": ids["full"],
+                                             "calibration_id": big_id})
+        assert err(r, 422)["code"] == "calibration_mismatch"
+        empty = tmp_path / "empty"
+        empty.mkdir()
+        meta = json.loads((recs["full"] / "recording.json").read_text())
+        meta["frames"] = []
+        (empty / "recording.json").write_text(json.dumps(meta))
+        r = c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(empty))})
+        assert "no frames" in err(r, 422)["message"]
+
+
+def test_bad_arguments_raise():
+    from slcapture.service.compute import Compute
+    from slcapture.service.security import require_scope
+
+    with pytest.raises(ValueError, match="scope"):
+        require_scope("root")
+    with pytest.raises(ValueError, match="workers"):
+        Compute(-1, 1)
