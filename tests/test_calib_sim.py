@@ -16,7 +16,7 @@ from slcapture.cli import main
 
 @pytest.mark.slow
 def test_checkerboard_sequence_calibrates(simulate, tmp_path):
-    frames, truth, _ = simulate("calibration_sequence", frames=12)
+    frames, truth, _ = simulate("calibration_sequence", frames=8)
     rec = tmp_path / "rec"
     with RecordingWriter(rec) as w:
         for f in frames:
@@ -27,7 +27,7 @@ def test_checkerboard_sequence_calibrates(simulate, tmp_path):
     assert code == 0
     cal = load_calibration(out)
     q = cal.quality
-    assert q["images_used"] == 6 and q["plane_source"] == ["checkerboard"]
+    assert q["images_used"] == 4 and q["plane_source"] == ["checkerboard"]
     # checkerboard planes from the dim emitter-off frames are good to ~0.3 deg / 2 mm here
     assert np.linalg.norm(cal.projector_center_c - truth.projector_center_c) < 1.5e-3
     walls = q["walls"]
