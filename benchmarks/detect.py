@@ -24,8 +24,9 @@ Baseline in the same run (the ratio column): the least-squares fit of the
 device depth inside the object's TRUE pixels eroded by 5 px (planes,
 spheres) — the best a depth-based initialisation can do with perfect
 segmentation; a ratio near 1 means detection loses nothing to it. The
-segmentation time of a full VGA frame and its ratio to one least-squares
-plane fit of all valid points are printed too.
+segmentation time of a full VGA frame (wall clock and process CPU time, the
+latter less sensitive to other jobs on the machine) and its ratio to one
+least-squares plane fit of all valid points are printed too.
 """
 
 from __future__ import annotations
@@ -155,7 +156,7 @@ def _ms(s: list[float]) -> str:
 def run(units: list[int], shots: int, seed: int) -> dict[str, Stats]:
     rng = np.random.default_rng(seed)
     stats = {k: Stats(k) for k in ("plane", "sphere", "cuboid")}
-    seg_times, lsq_times = [], []
+    seg_times, lsq_times, seg_cpu = [], [], []
     t_start = time.perf_counter()
     for unit in units:
         sims = [("plane", Simulator(parse_scene(wall_scene(unit, shots, rng), "walls"), seed))]
@@ -189,9 +190,10 @@ def run(units: list[int], shots: int, seed: int) -> dict[str, Stats]:
                     base = plane_errors(Plane.fit(points[true_px]), tr).angle_deg
                     stats[kind].add(ang, dist * 1000, ang < 5 and dist < 0.05,
                                     ang <= 1.0 and dist <= 0.01, elapsed, base)
-                    t1 = time.perf_counter()
+                    t1, c1 = time.perf_counter(), time.process_time()
                     segment_planes(points, valid)
                     seg_times.append(time.perf_counter() - t1)
+                    seg_cpu.append(time.process_time() - c1)
                     t1 = time.perf_counter()
                     Plane.fit(points[valid])
                     lsq_times.append(time.perf_counter() - t1)
@@ -226,8 +228,9 @@ def run(units: list[int], shots: int, seed: int) -> dict[str, Stats]:
     if seg_times:
         seg, lsq = statistics.median(seg_times), statistics.median(lsq_times)
         print(f"segmentation of a VGA frame: median {1000 * seg:.0f} ms, max "
-              f"{1000 * max(seg_times):.0f} ms ({seg / lsq:.1f}x one least-squares plane fit "
-              f"of all valid points, {1000 * lsq:.0f} ms)")
+              f"{1000 * max(seg_times):.0f} ms, CPU median {1000 * statistics.median(seg_cpu):.0f}"
+              f" ms ({seg / lsq:.1f}x one least-squares plane fit of all valid points, "
+              f"{1000 * lsq:.0f} ms)")
     return stats
 
 
