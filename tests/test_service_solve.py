@@ -1,0 +1,60 @@
+"""The workbench solve: typed-in planes of the fixture poses, the solve job (core.calibrate),
+the calibration it names against the unit's true calibration, activation and a restart."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from test_service_flows import _client
+from test_service_helpers import ShotCamera
+
+from drivers.storage import load_calibration, load_recording
+from slcapture.service.devices import DeviceManager
+
+
+def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir):
+    """Typed-in planes for the four fixture poses → solve job → calibration near the truth."""
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    frames = [rec.load_frame(i) for i in range(8)]
+    true = load_calibration(fixtures_dir / "recordings" / "true_calibration")
+    cam = ShotCamera(frames)
+    devices = DeviceManager.from_cameras({"bench": cam})
+    with _client(tmp_path, devices) as c:
+        sid = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()["id"]
+        for pose in range(4):
+            cam.pose = pose
+            plane = frames[2 * pose + 1].reference_plane.to_json()
+            r = c.post(f"/v1/calibration-sessions/{sid}/shots", json={"reference_plane": plane})
+            assert r.status_code == 201, r.text
+        cov = r.json()["feedback"]["coverage"]
+        assert cov["shots"] == 4 and sum(b["shots"] for b in cov["bins"]) == 4
+        bad = c.post(f"/v1/calibration-sessions/{sid}/solve", json={"free": []})
+        assert bad.status_code == 422
+        job = c.post(f"/v1/calibration-sessions/{sid}/solve",
+                     json={"center_iterations": 3, "alternation_iterations": 0,
+                           "blur_levels_px": [2.0], "stride_px": 4})
+        assert job.status_code == 202, job.text
+        job_id = job.json()["id"]
+        deadline = time.monotonic() + 90
+        states = set()
+        while time.monotonic() < deadline:
+            j = c.get(f"/v1/jobs/{job_id}").json()
+            states.add(j["state"])
+            if j["state"] in ("done", "failed", "cancelled"):
+                break
+            time.sleep(0.1)
+        assert j["state"] == "done", j
+        assert j["progress"] == 1 and j["result"]["shots"] == 4
+        cal_id = j["result"]["calibration_id"]
+        got = c.get(f"/v1/calibrations/{cal_id}").json()
+        assert got["source"] == "session" and got["session_id"] == sid
+        centre = np.array(got["calibration"]["quality"]["projector_center_m"])
+        assert np.linalg.norm(centre - true.projector_center_c) < 0.002  # 2 mm of the truth
+        assert c.put("/v1/devices/bench/calibration",
+                     json={"calibration_id": cal_id}).status_code == 200
+    with _client(tmp_path, devices) as c:  # finished jobs and calibrations survive a restart
+        j2 = c.get(f"/v1/jobs/{job_id}").json()
+        assert j2["state"] == "done" and j2["result"] == j["result"]
+        assert c.get("/v1/devices").json()[0]["calibration_id"] == cal_id
+    devices.close()
