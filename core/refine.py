@@ -167,14 +167,16 @@ class _TooFewPixels(Exception):
     pass
 
 
-_CACHE_SIZE = 8
+# small caches for repeated refinements with one camera and calibration: a full VGA ray
+# bundle is ~25 MB and a pattern lookup ~5 MB, so they hold about one camera's levels
 _BUNDLES: dict[tuple, RayBundle] = {}
 _PATTERNS: dict[tuple, tuple[np.ndarray, np.ndarray, PatternLookup]] = {}
+_CACHE_SIZES = {id(_BUNDLES): 4, id(_PATTERNS): 8}
 
 
 def _remember(cache: dict, key, value) -> None:
-    if len(cache) >= _CACHE_SIZE:
-        cache.pop(next(iter(cache)))
+    if len(cache) >= _CACHE_SIZES[id(cache)]:
+        cache.pop(next(iter(cache)))  # the oldest entry
     cache[key] = value
 
 
