@@ -1,6 +1,7 @@
 """Benchmark of detection on simulated frames: success rates, errors against ground truth, times.
 
     .venv/bin/python benchmarks/detect.py [--quick] [--shots N] [--units 7,11] [--seed S]
+    .venv/bin/python benchmarks/detect.py --timing     # times only, on the fixture frames
 
 For each simulated unit (``--units``: unit seeds, i.e. different factory
 calibration errors) it simulates ``--shots`` poses of each scene type with
@@ -234,13 +235,48 @@ def run(units: list[int], shots: int, seed: int) -> dict[str, Stats]:
     return stats
 
 
+def timing(runs: int = 7) -> None:
+    """Wall and CPU (process) time of segmentation and of each detector on the fixture frames."""
+    from drivers.storage import load_recording
+
+    root = Path(__file__).resolve().parent.parent / "fixtures" / "recordings"
+    detectors = {"wall": detect_plane, "box": detect_box, "sphere": detect_sphere}
+    print(f"# times on fixtures/recordings/*/ frame 0, median of {runs} runs (warm)")
+    for name, fn in detectors.items():
+        frame = load_recording(root / name).load_frame(0)
+        depth, cam = frame.depth_m(), frame.camera
+        points, valid = points_from_depth(depth, cam)
+        fn(depth, cam)  # warm the ray cache
+        rows = {}
+        calls = ((segment_planes, (points, valid)), (fn, (depth, cam)),
+                 (Plane.fit, (points[valid],)))
+        for (func, args), label in zip(calls, ("segment_planes", fn.__name__,
+                                               "Plane.fit (baseline)"), strict=True):
+            wall, cpu = [], []
+            for _ in range(runs):
+                t, c = time.perf_counter(), time.process_time()
+                func(*args)
+                wall.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
+            rows[label] = (statistics.median(wall), statistics.median(cpu))
+        base = rows["Plane.fit (baseline)"][0]
+        print(f"{name:7} " + "  ".join(
+            f"{k}: {1000 * w:.0f} ms wall, {1000 * c:.0f} ms CPU ({w / base:.1f}x)"
+            for k, (w, c) in rows.items()))
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="one unit, 2 shots per scene type")
     p.add_argument("--shots", type=int, default=4, help="poses per scene type and unit")
     p.add_argument("--units", default="7,11", help="comma-separated unit seeds")
     p.add_argument("--seed", type=int, default=0, help="noise and pose seed")
+    p.add_argument("--timing", action="store_true",
+                   help="only time segmentation and the detectors on the fixture recordings")
     args = p.parse_args(argv)
+    if args.timing:
+        timing()
+        return 0
     units = [int(u) for u in args.units.split(",")]
     shots = args.shots
     if args.quick:
