@@ -15,8 +15,11 @@ observed image ``I'`` and virtual view ``V'(θ)`` over the primitive's mask
 - ``fast`` (default): Levenberg–Marquardt on the residual ``I' − V'(θ)`` with
   the analytic Jacobian through the bilinear lookup and the normalisation
   (``core.render.depth_jacobian``, ``core.cost.normalize_local_mean_jacobian``),
-  coarse to fine: first on blurred quarter- and half-size images (a wide
-  basin), last at full resolution on the paper's own cost.
+  coarse to fine on blurred quarter-, half- and (small regions) full-size
+  images (``FAST_LEVELS``: a wide basin, and no bias from the optics' blur).
+  With a ``background`` plane (the wall behind a sphere, the floor under a
+  box) the silhouette counts too: ``SILHOUETTE_LEVELS`` blur both images in
+  image space and take the Jacobian from forward differences.
 
 ``cost_initial`` and ``cost_final`` are always the paper's cost at full
 resolution (raw pattern, raw image), so that both methods compare directly.
