@@ -586,3 +586,26 @@ def test_bad_arguments_raise():
         require_scope("root")
     with pytest.raises(ValueError, match="workers"):
         Compute(-1, 1)
+
+
+def test_measurement_times_compare_in_utc(client):
+    import datetime as dt
+
+    from slcapture.service.db import MeasurementRow, new_id, utcnow
+
+    services = client.app.state.services
+    with services.db.session() as s:
+        s.add(MeasurementRow(id=new_id("meas"), station_id="t", result={"x": 1},
+                             created_at=utcnow()))
+    now = dt.datetime.now(dt.UTC)
+
+    def count(since):
+        r = client.get("/v1/measurements", params={"station_id": "t", "since": since.isoformat()})
+        return len(r.json()["items"])
+
+    plus2 = dt.timezone(dt.timedelta(hours=2))
+    minus5 = dt.timezone(dt.timedelta(hours=-5))
+    assert count((now - dt.timedelta(minutes=30)).astimezone(plus2)) == 1
+    assert count((now + dt.timedelta(minutes=30)).astimezone(minus5)) == 0
+    item = client.get("/v1/measurements", params={"station_id": "t"}).json()["items"][0]
+    assert item["created_at"].endswith("+00:00")

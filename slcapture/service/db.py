@@ -24,6 +24,7 @@ from sqlalchemy import (
     Integer,
     String,
     Text,
+    TypeDecorator,
     create_engine,
     event,
 )
@@ -42,6 +43,7 @@ __all__ = [
     "SessionRow",
     "ShotRow",
     "StationRow",
+    "UTCDateTime",
     "new_id",
     "utcnow",
 ]
@@ -56,8 +58,28 @@ def new_id(prefix: str) -> str:
     return f"{prefix}_{secrets.token_hex(8)}"
 
 
+class UTCDateTime(TypeDecorator):
+    """Times stored and returned as UTC, whatever the database keeps (SQLite keeps no offset:
+    without this a ``since`` with another offset would compare as text)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value, dialect):
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=UTC)
+        return value.astimezone(UTC)
+
+    def process_result_value(self, value, dialect):
+        if value is None:
+            return None
+        return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
 class Base(DeclarativeBase):
-    type_annotation_map: ClassVar[dict] = {datetime: DateTime(timezone=True), dict: JSON}
+    type_annotation_map: ClassVar[dict] = {datetime: UTCDateTime(), dict: JSON}
 
 
 class ApiKeyRow(Base):
