@@ -31,6 +31,16 @@ def test_points_of_an_analytic_plane_lie_on_it_and_reproject_to_their_pixels(rx,
     np.testing.assert_allclose(CAM.project(points), CAM.pixel_grid(), atol=1e-6)
 
 
+def test_fisheye_camera_points_lie_on_the_plane_too():
+    fisheye = CameraModel(160, 120, 90.0, 90.0, 80.1, 59.7,
+                          Distortion("kannala_brandt", (0.05, -0.01, 0.002, -0.0004)))
+    plane = Plane([0.1, -0.2, 1.0], 1.3)
+    points, valid = points_from_depth(depth_from_primitives(fisheye, [plane]), fisheye)
+    assert valid.all()
+    assert np.abs(plane.signed_distance(points)).max() < 1e-9
+    np.testing.assert_allclose(fisheye.project(points), fisheye.pixel_grid(), atol=1e-6)
+
+
 def test_nearest_hit_wins_and_misses_are_nan():
     sphere = Sphere([0.0, 0.0, 1.0], 0.2)
     wall = Plane([0.0, 0.0, 1.0], 2.0)

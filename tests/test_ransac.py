@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from core.metrics import plane_errors, sphere_errors
 from core.primitives import Plane, Sphere
@@ -42,6 +44,14 @@ def test_trial_count_is_the_classical_formula():
     assert ransac_trials(0.9, 1.0) == 1
     assert ransac_trials(0.99, 1e-9, 3, max_trials=777) == 777
     assert ransac_trials(0.99, 0.3) > ransac_trials(0.90, 0.3)
+
+
+@settings(max_examples=50, deadline=None)
+@given(alpha=st.floats(0.9, 0.99), w=st.floats(0.05, 0.95), s=st.integers(1, 4))
+def test_trial_count_is_the_smallest_reaching_the_success_probability(alpha, w, s):
+    n = ransac_trials(alpha, w, s, max_trials=10**12)
+    assert 1.0 - (1.0 - w**s) ** n >= alpha - 1e-12
+    assert n == 1 or 1.0 - (1.0 - w**s) ** (n - 1) < alpha + 1e-12
 
 
 @pytest.mark.parametrize("kwargs, match", [
