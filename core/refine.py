@@ -164,6 +164,7 @@ class _Eval:
     n: int
     normal: np.ndarray | None = None    # JᵀJ (P, P) over the cost mask
     gradient: np.ndarray | None = None  # Jᵀr (P,), r = I' − V'
+    jac: np.ndarray | None = None       # J (P, pixels) of a finite-difference evaluation
 
 
 class _TooFewPixels(Exception):
@@ -317,7 +318,16 @@ class _Level:
             _, _, vk = self.render(moved, False)
             jac[k] = ((normalize_local_mean(vk, self.window, valid) - v_n) * w).reshape(-1) / h
         return _Eval(primitive, float(np.dot(res, res)) / n, n,
-                     (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64))
+                     (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64), jac)
+
+    def evaluate_chord(self, primitive: Primitive, jac: np.ndarray) -> _Eval:
+        """Cost, and ``JᵀJ``, ``Jᵀr`` with a Jacobian ``J`` kept from an earlier evaluation
+        (one render instead of one per parameter)."""
+        _, valid, vimg = self.render(primitive, False)
+        n, w, obs_n = self._weights(valid)
+        res = ((obs_n - normalize_local_mean(vimg, self.window, valid)) * w).reshape(-1)
+        return _Eval(primitive, float(np.dot(res, res)) / n, n,
+                     (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64), jac)
 
     def _image(self, values: np.ndarray, dtype) -> np.ndarray:
         """Per-ray values ``(N,)`` or ``(P, N)`` → crop images ``(H, W)`` / ``(P, H, W)``."""
@@ -428,9 +438,13 @@ def _prior_residual(primitive: Primitive, initial: Primitive) -> np.ndarray:
 
 
 def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
-        initial: Primitive, rel_tol: float = 1e-4) -> tuple[_Eval, int, str]:
+        initial: Primitive, rel_tol: float = 1e-4, refresh=None) -> tuple[_Eval, int, str]:
     """Levenberg–Marquardt on ``Σ r² + w |(θ − θ0)/σ|²`` (``w``: the starting per-pixel cost,
-    ``θ0`` = ``initial``); ``evaluate(primitive)`` gives cost, ``JᵀJ`` and ``Jᵀr``."""
+    ``θ0`` = ``initial``); ``evaluate(primitive, current)`` gives cost, ``JᵀJ`` and ``Jᵀr``.
+
+    With ``refresh(primitive)`` (a finite-difference Jacobian), candidates are evaluated
+    with the current Jacobian (a chord step) and the Jacobian is refreshed every second
+    accepted step, and once more before giving up."""
     cur = start
     lam = 1e-3
     iterations = 0
@@ -438,13 +452,14 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
     w = start.cost
     inv_sigma = 1.0 / _PRIOR_SIGMA[initial.kind]
     n0 = start.n
+    stale = 0
 
     def objective(ev: _Eval) -> float:
         e = _prior_residual(ev.primitive, initial)
         return ev.cost + w * float(e @ e) / n0
 
     f_cur = objective(cur)
-    for _ in range(max_iterations):
+    while iterations < max_iterations:
         iterations += 1
         e = _prior_residual(cur.primitive, initial)
         a = cur.normal + np.diag(w * inv_sigma**2)
@@ -454,7 +469,7 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
         for _try in range(_LM_TRIES):
             try:
                 delta = np.linalg.solve(a + lam * np.diag(d), g)
-                cand = evaluate(primitive_step(cur.primitive, delta))
+                cand = evaluate(primitive_step(cur.primitive, delta), cur)
             except (ValueError, np.linalg.LinAlgError, _TooFewPixels):
                 lam *= 10.0
                 continue
@@ -465,6 +480,10 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
                 break
             lam *= 4.0
         if accepted is None:
+            if refresh is not None and stale:
+                cur, stale = refresh(cur.primitive), 0  # the same point, a fresh Jacobian
+                lam = 1e-3
+                continue
             reason = "no_decrease"
             break
         decrease = (f_cur - f_cand) / max(f_cur, 1e-30)
@@ -473,6 +492,10 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
         if decrease < rel_tol:
             reason = "converged"
             break
+        if refresh is not None:
+            stale += 1
+            if stale >= 2:
+                cur, stale = refresh(cur.primitive), 0
     return cur, iterations, reason
 
 
@@ -644,15 +667,23 @@ def refine(
                     lev = _Level(calibration, ir, region, scale, sigma, window, erode_px,
                                  MIN_PIXELS, background, image_sigma)
                     ev = None
+                refresh = None
                 if image_sigma > 0:
-                    steps = _fd_steps(current, lev.camera.fx)
-                    evaluate = partial(lev.evaluate_fd, steps=steps)
+                    refresh = partial(lev.evaluate_fd, steps=_fd_steps(current, lev.camera.fx))
+
+                    def evaluate(p, at, lev=lev):
+                        return lev.evaluate_chord(p, at.jac)
+
+                    ev = refresh(current)
                 else:
-                    evaluate = partial(lev.evaluate, jacobian=True)
-                ev = evaluate(current) if ev is None else ev
+
+                    def evaluate(p, at, lev=lev):
+                        return lev.evaluate(p, jacobian=True)
+
+                    ev = evaluate(current, None) if ev is None else ev
             except _TooFewPixels:
                 continue  # too small at this scale: start finer
-            ev, it, reason = _lm(evaluate, ev, max_it, history, current)
+            ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh)
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it
