@@ -120,8 +120,9 @@ def plane_distance_at_center(camera: CameraModel, plane: Plane) -> float:
     return float(z) if np.isfinite(z) else float("inf")
 
 
-def check_planes(camera: CameraModel, planes: Sequence[Plane], min_separation_m: float = 0.05
-                 ) -> None:
+def check_planes(
+    camera: CameraModel, planes: Sequence[Plane], min_separation_m: float = 0.05
+) -> None:
     """Raise ``CalibrationError`` unless there are >= 2 planes, two of them not coplanar.
 
     Two planes count as different when they are at least ``min_separation_m``
@@ -133,8 +134,14 @@ def check_planes(camera: CameraModel, planes: Sequence[Plane], min_separation_m:
             f"got {len(planes)}"
         )
     probe = np.array(
-        [[camera.cx, camera.cy], [0, 0], [camera.width - 1, 0], [0, camera.height - 1],
-         [camera.width - 1, camera.height - 1]], dtype=np.float64
+        [
+            [camera.cx, camera.cy],
+            [0, 0],
+            [camera.width - 1, 0],
+            [0, camera.height - 1],
+            [camera.width - 1, camera.height - 1],
+        ],
+        dtype=np.float64,
     )
     depths = np.array([plane_points(camera, p, probe)[:, 2] for p in planes])
     if not np.all(np.isfinite(depths[:, 0])):
@@ -257,21 +264,27 @@ def calibrate(
     masks = [s.mask for s in shots]
     try:
         coarse = coarse_projector_center(
-            camera, images, planes, max_baseline_m=opts.max_baseline_m, grid=(32, 24),
+            camera,
+            images,
+            planes,
+            max_baseline_m=opts.max_baseline_m,
+            grid=(32, 24),
             masks=masks,
         )
     except ValueError as exc:
         raise CalibrationError(f"coarse projector centre (§4.2): {exc}") from exc
     report("coarse centre (§4.2)", 1, 1, coarse.rms_m)
     if opts.center_iterations > 0:
-        try:
-            dense = refine_center_dense(
-                camera, shots, coarse.center_c, blur_levels_px=opts.blur_levels_px,
-                max_iterations=opts.center_iterations, stride_px=opts.stride_px,
-                window=opts.window, progress=progress,
-            )
-        except ValueError as exc:
-            raise CalibrationError(f"dense projector centre: {exc}") from exc
+        dense = refine_center_dense(
+            camera,
+            shots,
+            coarse.center_c,
+            blur_levels_px=opts.blur_levels_px,
+            max_iterations=opts.center_iterations,
+            stride_px=opts.stride_px,
+            window=opts.window,
+            progress=progress,
+        )
         center, dense_rms = dense.center_c, dense.rms
     else:
         center, dense_rms = coarse.center_c, float("nan")
@@ -281,8 +294,14 @@ def calibrate(
     history: tuple[dict, ...] = ()
     if opts.alternation_iterations > 0:
         rep = refine_projector(
-            camera, shots, state, free=opts.free, blur_levels_px=(0.0,),
-            max_outer=opts.alternation_iterations, window=opts.window, erode_px=opts.erode_px,
+            camera,
+            shots,
+            state,
+            free=opts.free,
+            blur_levels_px=(0.0,),
+            max_outer=opts.alternation_iterations,
+            window=opts.window,
+            erode_px=opts.erode_px,
             progress=progress,
         )
         state, pattern, history = rep.state, rep.pattern, rep.history
@@ -309,9 +328,10 @@ def calibrate(
         "alternation": [{"cost": h["cost"], "center_m": h["center_c"]} for h in history],
         "converged": bool(converged),
         "gauge": "R, f set at initialisation (R = I, f from eq. 1) unless refined: "
-                 "only the projector centre and the pattern are identifiable",
+        "only the projector centre and the pattern are identifiable",
         "options": {
-            "pattern_scale": opts.pattern_scale, "free": list(opts.free),
+            "pattern_scale": opts.pattern_scale,
+            "free": list(opts.free),
             "alternation_iterations": opts.alternation_iterations,
             "blur_levels_px": list(opts.blur_levels_px),
         },
@@ -327,16 +347,23 @@ def calibrate(
                 for f in ("fd_mm", "fd_p99_mm"):
                     quality[f"{key}_mean_{f}"] = float(np.mean([w[key][f] for w in measured]))
     quality["elapsed_s"] = time.monotonic() - t0
-    return Calibration(cal.camera, cal.projector, cal.camera_to_projector, cal.pattern,
-                       quality=quality)
+    return Calibration(
+        cal.camera, cal.projector, cal.camera_to_projector, cal.pattern, quality=quality
+    )
 
 
 def _fd_dict(points: np.ndarray, plane: Plane) -> dict:
     """The second seed's FD (extremes) and its robust 99th-percentile variant, in millimetres."""
     fd = flatness_deviation(points, plane)
     robust = flatness_deviation(points, plane, percentile=99.0)
-    return {"fd_mm": 1e3 * fd.fd_m, "e_pos_mm": 1e3 * fd.e_pos_m, "e_neg_mm": 1e3 * fd.e_neg_m,
-            "fd_p99_mm": 1e3 * robust.fd_m, "rms_mm": 1e3 * fd.rms_m, "n_points": fd.n_points}
+    return {
+        "fd_mm": 1e3 * fd.fd_m,
+        "e_pos_mm": 1e3 * fd.e_pos_m,
+        "e_neg_mm": 1e3 * fd.e_neg_m,
+        "fd_p99_mm": 1e3 * robust.fd_m,
+        "rms_mm": 1e3 * fd.rms_m,
+        "n_points": fd.n_points,
+    }
 
 
 def wall_quality(
@@ -377,18 +404,24 @@ def wall_quality(
         ls = Plane.fit(pts)
         res = refine(s.image, calibration, ls, mask=m)
         e_ls, e_ref = plane_errors(ls, s.plane), plane_errors(res.refined, s.plane)
-        out.append({
-            "name": s.name,
-            "depth": True,
-            "fd_least_squares": _fd_dict(pts, ls),
-            "fd_refined": _fd_dict(pts, res.refined),
-            "least_squares_error": {"angle_deg": e_ls.angle_deg,
-                                    "distance_mm": 1e3 * e_ls.distance_m},
-            "refined_error": {"angle_deg": e_ref.angle_deg,
-                              "distance_mm": 1e3 * e_ref.distance_m},
-            "refined_plane": res.refined.to_json(),
-            "cost_final": res.cost_final,
-        })
+        out.append(
+            {
+                "name": s.name,
+                "depth": True,
+                "fd_least_squares": _fd_dict(pts, ls),
+                "fd_refined": _fd_dict(pts, res.refined),
+                "least_squares_error": {
+                    "angle_deg": e_ls.angle_deg,
+                    "distance_mm": 1e3 * e_ls.distance_m,
+                },
+                "refined_error": {
+                    "angle_deg": e_ref.angle_deg,
+                    "distance_mm": 1e3 * e_ref.distance_m,
+                },
+                "refined_plane": res.refined.to_json(),
+                "cost_final": res.cost_final,
+            }
+        )
         if progress is not None:
             progress("flatness of the walls", i + 1, len(shots), res.cost_final)
     return out

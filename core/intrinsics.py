@@ -218,30 +218,31 @@ def board_pose(corners: np.ndarray, board: Checkerboard, camera: CameraModel) ->
         raise ValueError(
             f"board corners have shape {corners.shape}, expected ({board.n_corners}, 2)"
         )
+    if not np.all(np.isfinite(corners)):
+        raise ValueError("board corners must be finite")
     rays = camera.unproject(corners)  # ideal normalised coordinates, z = 1
     # solvePnP wants contiguous float64 (N,1,3)/(N,1,2); identity K on normalised points
     obj = np.ascontiguousarray(board.object_points().reshape(-1, 1, 3))
     img = np.ascontiguousarray(rays[:, :2].reshape(-1, 1, 2))
-    ok, rvec, tvec = cv2.solvePnP(
-        obj,
-        img,
-        np.eye(3),
-        None,
-        flags=cv2.SOLVEPNP_IPPE,
-    )
-    if not ok:
-        raise ValueError("solvePnP found no pose for the checkerboard corners")
-    ok, rvec, tvec = cv2.solvePnP(
-        obj,
-        img,
-        np.eye(3),
-        None,
-        rvec,
-        tvec,
-        useExtrinsicGuess=True,
-        flags=cv2.SOLVEPNP_ITERATIVE,
-    )
-    return RigidTransform.from_rotvec(np.ravel(rvec), np.ravel(tvec))
+    ok, rvec, tvec = cv2.solvePnP(obj, img, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+    if ok:
+        ok, rvec, tvec = cv2.solvePnP(
+            obj,
+            img,
+            np.eye(3),
+            None,
+            rvec,
+            tvec,
+            useExtrinsicGuess=True,
+            flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+    pose = RigidTransform.from_rotvec(np.ravel(rvec), np.ravel(tvec)) if ok else None
+    if pose is None or not np.all(pose.apply(board.object_points())[:, 2] > 0):
+        raise ValueError(
+            "no checkerboard pose in front of the camera fits these corners: "
+            "are the corners and the board size right?"
+        )
+    return pose
 
 
 def board_plane(pose: RigidTransform) -> Plane:

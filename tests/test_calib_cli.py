@@ -187,3 +187,14 @@ def test_calibrate_camera_errors(board_recording, dot_recording, tmp_path, capsy
     nocam.write_text(json.dumps({"format": "slcapture.camera/1"}))
     assert main(["calibrate", str(dots), "--out", str(tmp_path / "x"), "--camera", str(nocam)]) == 2
     assert "'camera'" in capsys.readouterr().err
+
+
+def test_calibrate_argument_errors(dot_recording, tmp_path):
+    _, rec = dot_recording
+    for bad in (
+        ["--square-m", "-1", "--checkerboard", "8x6"],
+        ["--free", "roll"],
+        ["--pattern-scale", "x"],
+    ):
+        with pytest.raises(SystemExit):
+            main(["calibrate", str(rec), "--out", str(tmp_path / "o"), *bad])

@@ -165,5 +165,9 @@ def test_errors():
     cam = CameraModel(64, 48, 50, 50, 32, 24)
     with pytest.raises(ValueError, match="expected"):
         board_pose(np.zeros((3, 2)), BOARD, cam)
+    with pytest.raises(ValueError, match="finite"):
+        board_pose(np.full((48, 2), np.nan), BOARD, cam)
+    with pytest.raises(ValueError, match="in front of the camera"):
+        board_pose(np.zeros((48, 2)), BOARD, cam)
     with pytest.raises(ValueError, match="2-D"):
         to_uint8(np.zeros((2, 2, 2)))

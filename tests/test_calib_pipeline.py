@@ -81,6 +81,30 @@ def test_refined_planes_improve_with_the_calibration(calibrated):
     assert all(a < 0.3 and b < 0.3 for a, b in gains), gains
 
 
+def test_calibrate_options_paths(calibrated):
+    truth, shots, _, _ = calibrated
+    # the paper's alternation from the coarse centre, no dense fit
+    opts = CalibrationOptions(
+        center_iterations=0, alternation_iterations=1, free=("center", "rotation", "focal")
+    )
+    cal = calibrate(truth.camera, shots, opts)
+    assert len(cal.quality["alternation"]) == 1
+    assert np.isnan(cal.quality["dense_center_rms"])
+    assert np.linalg.norm(cal.projector_center_c - truth.projector_center_c) < 2e-3
+    with pytest.raises(CalibrationError, match="depth images"):
+        calibrate(truth.camera, shots, depths_m=[None])
+
+
+def test_coarse_masks_must_match():
+    from core.calib_init import coarse_projector_center
+
+    truth = true_calibration(seed=1, scale=0.25)
+    img = np.zeros(truth.camera.shape)
+    planes = [Plane([0, 0, 1.0], 1.0), Plane([0, 0, 1.0], 1.5)]
+    with pytest.raises(ValueError, match="masks"):
+        coarse_projector_center(truth.camera, [img, img], planes, masks=[None])
+
+
 def test_check_planes_errors():
     truth = true_calibration(seed=1, scale=0.25)
     cam = truth.camera

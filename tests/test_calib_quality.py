@@ -127,3 +127,35 @@ def test_sensitivity_cli(dot_recording, tmp_path, capsys):  # noqa: F811
     assert "at least 2" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["sensitivity", str(cal_dir), str(rec), "--noise", "a,b"])
+
+
+def test_sensitivity_cli_errors(dot_recording, tmp_path, capsys):  # noqa: F811
+    from core.camera import CameraModel
+    from core.sensor import Calibration, Projector
+    from core.transforms import RigidTransform
+    from drivers.storage import save_calibration
+
+    _, rec = dot_recording
+    small = Calibration(
+        CameraModel(64, 48, 50, 50, 31.5, 23.5),
+        Projector(10, 8, 10, 4.5, 3.5),
+        RigidTransform(),
+        np.ones((8, 10), np.float32),
+    )
+    save_calibration(small, tmp_path / "small")
+    assert main(["sensitivity", str(tmp_path / "small"), str(rec)]) == 2
+    assert "64x48" in capsys.readouterr().err
+    for bad in (["--noise", "-1"], ["--trials", "0"], ["--trials", "x"]):
+        with pytest.raises(SystemExit):
+            main(["sensitivity", str(tmp_path / "small"), str(rec), *bad])
+
+
+def test_evaluation_needs_depth_points(dot_recording):  # noqa: F811
+    from drivers.storage import load_recording
+    from slcapture.cli.cmd_calibrate import gather_shots
+
+    truth, rec_path = dot_recording
+    shots, _ = gather_shots(load_recording(rec_path), [0, 5], truth.camera)
+    empty = [np.full(truth.camera.shape, np.nan)] * 2
+    with pytest.raises(ValueError, match="no evaluation shot has depth"):
+        sensitivity_analysis(truth, shots, empty, BOARD, noise_levels_px=(0.1,), trials=1)

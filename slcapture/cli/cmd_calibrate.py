@@ -154,11 +154,6 @@ def gather_shots(
             log.info("frame %d: no reference_plane; skipped", pos)
             continue
         frame = rec.load_frame(pos)
-        if frame.ir.shape != camera.shape:
-            raise CliError(
-                f"frame {pos}: IR image is {frame.ir.shape[1]}x{frame.ir.shape[0]} but the camera "
-                f"is {camera.width}x{camera.height}"
-            )
         depth_m = frame.depth_m() if frame.depth is not None else None
         mask = shot_mask(frame.ir, camera, plane, depth_m)
         if np.count_nonzero(mask) < 500:

@@ -207,8 +207,6 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             progress=bar,
         )
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
     finally:
         bar.close()
     summary = summarize_sensitivity(rows)
@@ -218,9 +216,7 @@ def run(args: argparse.Namespace) -> int:
         if args.plot
         else (cal_path if cal_path.is_dir() else cal_path.parent) / "sensitivity.png"
     )
-    ok, png = cv2.imencode(".png", plot_sensitivity(summary))
-    if not ok:
-        raise CliError(f"{plot}: could not encode the plot")
+    png = cv2.imencode(".png", plot_sensitivity(summary))[1]
     plot.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(plot, png.tobytes())
     if args.json:
