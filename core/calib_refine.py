@@ -47,6 +47,7 @@ from core.transforms import RigidTransform, rotvec_to_matrix
 
 __all__ = [
     "FREE_PARAMETERS",
+    "CalibrationError",
     "CalibrationShot",
     "CenterReport",
     "ProjectorState",
@@ -62,6 +63,10 @@ __all__ = [
 ]
 
 FREE_PARAMETERS = ("center", "rotation", "focal")
+class CalibrationError(ValueError):
+    """The calibration cannot run on these shots (the message says what to change)."""
+
+
 _CENTRAL_DIFF = np.array([[-0.5, 0.0, 0.5]], dtype=np.float32)
 _COLUMNS = {"rotation": slice(0, 3), "center": slice(3, 6), "focal": slice(6, 7)}
 
@@ -168,7 +173,7 @@ def shot_residuals(
     m = valid if shot.mask is None else valid & np.asarray(shot.mask, bool)
     cm = cost_mask(valid, shot.mask, erode_px)
     if not cm.any():
-        raise ValueError(
+        raise CalibrationError(
             f"calibration shot {shot.name!r}: no pixel of the plane is both seen and lit"
         )
     v = tr.value.astype(np.float32).reshape(cam.shape)
@@ -507,7 +512,7 @@ def refine_center_dense(
                     jtj += jac.T @ jac
                     jtr += jac.T @ r
             if count == 0:
-                raise ValueError(
+                raise CalibrationError(
                     "no pixel of any calibration shot pair overlaps through the projector: "
                     "check the planes and the initial projector centre"
                 )

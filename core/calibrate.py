@@ -36,6 +36,7 @@ import numpy as np
 from core.calib_init import coarse_projector_center, plane_points, projector_for_coverage
 from core.calib_refine import (
     FREE_PARAMETERS,
+    CalibrationError,
     CalibrationShot,
     ProjectorState,
     refine_center_dense,
@@ -64,10 +65,6 @@ __all__ = [
 ]
 
 Progress = Callable[[str, int, int, float], None]
-
-
-class CalibrationError(ValueError):
-    """The calibration cannot run on these shots (the message says what to change)."""
 
 
 @dataclass(frozen=True)

@@ -8,6 +8,7 @@ from test_calib_synth import shot, true_calibration, walls
 
 from core.calib_init import projector_for_coverage
 from core.calib_refine import (
+    CalibrationError,
     CalibrationShot,
     ProjectorState,
     pair_residuals,
@@ -158,8 +159,8 @@ def test_errors(scene):
     with pytest.raises(ValueError, match="camera is"):
         shot_residuals(cal, small)
     dark = CalibrationShot(shots[0].image, shots[0].plane, np.zeros(cal.camera.shape, bool), "d")
-    with pytest.raises(ValueError, match="no pixel"):
+    with pytest.raises(CalibrationError, match="no pixel"):
         shot_residuals(cal, dark)
     far = [CalibrationShot(s.image, s.plane, np.zeros(cal.camera.shape, bool)) for s in shots[:2]]
-    with pytest.raises(ValueError, match="no pixel of any"):
+    with pytest.raises(CalibrationError, match="no pixel of any"):
         refine_center_dense(cal.camera, far, state.center_c)
