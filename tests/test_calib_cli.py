@@ -198,3 +198,33 @@ def test_calibrate_argument_errors(dot_recording, tmp_path):
     ):
         with pytest.raises(SystemExit):
             main(["calibrate", str(rec), "--out", str(tmp_path / "o"), *bad])
+
+
+def test_calibrate_with_camera_file(dot_recording, tmp_path):
+    truth, rec = dot_recording
+    cam_file = tmp_path / "camera.json"
+    cam_file.write_text(
+        json.dumps({"format": "slcapture.camera/1", "camera": truth.camera.to_dict()})
+    )
+    out = tmp_path / "cal"
+    assert (
+        main(
+            [
+                "calibrate",
+                str(rec),
+                "--out",
+                str(out),
+                "--camera",
+                str(cam_file),
+                "--frames",
+                "0,2,5",
+                "--no-wall-quality",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    cal = load_calibration(out)
+    assert cal.quality["camera_file"] == str(cam_file)
+    assert cal.quality["frames"] == [0, 2, 5] and "walls" not in cal.quality
+    assert cal.camera == truth.camera
