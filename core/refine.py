@@ -596,7 +596,9 @@ def refine(
     ``background`` ``SILHOUETTE_LEVELS``). ``background``: a fixed plane seen where
     the primitive is not (the wall behind a sphere, the floor under a box), rendered
     with the primitive's projector shadow so that the silhouette counts (``fast``
-    only: ``paper`` keeps the paper's cost of the primitive alone).
+    only: ``paper`` keeps the paper's cost of the primitive alone). It is used as
+    given: refining it first on the pixels around the primitive made spheres and
+    boxes worse (the primitive's projector shadow on it pulls the plane).
 
     Raises ``RefineError`` (a ``ValueError``) for an image whose size differs
     from the calibration's, an empty or tiny mask, a primitive not in view or
