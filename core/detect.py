@@ -454,6 +454,13 @@ def detect_box(
     return Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
 
 
+# Where in a gap of invalid depth at the box top's edge the edge is put: the middle (0.5)
+# would be right if the gap straddled the edge symmetrically, but projector shadows fall
+# outside the top only; on 14 simulated box frames of 5 units 0.35 gave a dimension error
+# of 6.6 mm on average (max 10.5), 0.5 gave 7.0 (14.6), 0.25 6.8 (11.3), none 8.4 (14.8).
+_GAP_FRACTION = 0.35
+
+
 class _RaysOnPlane:
     """``obj[v, u]``: where the rays of pixels ``(v, u)`` meet the plane ``n · x = d``."""
 
@@ -484,11 +491,11 @@ def _top_rectangle(points, top_mask, depth_valid, camera: CameraModel, origin, e
     the outer contour pixels of the top's mask assigned to it (medians, so
     stray points do not move it): at the contour plus half a pixel footprint
     (pixel centres lie on average half a pixel inside the region they sample)
-    plus half the *gap*, the median number of invalid-depth pixels met
-    stepping outwards from the contour pixels (at most ``gap_px``). Where the
-    depth stream gave up at the edge (block-matching windows straddling it,
-    the projector's shadow) the edge may lie anywhere in that gap; its middle
-    is the unbiased guess.
+    plus ``_GAP_FRACTION`` of the *gap*, the median number of invalid-depth
+    pixels met stepping outwards from the contour pixels (at most
+    ``gap_px``). Where the depth stream gave up at the edge (block-matching
+    windows straddling it, the projector's shadow beyond it) the edge lies
+    somewhere in that gap, more often in its inner part.
     """
     def to_plane(p):
         rel = p - origin
@@ -532,7 +539,7 @@ def _top_rectangle(points, top_mask, depth_valid, camera: CameraModel, origin, e
             wv = np.clip(np.round(walk[..., 1]).astype(int), 0, h_img - 1)
             gap = np.cumprod(~depth_valid[wv, wu], axis=1).sum(axis=1)
             edge = float(np.median(sign * coords[sel, axis]))
-            pos_neg.append(edge + foot * (0.5 + float(np.median(gap)) / 2.0))
+            pos_neg.append(edge + foot * (0.5 + _GAP_FRACTION * float(np.median(gap))))
         offsets.append((-pos_neg[1], pos_neg[0]))
     ext = [offsets[0][1] - offsets[0][0], offsets[1][1] - offsets[1][0]]
     mid = (centre + axes2[0] * (offsets[0][0] + offsets[0][1]) / 2
