@@ -171,8 +171,8 @@ def test_box_refinement_on_the_simulator(simulate):
     det = detect_box(_depth_m(frame), cal.camera)
     r = refine(frame.ir, cal, det.primitive, background=det.extra["floor_plane"])
     e0, e1 = cuboid_errors(det.primitive, truth), cuboid_errors(r.refined, truth)
-    # the centre improves; the dimensions do not on this frame (13.8 → 14.5 mm; −55 % on
-    # average over the benchmark's boxes, see docs/readme/refiner.md): only sanity here
+    # the centre improves; the dimensions do not on this frame (13.8 → 14.3 mm; see the
+    # benchmark's boxes in docs/readme/refiner.md for the average): only sanity here
     assert e1.center_m < e0.center_m
     assert e1.dimension_m < 0.03
 
