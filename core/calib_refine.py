@@ -63,6 +63,8 @@ __all__ = [
 ]
 
 FREE_PARAMETERS = ("center", "rotation", "focal")
+
+
 class CalibrationError(ValueError):
     """The calibration cannot run on these shots (the message says what to change)."""
 
@@ -187,8 +189,9 @@ def shot_residuals(
     return (obs[cm] - virt[cm]).astype(np.float64), -jn[:, cm].T.astype(np.float64)
 
 
-def shot_cost(calibration: Calibration, shot: CalibrationShot, window: int = 11,
-              erode_px: int = 3) -> float:
+def shot_cost(
+    calibration: Calibration, shot: CalibrationShot, window: int = 11, erode_px: int = 3
+) -> float:
     """Eq. 4 for one shot: the mean squared normalised difference over its cost mask."""
     r, _ = shot_residuals(calibration, shot, window=window, erode_px=erode_px)
     return float(r @ r / len(r))
@@ -199,8 +202,9 @@ def update_pattern(
 ) -> np.ndarray:
     """Eq. 5: the median of the shots' back-projections into the projector (float32 pattern)."""
     recs = [
-        reconstruct_pattern(s.image, camera, s.plane, state.projector, state.camera_to_projector,
-                            s.mask, window)
+        reconstruct_pattern(
+            s.image, camera, s.plane, state.projector, state.camera_to_projector, s.mask, window
+        )
         for s in shots
     ]
     return median_pattern(recs)
@@ -282,8 +286,9 @@ def refine_projector(
         for it in range(max_outer):
             pat = _blur(pattern, sigma)
             start_c = np.asarray(state.center_c, dtype=np.float64).copy()
-            total, _, jtj, jtr = _total(state, camera, shots, pat, images, window, erode_px,
-                                        True, free_idx)
+            total, _, jtj, jtr = _total(
+                state, camera, shots, pat, images, window, erode_px, True, free_idx
+            )
             for _ in range(inner_steps):
                 accepted = False
                 for _try in range(6):
@@ -292,8 +297,9 @@ def refine_projector(
                     step[free_idx] = -np.linalg.solve(a, jtr)
                     trial = state.stepped(step)
                     try:
-                        t_total, _, t_jtj, t_jtr = _total(trial, camera, shots, pat, images,
-                                                          window, erode_px, True, free_idx)
+                        t_total, _, t_jtj, t_jtr = _total(
+                            trial, camera, shots, pat, images, window, erode_px, True, free_idx
+                        )
                     except ValueError:
                         t_total = np.inf
                     if t_total < total:
@@ -306,9 +312,16 @@ def refine_projector(
                     break
             pattern = update_pattern(state, camera, shots, window)
             moved = float(np.linalg.norm(np.asarray(state.center_c) - start_c))
-            history.append({"level": level, "blur_px": float(sigma), "iteration": it,
-                            "cost": total, "center_c": np.asarray(state.center_c).tolist(),
-                            "moved_m": moved})
+            history.append(
+                {
+                    "level": level,
+                    "blur_px": float(sigma),
+                    "iteration": it,
+                    "cost": total,
+                    "center_c": np.asarray(state.center_c).tolist(),
+                    "moved_m": moved,
+                }
+            )
             if progress is not None:
                 progress(f"refine (blur {sigma:g} px)", it + 1, max_outer, total)
             done = moved < center_tol_m and (
@@ -391,8 +404,9 @@ def pair_residuals(
     mu, mv = mu.reshape(rows, 1024), mv.reshape(rows, 1024)
 
     def sample(img):
-        out = cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                        borderValue=0)
+        out = cv2.remap(
+            img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0
+        )
         return out.reshape(-1)[:n_pts].astype(np.float64)
 
     ok &= sample(valid_k) > 0.999
@@ -415,10 +429,11 @@ def pair_residuals(
         for a in range(3):
             dx = np.zeros(3)
             dx[a] = 1.0
-            duv[:, :, a] = (camera.project(xk + dx * eps[:, None])
-                            - camera.project(xk - dx * eps[:, None])) / (2 * eps[:, None])
+            duv[:, :, a] = (
+                camera.project(xk + dx * eps[:, None]) - camera.project(xk - dx * eps[:, None])
+            ) / (2 * eps[:, None])
     dk = dvec[ok]
-    one_s = (1.0 - s[ok])
+    one_s = 1.0 - s[ok]
     # dX_k/dc = (1 - s) (I - D n^T / (n.D))
     dxdc = one_s[:, None, None] * (
         np.eye(3)[None] - dk[:, :, None] * n[None, None, :] / nd[ok][:, None, None]
@@ -502,8 +517,17 @@ def refine_center_dense(
                 sel &= np.all(np.isfinite(points[j]), axis=1)
                 vals = img_j[grid].reshape(-1)[sel]
                 img_k, grad_k, valid_k = norm[k]
-                r, jac, _ = pair_residuals(camera, cc, points[j][sel], vals, shots[k].plane,
-                                           img_k, grad_k, valid_k, jacobian)
+                r, jac, _ = pair_residuals(
+                    camera,
+                    cc,
+                    points[j][sel],
+                    vals,
+                    shots[k].plane,
+                    img_k,
+                    grad_k,
+                    valid_k,
+                    jacobian,
+                )
                 if len(r) == 0:
                     continue
                 sse += float(r @ r)
@@ -536,8 +560,9 @@ def refine_center_dense(
                     break
                 lam *= 5.0
             rms = float(np.sqrt(cost))
-            history.append({"blur_px": float(sigma), "iteration": it, "rms": rms,
-                            "center_c": c.tolist()})
+            history.append(
+                {"blur_px": float(sigma), "iteration": it, "rms": rms, "center_c": c.tolist()}
+            )
             if progress is not None:
                 progress(f"projector centre (blur {sigma:g} px)", it + 1, max_iterations, rms)
             if not step_ok or float(np.linalg.norm(step)) < tol_m:

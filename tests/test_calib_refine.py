@@ -81,12 +81,21 @@ def test_pair_residual_jacobian_matches_finite_differences(scene, distorted):
     cal, shots = scene
     cam = cal.camera
     if distorted:
-        cam = CameraModel(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
-                          Distortion("brown", (-0.1, 0.03, 0.001, 0.0)))
+        cam = CameraModel(
+            cam.width,
+            cam.height,
+            cam.fx,
+            cam.fy,
+            cam.cx,
+            cam.cy,
+            Distortion("brown", (-0.1, 0.03, 0.001, 0.0)),
+        )
     vv, uu = np.mgrid[0 : cam.height, 0 : cam.width].astype(np.float64)
     img_k = (2.0 + np.sin(uu / 25.0) * np.cos(vv / 30.0)).astype(np.float32)
-    gk = ((np.cos(uu / 25.0) * np.cos(vv / 30.0) / 25.0).astype(np.float32),
-          (-np.sin(uu / 25.0) * np.sin(vv / 30.0) / 30.0).astype(np.float32))
+    gk = (
+        (np.cos(uu / 25.0) * np.cos(vv / 30.0) / 25.0).astype(np.float32),
+        (-np.sin(uu / 25.0) * np.sin(vv / 30.0) / 30.0).astype(np.float32),
+    )
     valid = np.ones(cam.shape, np.float32)
     rays = cam.ray_image().reshape(-1, 3)[::5]
     t, _ = shots[0].plane.intersect(np.zeros(3), rays)
@@ -133,8 +142,14 @@ def test_alternation_keeps_centre_and_lowers_cost(scene):
     pattern0 = update_pattern(state, cal.camera, shots)
     cost0 = np.mean([shot_cost(state.calibration(cal.camera, pattern0), s) for s in shots])
     calls = []
-    rep = refine_projector(cal.camera, shots, state, blur_levels_px=(0.0,), max_outer=2,
-                           progress=lambda *a: calls.append(a))
+    rep = refine_projector(
+        cal.camera,
+        shots,
+        state,
+        blur_levels_px=(0.0,),
+        max_outer=2,
+        progress=lambda *a: calls.append(a),
+    )
     assert len(calls) == len(rep.history) >= 1
     assert np.mean(rep.cost_per_shot) <= cost0 * 1.001
     assert np.linalg.norm(rep.state.center_c - cal.projector_center_c) < 1.5e-3

@@ -22,8 +22,19 @@ def test_checkerboard_sequence_calibrates(simulate, tmp_path):
         for f in frames:
             w.add(f)
     out = tmp_path / "cal"
-    code = main(["calibrate", str(rec), "--out", str(out), "--checkerboard", "8x6",
-                 "--square-m", "0.05", "--no-progress"])
+    code = main(
+        [
+            "calibrate",
+            str(rec),
+            "--out",
+            str(out),
+            "--checkerboard",
+            "8x6",
+            "--square-m",
+            "0.05",
+            "--no-progress",
+        ]
+    )
     assert code == 0
     cal = load_calibration(out)
     q = cal.quality

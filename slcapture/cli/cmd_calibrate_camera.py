@@ -78,8 +78,12 @@ def run(args: argparse.Namespace) -> int:
     cam = rec.camera
     result = calibrate_intrinsics(corners, board, (cam.width, cam.height), model=args.model)
     if result.rms_px > 1.0:
-        log.warning("reprojection RMS %.2f px is large: is the checkerboard really %dx%d inner "
-                    "corners?", result.rms_px, board.cols, board.rows)
+        log.warning(
+            "reprojection RMS %.2f px is large: is the checkerboard really %dx%d inner corners?",
+            result.rms_px,
+            board.cols,
+            board.rows,
+        )
     doc = {
         "format": CAMERA_FORMAT,
         "camera": result.camera.to_dict(),
