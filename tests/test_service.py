@@ -609,3 +609,20 @@ def test_measurement_times_compare_in_utc(client):
     assert count((now + dt.timedelta(minutes=30)).astimezone(minus5)) == 0
     item = client.get("/v1/measurements", params={"station_id": "t"}).json()["items"][0]
     assert item["created_at"].endswith("+00:00")
+
+
+def test_body_limit_applies_while_the_body_arrives(tmp_path):
+    app = create_app(make_settings(tmp_path, max_upload_bytes=1000))
+    limit = 1000 + 1024 * 1024
+    with TestClient(app) as c:
+        r = c.post("/v1/recordings", files={"file": ("x.zip", bytes(limit + 10))})
+        assert err(r, 413)["code"] == "too_large"
+
+        def chunks():  # no Content-Length: a streamed body, cut off at the limit
+            for _ in range(40):
+                yield bytes(64 * 1024)
+
+        r = c.post("/v1/recordings", content=chunks(),
+                   headers={"content-type": "multipart/form-data; boundary=x"})
+        assert err(r, 413)["code"] == "too_large"
+        assert c.get("/v1/health").status_code == 200

@@ -28,6 +28,7 @@ from slcapture.service.devices import DeviceManager
 from slcapture.service.errors import install_error_handlers
 from slcapture.service.files import DataDir
 from slcapture.service.jobs import JobQueue
+from slcapture.service.limits import BodyLimit
 from slcapture.service.settings import Settings
 
 __all__ = ["Services", "StartupError", "check_startup", "create_app"]
@@ -125,6 +126,8 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         lifespan=lifespan,
     )
     install_error_handlers(app)
+    # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
+    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024)
     from slcapture.service.routes import ROUTERS
 
     for router in ROUTERS:
