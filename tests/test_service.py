@@ -378,10 +378,10 @@ def test_calibration_upload_activate_and_restart(tmp_path):
         assert r.status_code == 201, r.text
         cal_id = r.json()["id"]
         got = c.get(f"/v1/calibrations/{cal_id}").json()
-        assert got["calibration"]["quality"] == {"rms": 0.5}
+        assert got["quality"] == {"rms": 0.5}
         expected = jsonable(calibration_to_dict(cal))
-        assert got["calibration"]["projector"] == expected["projector"]
-        assert got["calibration"]["camera_to_projector"] == expected["camera_to_projector"]
+        assert got["projector"] == expected["projector"]
+        assert got["camera_to_projector"] == expected["camera_to_projector"]
         err(c.put("/v1/devices/dev0/calibration", json={"calibration_id": "cal_0000000000000000"}),
             404)
         err(c.put("/v1/devices/dev7/calibration", json={"calibration_id": cal_id}), 404)
@@ -393,7 +393,7 @@ def test_calibration_upload_activate_and_restart(tmp_path):
     devices = DeviceManager.from_cameras({"dev0": FakeCamera()})
     with TestClient(create_app(settings, devices=devices)) as c:  # a restart keeps everything
         assert c.get("/v1/devices").json()[0]["calibration_id"] == cal_id
-        assert c.get(f"/v1/calibrations/{cal_id}").json()["calibration"]["quality"] == {
+        assert c.get(f"/v1/calibrations/{cal_id}").json()["quality"] == {
             "rms": 0.5}
     devices.close()
 

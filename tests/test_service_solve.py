@@ -49,7 +49,7 @@ def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir):
         cal_id = j["result"]["calibration_id"]
         got = c.get(f"/v1/calibrations/{cal_id}").json()
         assert got["source"] == "session" and got["session_id"] == sid
-        centre = np.array(got["calibration"]["quality"]["projector_center_m"])
+        centre = np.array(got["quality"]["projector_center_m"])
         assert np.linalg.norm(centre - true.projector_center_c) < 0.002  # 2 mm of the truth
         assert c.put("/v1/devices/bench/calibration",
                      json={"calibration_id": cal_id}).status_code == 200

@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
-from core.formats import calibration_to_dict, jsonable
+from core.formats import jsonable
 from drivers.storage import (
     RecordingWriter,
     load_calibration,
@@ -122,13 +122,9 @@ def calibration_json(services: Services, cal_id: str) -> dict:
     row = services.db.get(CalibrationRow, cal_id)
     data = read_json(services.data.calibration(cal_id) / "calibration.json")
     data.setdefault("quality", jsonable(cal.quality))
-    return {"id": cal_id, "source": row.source, "session_id": row.session_id,
-            "created_at": row.created_at.isoformat(), "calibration": data}
-
-
-def calibration_dict(services: Services, cal_id: str) -> dict:
-    """The calibration as ``core.formats.calibration_to_dict`` gives it (for comparisons)."""
-    return jsonable(calibration_to_dict(services.caches.calibration(cal_id)))
+    # the file's JSON as it is, with the service's own fields beside it
+    return {**data, "id": cal_id, "source": row.source, "session_id": row.session_id,
+            "created_at": row.created_at.isoformat()}
 
 
 # -- devices ------------------------------------------------------------------------------

@@ -24,5 +24,6 @@ def upload_calibration(
 
 @router.get("/v1/calibrations/{calibration_id}")
 def get_calibration(calibration_id: str, services: ServicesDep, _: StationKey) -> dict:
-    """The calibration JSON (as in calibration.json) with its quality block."""
+    """The calibration JSON (as in calibration.json, with its quality block) plus ``id``,
+    ``source`` (upload, session, simulator), ``session_id`` and ``created_at``."""
     return workflows.calibration_json(services, calibration_id)
