@@ -37,6 +37,7 @@ __all__ = [
     "CoarseCenter",
     "Matches",
     "coarse_projector_center",
+    "crop_to_seen",
     "focal_length_eq1",
     "grid_points",
     "intersect_lines",
@@ -437,3 +438,33 @@ def median_pattern(reconstructions: list[np.ndarray], fill: float | None = None)
         fill = float(np.median(out[seen])) if seen.any() else 0.0
     out[~seen] = fill
     return out
+
+
+def crop_to_seen(
+    projector: Projector, pattern: np.ndarray, seen: np.ndarray, min_fraction: float = 0.02
+) -> tuple[Projector, np.ndarray]:
+    """Crop the pattern to the bounding box of the pixels the shots saw lit.
+
+    ``seen`` ``(H, W)`` bool; rows and columns with fewer than ``min_fraction``
+    of the fullest one's seen pixels count as unseen (stray mask pixels).
+    The projector's field of view is where the dots fall: the pattern
+    ``projector_for_coverage`` sizes to cover every camera pixel also spans
+    directions the projector never lights (the camera sees past the
+    projector's edge at short range), and a refiner that rendered them would
+    compare the dots with a guessed pattern there. Returns the projector
+    with its principal point shifted into the crop, and the cropped pattern.
+    """
+    seen = np.asarray(seen, bool)
+    if seen.shape != (projector.height, projector.width) or pattern.shape != seen.shape:
+        raise ValueError(
+            f"seen map {seen.shape} and pattern {np.shape(pattern)} must both be the "
+            f"projector's {projector.height}x{projector.width}"
+        )
+    cols, rows = seen.sum(axis=0), seen.sum(axis=1)
+    if cols.max(initial=0) == 0:
+        raise ValueError("no pattern pixel was seen by any calibration shot")
+    xs = np.nonzero(cols >= min_fraction * cols.max())[0]
+    ys = np.nonzero(rows >= min_fraction * rows.max())[0]
+    x0, x1, y0, y1 = int(xs[0]), int(xs[-1]), int(ys[0]), int(ys[-1])
+    cropped = Projector(x1 - x0 + 1, y1 - y0 + 1, projector.f, projector.cx - x0, projector.cy - y0)
+    return cropped, np.ascontiguousarray(pattern[y0 : y1 + 1, x0 : x1 + 1])

@@ -198,16 +198,30 @@ def shot_cost(
 
 
 def update_pattern(
-    state: ProjectorState, camera: CameraModel, shots: Sequence[CalibrationShot], window: int = 11
-) -> np.ndarray:
-    """Eq. 5: the median of the shots' back-projections into the projector (float32 pattern)."""
+    state: ProjectorState,
+    camera: CameraModel,
+    shots: Sequence[CalibrationShot],
+    window: int = 11,
+    return_seen: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """Eq. 5: the median of the shots' back-projections into the projector (float32 pattern).
+
+    With ``return_seen``, also the bool map ``(H, W)`` of the pattern pixels
+    at least one shot saw (on its mask, i.e. lit).
+    """
     recs = [
         reconstruct_pattern(
             s.image, camera, s.plane, state.projector, state.camera_to_projector, s.mask, window
         )
         for s in shots
     ]
-    return median_pattern(recs)
+    pattern = median_pattern(recs)
+    if not return_seen:
+        return pattern
+    seen = np.zeros(pattern.shape, bool)
+    for r in recs:
+        seen |= np.isfinite(r)
+    return pattern, seen
 
 
 @dataclass(frozen=True)

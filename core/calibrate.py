@@ -14,7 +14,9 @@
    ``R = I``: its axis parallel to the camera's, the paper's assumption) and
    the pattern of eq. 2, then the paper's alternation (eq. 5–6,
    ``refine_projector``): projector steps against the summed cost, pattern
-   = pixel-wise median of the per-shot back-projections, until converged;
+   = pixel-wise median of the per-shot back-projections, until converged
+   (off by default, see ``CalibrationOptions``); the pattern is cropped to
+   the part the shots saw lit — the projector's real field of view;
 5. the quality block: shots used, final cost per shot, the centre, the
    pattern coverage.
 
@@ -33,7 +35,12 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from core.calib_init import coarse_projector_center, plane_points, projector_for_coverage
+from core.calib_init import (
+    coarse_projector_center,
+    crop_to_seen,
+    plane_points,
+    projector_for_coverage,
+)
 from core.calib_refine import (
     FREE_PARAMETERS,
     CalibrationError,
@@ -84,6 +91,8 @@ class CalibrationOptions:
       (bounds the block-matching search); ``min_separation_m``: how far apart
       (along the camera axis) two planes must be.
     - ``window``, ``erode_px``: the cost's normalisation window and mask erosion.
+    - ``crop_pattern``: crop the pattern to the part the shots saw lit
+      (``crop_to_seen``): the projector's real field of view.
     """
 
     pattern_scale: float = 1.0
@@ -96,6 +105,7 @@ class CalibrationOptions:
     min_separation_m: float = 0.05
     window: int = 11
     erode_px: int = 3
+    crop_pattern: bool = True
 
     def __post_init__(self) -> None:
         if not np.isfinite(self.pattern_scale) or self.pattern_scale <= 0:
@@ -301,12 +311,16 @@ def calibrate(
             erode_px=opts.erode_px,
             progress=progress,
         )
-        state, pattern, history = rep.state, rep.pattern, rep.history
+        state, history = rep.state, rep.history
         converged = rep.converged
     else:
-        pattern = update_pattern(state, camera, shots, opts.window)
-        report("pattern (eq. 5)", 1, 1, float("nan"))
         converged = True
+    pattern, seen = update_pattern(state, camera, shots, opts.window, return_seen=True)
+    uncropped = (state.projector.width, state.projector.height)
+    if opts.crop_pattern:
+        projector, pattern = crop_to_seen(state.projector, pattern, seen)
+        state = ProjectorState(state.center_c, state.rotation, projector)
+    report("pattern (eq. 5)", 1, 1, float("nan"))
     cal = state.calibration(camera, pattern)
     costs = [shot_cost(cal, s, opts.window, opts.erode_px) for s in shots]
     quality = {
@@ -319,6 +333,7 @@ def calibrate(
         "projector_center_m": np.asarray(state.center_c, dtype=np.float64).tolist(),
         "baseline_m": float(np.linalg.norm(state.center_c)),
         "pattern_coverage": pattern_coverage(camera, shots, cal),
+        "pattern_size_uncropped": list(uncropped),
         "coarse_center_m": np.asarray(coarse.center_c).tolist(),
         "coarse_rays": coarse.n_rays,
         "dense_center_rms": dense_rms,
@@ -331,6 +346,7 @@ def calibrate(
             "free": list(opts.free),
             "alternation_iterations": opts.alternation_iterations,
             "blur_levels_px": list(opts.blur_levels_px),
+            "crop_pattern": opts.crop_pattern,
         },
     }
     if depths_m is not None:

@@ -10,6 +10,7 @@ from test_calib_synth import shot, true_calibration, walls
 
 from core.calib_init import (
     coarse_projector_center,
+    crop_to_seen,
     focal_length_eq1,
     grid_points,
     intersect_lines,
@@ -186,3 +187,22 @@ def test_median_pattern_and_errors():
             Projector(10, 10, 10, 4.5, 4.5),
             RigidTransform(),
         )
+
+
+def test_crop_to_seen_keeps_the_seen_box():
+    proj = Projector(40, 30, 35.0, 19.5, 14.5)
+    pattern = np.arange(1200, dtype=np.float32).reshape(30, 40)
+    seen = np.zeros((30, 40), bool)
+    seen[5:20, 8:33] = True
+    seen[27, 2] = True  # a stray pixel: below 2 % of the fullest row/column
+    cropped, pat = crop_to_seen(proj, pattern, seen, min_fraction=0.1)
+    assert (cropped.width, cropped.height) == (25, 15)
+    assert (cropped.cx, cropped.cy) == (19.5 - 8, 14.5 - 5)
+    assert pat[0, 0] == pattern[5, 8] and pat.shape == (15, 25)
+    # the same ray lands on the same pattern value before and after
+    ray = proj.unproject(np.array([20.0, 10.0]))
+    assert np.allclose(cropped.project(ray), [12.0, 5.0])
+    with pytest.raises(ValueError, match="no pattern pixel"):
+        crop_to_seen(proj, pattern, np.zeros((30, 40), bool))
+    with pytest.raises(ValueError, match="must both be"):
+        crop_to_seen(proj, pattern, np.zeros((3, 4), bool))
