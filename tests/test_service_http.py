@@ -180,7 +180,7 @@ def test_workbench_page_in_chromium(live, browser, tmp_path):
     text = dt.wait_for("(t => t.includes('next:') && t)"
                        "(document.getElementById('feedback').textContent)")
     assert "board found" in text and "distance 0.70" in text, text
-    assert dt.js("document.querySelectorAll('#shots li').length") == 1
+    dt.wait_for("document.querySelectorAll('#shots li').length === 1")  # rendered after it
     # the station: measure now, the measurement appears with its overlay
     dt.js("(s => { s.value = 'station'; s.dispatchEvent(new Event('change')); })"
           "(document.getElementById('device'))")
