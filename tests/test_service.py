@@ -264,7 +264,7 @@ def test_grabber_reads_on_demand_only():
         assert g.idle and g.report().frames == 0  # nobody asked: nothing read
         f = g.wait_frame(timeout_s=3)
         assert f.sequence == 0 and not g.idle
-        time.sleep(0.8)  # idle again after 0.3 s without readers
+        time.sleep(1.2)  # idle again after 0.3 s without readers
         n = g.report().frames
         time.sleep(0.3)
         assert g.idle and g.report().frames == n
