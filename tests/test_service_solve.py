@@ -57,4 +57,19 @@ def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir):
         j2 = c.get(f"/v1/jobs/{job_id}").json()
         assert j2["state"] == "done" and j2["result"] == j["result"]
         assert c.get("/v1/devices").json()[0]["calibration_id"] == cal_id
+        # a solve the server was killed in the middle of …
+        from slcapture.service.db import JobRow
+
+        with c.app.state.services.db.session() as s:
+            row = s.get(JobRow, job_id)
+            row.state, row.result, row.progress, row.stage = "running", None, 0.4, "dense"
+    with _client(tmp_path, devices) as c:  # … is resumed at the next start and finishes
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            j3 = c.get(f"/v1/jobs/{job_id}").json()
+            if j3["state"] in ("done", "failed"):
+                break
+            time.sleep(0.1)
+        assert j3["state"] == "done", j3
+        assert j3["result"]["calibration_id"] != cal_id  # a new calibration from the same shots
     devices.close()
