@@ -86,7 +86,9 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None) -> dict:
             _remember(_DETECTIONS, key, det, 256)
     initial = canonical_box(det.primitive)
     try:
-        result = refine(frame.ir, cal, initial, method="fast")
+        # the floor rendered behind the box, as `slcapture refine` does for a detected cuboid
+        result = refine(frame.ir, cal, initial, method="fast",
+                        background=det.extra.get("floor_plane"))
     except RefineError as exc:
         return {"error": (422, "refinement_failed", f"the box could not be refined: {exc}")}
     box = canonical_box(result.refined)

@@ -33,6 +33,7 @@ from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
 from drivers.storage import atomic_write_bytes
+from slcapture.cli.cmd_refine import _background_plane
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
 from slcapture.service.imaging import encode_png8
@@ -243,21 +244,28 @@ def refinement(services: Services, *, frame: Frame, calibration: Calibration, ki
 def _refinement(services, frame, calibration, kind, init, mask, roi, method) -> dict:
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR")
+    background = None
     if init is not None:
         try:
             initial = primitive_from_json(init, kind)
         except ValueError as exc:
             raise ApiError(422, "invalid_request", f"init: {exc}") from None
+        if initial.kind != "plane" and frame.depth is not None:
+            # the CLI's rule (slcapture refine), so that both give the same result
+            background = _background_plane(frame, frame.camera, calibration, initial)
     else:
         try:
-            initial = detect_primitive(kind, _depth_m(frame), frame.camera, mask,
-                                       roi=_roi(roi)).primitive
+            det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi))
         except DetectionError as exc:
             raise ApiError(422, "nothing_detected",
                            f"no {kind} found in the depth image: {exc}; give 'init' or a "
                            "'roi'") from None
+        initial = det.primitive
+        if initial.kind != "plane":
+            background = det.extra.get("background_plane", det.extra.get("floor_plane"))
     try:
-        result = refine(frame.ir, calibration, initial, mask=mask, method=method)
+        result = refine(frame.ir, calibration, initial, mask=mask, method=method,
+                        background=background)
     except RefineError as exc:
         raise ApiError(422, "refinement_failed", str(exc)) from None
     r_id = new_id("ref")
