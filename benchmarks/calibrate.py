@@ -22,9 +22,9 @@ simulator's ``reference_plane``):
 4. camera intrinsics from 15 emitter-off checkerboard shots against the
    unit's true intrinsics.
 
-``--quick`` (about two minutes here) uses 6 / 5 / 4 calibration walls, 5
+``--quick`` (one to two minutes here) uses 6 / 5 / 4 calibration walls, 5
 evaluation planes and 8 checkerboard shots; the full run takes under ten
-minutes on two shared cores.
+minutes on two shared cores (2½ when they are quiet).
 """
 
 from __future__ import annotations
