@@ -148,3 +148,36 @@ def test_simulate_cli_errors(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["simulate", "white_wall_1.2m", "--out", "r", *bad])
         assert "expected a" in capsys.readouterr().err
+
+
+def test_emitter_switch_during_a_render_never_mislabels_a_frame(monkeypatch):
+    """A frame is labelled with the emitter state it was rendered in, and a switch made while a
+    frame renders applies to the next frame (set_emitter waits for the render)."""
+    import threading
+    import time
+
+    with open_device("sim://astra?fps=1000") as cam:
+        sim = cam.simulator
+        real = sim.render_arrays
+        started = threading.Event()
+        rendered_with: list[bool] = []
+
+        def slow_render(i, emitter=True):
+            rendered_with.append(emitter)
+            started.set()
+            time.sleep(0.2)
+            return real(i, emitter=emitter)
+
+        monkeypatch.setattr(sim, "render_arrays", slow_render)
+        frames = []
+        reader = threading.Thread(target=lambda: frames.append(cam.read(timeout_s=5.0)))
+        reader.start()
+        assert started.wait(5.0)
+        cam.set_emitter(False)  # blocks until the running render has finished
+        reader.join(10.0)
+        second = cam.read(timeout_s=5.0)
+    assert rendered_with == [True, False]
+    assert frames[0].emitter is True and second.emitter is False
+    # the labels agree with the images: the dots make the emitter-on frame far more contrasted
+    # (emitter-off frames are a flat wall under ambient IR and noise)
+    assert frames[0].ir.std() > 3 * second.ir.std()

@@ -103,7 +103,10 @@ class SimCamera(Camera):
         return self._emitter
 
     def set_emitter(self, on: bool) -> None:
-        self._emitter = bool(on)
+        # under the read lock: a frame being rendered keeps the state it started with, and
+        # every frame read after this returns has the new state
+        with self._lock:
+            self._emitter = bool(on)
 
     def _open(self) -> None:
         if self._scene_spec:
@@ -130,9 +133,10 @@ class SimCamera(Camera):
             time.sleep(wait)
         self._index += 1
         sim = self.simulator
-        ir, depth, plane = sim.render_arrays(i, emitter=self._emitter)
+        emitter = self._emitter  # read once: the frame's label is the state it was rendered in
+        ir, depth, plane = sim.render_arrays(i, emitter=emitter)
         return self._stamp(ir=ir, depth=depth, depth_unit_m=0.001,
-                           device_timestamp_s=i / self._fps, emitter=self._emitter,
+                           device_timestamp_s=i / self._fps, emitter=emitter,
                            camera=sim.camera, reference_plane=plane, extra=sim.frame_extra(i))
 
     def _stop(self) -> None:
