@@ -18,28 +18,13 @@ from drivers.recorder import record
 from drivers.registry import open_device
 from drivers.storage import load_recording
 from slcapture.cli import CliError
+from slcapture.cli._args import positive_float, positive_int
 
 __all__ = ["register"]
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
 
 
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not v > 0 or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
-    return v
 
 
 def register(subparsers) -> None:
@@ -51,10 +36,10 @@ def register(subparsers) -> None:
                    help="device URI, e.g. sim://astra?scene=fixtures/scenes/wall.json, "
                         "replay://REC, openni2://")
     p.add_argument("--out", required=True, metavar="REC", help="recording directory to write")
-    p.add_argument("--frames", required=True, type=_positive_int, metavar="N",
+    p.add_argument("--frames", required=True, type=positive_int, metavar="N",
                    help="number of frames")
     p.add_argument("--emitter", choices=("on", "off"), help="switch the projector first")
-    p.add_argument("--timeout", type=_positive_float, default=2.0, metavar="S",
+    p.add_argument("--timeout", type=positive_float, default=2.0, metavar="S",
                    help="seconds to wait for each frame (default 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing recording")
     p.add_argument("--json", action="store_true", help="print a JSON summary to stdout")

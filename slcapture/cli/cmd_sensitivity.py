@@ -25,6 +25,7 @@ from core.intrinsics import Checkerboard
 from core.quality import sensitivity_analysis, summarize_sensitivity
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
+from slcapture.cli._args import positive_int
 from slcapture.cli.cmd_calibrate import (
     _Bar,
     add_board_arguments,
@@ -50,14 +51,6 @@ def _levels(text: str) -> list[float]:
     return vals
 
 
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
 
 
 def register(subparsers) -> None:
@@ -79,7 +72,7 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--trials",
-        type=_positive,
+        type=positive_int,
         default=3,
         metavar="N",
         help="re-calibrations per level (default 3)",
@@ -87,7 +80,7 @@ def register(subparsers) -> None:
     add_board_arguments(p, required=False)
     p.add_argument("--frames", metavar="SPEC", help="recording positions to use")
     p.add_argument(
-        "--eval", type=_positive, default=4, metavar="N", help="evaluation shots (default 4)"
+        "--eval", type=positive_int, default=4, metavar="N", help="evaluation shots (default 4)"
     )
     p.add_argument("--plot", metavar="PNG", help="plot file (default sensitivity.png beside CAL)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")

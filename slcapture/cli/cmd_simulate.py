@@ -23,30 +23,15 @@ from drivers.sim import PRESETS, Simulator, load_scene
 from drivers.sim.camera import resolve_scene
 from drivers.storage import RecordingWriter, save_calibration
 from slcapture.cli import CliError
+from slcapture.cli._args import non_negative_int, positive_int
 
 __all__ = ["register"]
 
 log = logging.getLogger(__name__)
 
 
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
 
 
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v}")
-    return v
 
 
 def register(subparsers) -> None:
@@ -59,9 +44,10 @@ def register(subparsers) -> None:
     p.add_argument("scene", metavar="SCENE",
                    help="scene file, or a name in fixtures/scenes/ (e.g. box_on_floor)")
     p.add_argument("--out", metavar="REC", help="recording directory to write")
-    p.add_argument("--frames", type=_positive_int, metavar="N",
+    p.add_argument("--frames", type=positive_int, metavar="N",
                    help="number of frames (default: the scene's; two per calibration shot)")
-    p.add_argument("--seed", type=_seed, default=0, metavar="S", help="noise seed (default 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0, metavar="S",
+                   help="noise seed (default 0)")
     p.add_argument("--sensor", choices=sorted(PRESETS), help="override the scene's sensor preset")
     p.add_argument("--export-calibration", metavar="DIR",
                    help="write the true calibration (calibration.json + pattern.png) into DIR")
