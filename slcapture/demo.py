@@ -1,17 +1,32 @@
-"""``make demo`` (``python -m slcapture.demo [--out DIR] [--keep-going]``).
+"""``make demo`` (``python -m slcapture.demo [--out DIR] [--poses N] [--box-frames N]``).
 
-At this stage: simulate a calibration sequence and a box on a floor with the
-simulated Astra, write both as recordings (plus the unit's true calibration)
-into a temporary folder, read them back, and print
+The calibrate → dimension workflow on one simulated Astra unit, end to end,
+in a folder it names (a new temporary one unless ``--out``):
 
-- frames, emitter states and depth statistics of each recording;
-- for every plane in the truth (the calibration board at each pose, the
-  floor, the box's top face): the least-squares plane fitted to the depth
-  points on it, and its normal-angle and distance errors against the truth —
-  the baseline error that the refinement of later issues is to remove;
+1. simulate the calibration sequence (``fixtures/scenes/calibration_sequence.json``:
+   a checkerboard at six poses 0.7–1.7 m, an emitter-off and an emitter-on frame
+   each) as a recording, calibrate the projector and its dot pattern from the
+   frames' reference planes (``core.calibrate``, the code of ``slcapture
+   calibrate``; a tqdm bar on stderr), save the calibration, read it back and
+   print its projector-centre error against the simulator's true calibration;
+2. simulate the box on the floor (``fixtures/scenes/box_on_floor.json``) with
+   the SAME unit — the calibration sequence's ``unit`` block replaces the
+   box scene's, as ``fixtures/regenerate.py`` does for the fixtures — detect
+   the box in the depth (``core.detect``), refine it against the IR image with
+   the new calibration (``core.refine``, as ``slcapture refine`` does without
+   ``--init``), and print the initial and refined dimensions against the truth
+   (sum of absolute errors and centre error, in mm; the refinement with the
+   true calibration beside it for reference);
+3. print the least-squares planes of the depth against the truth (the
+   baseline error the refinement removes) and write two PNGs: the box frame's
+   IR beside its colour-mapped depth, and the IR with the initial (blue) and
+   refined (green) box;
+4. print where everything is and the commands to go on with.
 
-and write ``box_ir_depth.png``: the box frame's IR beside its colour-mapped
-depth. Later issues grow this into the calibrate → dimension workflow.
+``--poses N`` simulates only N of the six calibration poses (spread over the
+distances; at least 2) and ``--box-frames`` the box frames: the test runs the
+same code with fewer of both. Everything printed is also in
+``demo_summary.json``.
 """
 
 from __future__ import annotations
@@ -27,20 +42,46 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from core.calibrate import CalibrationOptions, calibrate
 from core.camera import CameraModel
-from core.metrics import plane_errors
+from core.detect import detect_primitive
+from core.metrics import cuboid_errors, plane_errors
+from core.overlay import BLUE, GREEN, draw_overlay
 from core.pointcloud import cached_ray_image, points_from_depth
 from core.primitives import Cuboid, Plane, primitive_from_json
-from drivers.storage import RecordingWriter, atomic_write_bytes, load_recording, save_calibration
+from core.refine import refine
+from core.sensor import Calibration
+from drivers.storage import (
+    RecordingWriter,
+    atomic_write_bytes,
+    load_calibration,
+    load_recording,
+    save_calibration,
+)
+from slcapture.cli.cmd_calibrate import gather_shots
 from slcapture.cli.cmd_info import summarize_recording
 
-__all__ = ["fit_truth_planes", "ir_depth_side_by_side", "main", "truth_labels", "write_png_bgr"]
+__all__ = [
+    "box_result",
+    "fit_truth_planes",
+    "ir_depth_side_by_side",
+    "main",
+    "pose_selection",
+    "scene_with_unit",
+    "truth_labels",
+    "write_png_bgr",
+]
 
 SCENES = Path(__file__).resolve().parent.parent / "fixtures" / "scenes"
-DEMO_SCENES = (("calibration", "calibration_sequence", None), ("box", "box_on_floor", 2))
+#: the scene whose unit records everything (as in fixtures/regenerate.py)
+UNIT_SCENE = "calibration_sequence"
+BOX_SCENE = "box_on_floor"
+BOX_FRAMES = 2
 #: pixels kept this far from an object's outline (and from invalid depth) for the plane fit
 ERODE_PX = 5
 MIN_FIT_PIXELS = 500
+CHECKERBOARD = "8x6"  # inner corners of the calibration scene's 9 x 7 squares of 5 cm
+SQUARE_M = 0.05
 
 
 def truth_labels(camera: CameraModel, truth: list[dict]) -> tuple[np.ndarray, list[dict]]:
@@ -145,78 +186,274 @@ def write_png_bgr(path: Path, image: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.tobytes())
 
 
-def _simulate(scene_name: str, frames: int | None, out: Path):
-    from drivers.sim import Simulator, load_scene
 
-    scene = load_scene(SCENES / f"{scene_name}.json")
+
+def scene_with_unit(name: str, unit_scene: str = UNIT_SCENE):
+    """Scene ``name`` of ``fixtures/scenes`` recorded by ``unit_scene``'s simulated unit.
+
+    The ``unit`` block of ``unit_scene`` replaces ``name``'s (the mechanism of
+    ``fixtures/regenerate.py``), so that every recording of the demo comes from
+    the one device its calibration sequence calibrates.
+    """
+    from drivers.sim import parse_scene
+
+    unit = json.loads((SCENES / f"{unit_scene}.json").read_text()).get("unit", {})
+    path = SCENES / f"{name}.json"
+    data = json.loads(path.read_text())
+    data["unit"] = unit
+    return parse_scene(data, str(path))
+
+
+def pose_selection(n_shots: int, n_poses: int) -> list[int]:
+    """``n_poses`` of ``n_shots`` calibration poses, spread evenly over the sequence (which
+    runs from near to far): the first and the last always, so the planes stay far apart."""
+    if not 2 <= n_poses <= n_shots:
+        raise ValueError(f"--poses: expected 2 to {n_shots} calibration poses, got {n_poses}")
+    return sorted({round(float(x)) for x in np.linspace(0, n_shots - 1, n_poses)})
+
+
+def _simulate(scene, indices: list[int], out: Path):
+    """Render frames ``indices`` of ``scene`` into the recording ``out``; returns the Simulator."""
+    from drivers.sim import Simulator
+
     sim = Simulator(scene, seed=0)
-    n = frames or sim.n_frames
     p = sim.preset
     device = {"vendor": p.vendor, "model": p.model, "serial": f"SIM-{p.name.upper()}-"
               f"{sim.unit.seed}", "backend": "sim"}
     with RecordingWriter(out, device=device, camera=sim.camera, depth_unit_m=0.001,
-                         extra={"sim_scene": scene.name}) as writer, \
-            tqdm(total=n, unit="frame", desc=scene_name, file=sys.stderr, leave=False,
-                 disable=None) as bar:
-        for i in range(n):
+                         extra={"sim_scene": scene.name, "sim_preset": p.name}) as writer, \
+            tqdm(total=len(indices), unit="frame", desc=f"simulate {scene.name}",
+                 file=sys.stderr, leave=False, disable=None) as bar:
+        for i in indices:
             writer.add(sim.render(i))
             bar.update(1)
-    save_calibration(sim.true_calibration(), out.parent / f"{out.name}_true_calibration")
     return sim
+
+
+class _StageBar:
+    """``calibrate``'s progress callback as one tqdm bar per stage on stderr."""
+
+    def __init__(self) -> None:
+        self.stage: str | None = None
+        self.bar: tqdm | None = None
+
+    def __call__(self, stage: str, i: int, n: int, cost: float) -> None:
+        if stage != self.stage:
+            self.close()
+            self.stage = stage
+            self.bar = tqdm(total=n, desc=f"calibrate: {stage}", unit="it", file=sys.stderr,
+                            leave=False, disable=None)
+        self.bar.n = min(i, n)
+        self.bar.set_postfix(cost=f"{cost:.4g}")
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _calibrate(rec_path: Path, out: Path) -> tuple[Calibration, Path]:
+    """Calibrate from the reference planes of a recording, as ``slcapture calibrate REC --out
+    DIR`` does; the calibration is saved into ``out`` and returned as read back."""
+    rec = load_recording(rec_path)
+    shots, sources = gather_shots(rec, list(range(len(rec))), rec.camera)
+    bar = _StageBar()
+    try:
+        cal = calibrate(rec.camera, shots, CalibrationOptions(), progress=bar)
+    finally:
+        bar.close()
+    quality = {**cal.quality, "recording": str(rec_path),
+               "frames": [s.position for s in sources],
+               "plane_source": sorted({s.plane_from for s in sources})}
+    cal = Calibration(cal.camera, cal.projector, cal.camera_to_projector, cal.pattern,
+                      quality=quality)
+    path = save_calibration(cal, out)
+    return load_calibration(path), path
+
+
+def box_result(frame, calibration: Calibration, truth: Cuboid,
+               reference: Calibration | None = None) -> dict:
+    """Detect the box on the floor in ``frame``'s depth and refine it with ``calibration``
+    (and, for reference, with ``reference``), as ``slcapture refine --primitive cuboid`` does
+    without ``--init``: the detector's floor is the background plane.
+
+    Returns ``detection``, ``refined`` (``RefineResult``), ``reference`` (or None), and the
+    ``core.metrics.CuboidErrors`` of each against ``truth``: ``initial_errors``,
+    ``refined_errors``, ``reference_errors``.
+    """
+    det = detect_primitive("cuboid", frame.depth_m(), calibration.camera, None)
+    floor = det.extra.get("floor_plane")
+    res = refine(frame.ir, calibration, det.primitive, method="fast", background=floor)
+    ref = None
+    if reference is not None:
+        ref = refine(frame.ir, reference, det.primitive, method="fast", background=floor)
+    return {"detection": det, "refined": res, "reference": ref,
+            "initial_errors": cuboid_errors(det.primitive, truth),
+            "refined_errors": cuboid_errors(res.refined, truth),
+            "reference_errors": None if ref is None else cuboid_errors(ref.refined, truth)}
+
+
+def _truth_cuboid(frame) -> Cuboid:
+    for obj in frame.extra["sim_truth"]:
+        if obj.get("kind") == "cuboid":
+            return primitive_from_json(obj["primitive"], kind="cuboid")
+    raise ValueError("the box frame's sim_truth holds no cuboid")
 
 
 def _print_summary(name: str, s: dict) -> None:
     d = s.get("depth") or {}
-    print(f"\n{name}: {s['n_frames']} frames ({s['emitter']['on']} emitter on, "
+    print(f"{name}: {s['n_frames']} frames ({s['emitter']['on']} emitter on, "
           f"{s['emitter']['off']} off), {s['camera']['width']}x{s['camera']['height']}, "
-          f"{s['device']['vendor']} {s['device']['model']}")
+          f"{s['device']['vendor']} {s['device']['model']} {s['device']['serial']}")
     if d.get("median_m") is not None:
         print(f"  depth: valid {100 * d['valid_fraction']:.1f} %, min {d['min_m']:.3f} m, "
               f"median {d['median_m']:.3f} m, max {d['max_m']:.3f} m")
 
 
+def _plane_fits(rec) -> list[dict]:
+    """``fit_truth_planes`` of every emitter-on frame with depth of a recording."""
+    fits = []
+    for i, entry in enumerate(rec.frames):
+        if entry.depth is None or not entry.emitter:
+            continue
+        frame = rec.load_frame(i)
+        for fit in fit_truth_planes(frame.depth_m(), rec.camera, entry.extra["sim_truth"]):
+            fits.append({**fit, "frame": i})
+    return fits
+
+
+def _mm(v) -> str:
+    return ", ".join(f"{1000 * x:.1f}" for x in v)
+
+
+def _box_line(label: str, box: Cuboid, err) -> str:
+    return (f"  {label:<28s} {_mm(box.size_m)} mm: dimension error {1000 * err.dimension_m:5.1f}"
+            f" mm (|Δl|,|Δw|,|Δh| = {_mm(err.dims_m)}), centre {1000 * err.center_m:4.1f} mm")
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m slcapture.demo",
-                                 description=__doc__.split("\n\n")[0])
+                                 description=__doc__.split("\n\n")[1])
     ap.add_argument("--out", type=Path, help="folder to write into (default: a new temporary one)")
+    ap.add_argument("--poses", type=int, default=None, metavar="N",
+                    help="calibration poses to simulate (default: all six)")
+    ap.add_argument("--box-frames", type=int, default=BOX_FRAMES, metavar="N",
+                    help=f"box frames to simulate (default {BOX_FRAMES}; the first is refined)")
     args = ap.parse_args(argv)
+    cal_scene = scene_with_unit(UNIT_SCENE)
+    box_scene = scene_with_unit(BOX_SCENE)
+    n_shots = len(cal_scene.shots)
+    try:
+        poses = pose_selection(n_shots, n_shots if args.poses is None else args.poses)
+    except ValueError as exc:
+        ap.error(str(exc))
+    if args.box_frames < 1:
+        ap.error(f"--box-frames: expected at least 1, got {args.box_frames}")
     out = args.out or Path(tempfile.mkdtemp(prefix="slcapture-demo-"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"slcapture demo: writing into {out}")
     t0 = time.monotonic()
-    all_fits = []
-    for name, scene_name, frames in DEMO_SCENES:
-        _simulate(scene_name, frames, out / name)
-        rec = load_recording(out / name)  # everything below reads the files back
-        _print_summary(f"{name} ({scene_name})", summarize_recording(rec))
-        print(f"  least-squares planes on the depth vs the truth "
-              f"(points ≥ {ERODE_PX} px inside each surface):")
-        for i, entry in enumerate(rec.frames):
-            if entry.depth is None or not entry.emitter:
-                continue
-            frame = rec.load_frame(i)
-            for fit in fit_truth_planes(frame.depth_m(), rec.camera, entry.extra["sim_truth"]):
-                all_fits.append(fit)
-                print(f"    frame {i:2d} {fit['name']:<10s} at {fit['truth'].distance_m:5.3f} m: "
-                      f"normal {fit['angle_deg']:5.2f}°, distance {1000 * fit['distance_m']:5.1f}"
-                      f" mm  ({fit['n_points']} points)")
-    box = load_recording(out / "box")
+
+    # 1. the calibration sequence, and its calibration
+    print(f"\n1. calibration: {len(poses)} checkerboard poses "
+          f"({', '.join(cal_scene.shots[k].name for k in poses)})")
+    cal_rec_path = out / "calibration_recording"
+    sim = _simulate(cal_scene, [2 * k + e for k in poses for e in (0, 1)], cal_rec_path)
+    true_cal = sim.true_calibration()
+    true_path = save_calibration(true_cal, out / "true_calibration")
+    cal_rec = load_recording(cal_rec_path)  # everything below reads the files back
+    _print_summary("  recording", summarize_recording(cal_rec))
+    t_cal = time.monotonic()
+    cal, cal_path = _calibrate(cal_rec_path, out / "calibration")
+    t_cal = time.monotonic() - t_cal
+    c_true = true_cal.projector_center_c
+    c_err = cal.projector_center_c - c_true
+    q = cal.quality
+    print(f"  calibrated from {q['images_used']} reference planes in {t_cal:.1f} s: {cal_path}")
+    print(f"  projector centre [{_mm(cal.projector_center_c)}] mm, true [{_mm(c_true)}] mm: "
+          f"error [{_mm(c_err)}] mm ({1000 * np.linalg.norm(c_err):.2f} mm)")
+    print(f"  baseline {1000 * cal.baseline_m:.2f} mm (true {1000 * true_cal.baseline_m:.2f});"
+          f" cost per image mean {q['cost_mean']:.4f}; pattern {cal.projector.width}x"
+          f"{cal.projector.height}, coverage {100 * q['pattern_coverage']:.0f} %")
+
+    # 2. the box on the floor, with the same unit
+    print(f"\n2. dimensioning: {box_scene.name}, recorded by the same unit")
+    box_path = out / "box"
+    _simulate(box_scene, list(range(args.box_frames)), box_path)
+    box = load_recording(box_path)
+    _print_summary("  recording", summarize_recording(box))
     frame = box.load_frame(0)
-    png = out / "box_ir_depth.png"
-    write_png_bgr(png, ir_depth_side_by_side(frame.ir, frame.depth_m()))
-    if all_fits:
-        angles = np.array([f["angle_deg"] for f in all_fits])
-        dists = np.array([f["distance_m"] for f in all_fits]) * 1000
-        print(f"\nleast-squares plane error over {len(all_fits)} surfaces: normal mean "
-              f"{angles.mean():.2f}° (max {angles.max():.2f}°), distance mean "
-              f"{dists.mean():.1f} mm (max {dists.max():.1f} mm)")
-    print(f"IR | depth of the box frame: {png}")
-    cals = ", ".join(str(out / f"{name}_true_calibration") for name, _, _ in DEMO_SCENES)
-    print(f"true calibrations: {cals}")
-    print(f"done in {time.monotonic() - t0:.1f} s; inspect with: slcapture info {out / 'box'}")
-    summary = {"out": str(out), "png": str(png), "planes": [
-        {"name": f["name"], "angle_deg": f["angle_deg"], "distance_m": f["distance_m"]}
-        for f in all_fits]}
+    truth = _truth_cuboid(frame)
+    t_box = time.monotonic()
+    result = box_result(frame, cal, truth, reference=true_cal)
+    t_box = time.monotonic() - t_box
+    det, res = result["detection"], result["refined"]
+    print(f"  frame 0, true box {_mm(truth.size_m)} mm (l, w, h):")
+    print(_box_line("detected from depth", det.primitive, result["initial_errors"]))
+    print(_box_line("refined (this calibration)", res.refined, result["refined_errors"]))
+    print(_box_line("refined (true calibration)", result["reference"].refined,
+                    result["reference_errors"]))
+    print(f"  refinement: {res.iterations} iterations, {res.elapsed_s:.2f} s ({res.stop_reason}),"
+          f" cost {res.cost_initial:.4f} -> {res.cost_final:.4f}; detection + both refinements "
+          f"{t_box:.1f} s")
+
+    # 3. least-squares planes and pictures
+    fits = {"calibration boards": _plane_fits(cal_rec), "box scene": _plane_fits(box)}
+    print(f"\n3. least-squares planes on the depth vs the truth (points ≥ {ERODE_PX} px inside "
+          "each surface): the factory error the refinement removes")
+    for label, group in fits.items():
+        if not group:
+            continue
+        angles = np.array([f["angle_deg"] for f in group])
+        dists = np.array([f["distance_m"] for f in group]) * 1000
+        print(f"  {label + ':':<20s} {len(group):2d} surfaces, normal mean {angles.mean():.2f}° "
+              f"(max {angles.max():.2f}°), distance mean {dists.mean():.1f} mm "
+              f"(max {dists.max():.1f} mm)")
+    side_png = write_png_bgr(out / "box_ir_depth.png", ir_depth_side_by_side(frame.ir,
+                                                                             frame.depth_m()))
+    overlay_png = write_png_bgr(out / "box_overlay.png", draw_overlay(
+        frame.ir, cal.camera, [(det.primitive, BLUE), (res.refined, GREEN)]))
+
+    # 4. where everything is, and what to type next
+    cal_json = cal_path
+    print(f"\n4. files in {out}:")
+    for label, path in (("calibration recording", cal_rec_path), ("calibration", cal_json),
+                        ("true calibration", true_path), ("box recording", box_path),
+                        ("IR | depth", side_png), ("overlay (blue initial, green refined)",
+                                                   overlay_png),
+                        ("summary", out / "demo_summary.json")):
+        print(f"  {label + ':':<40s} {path}")
+    print("next:")
+    for cmd in (f"slcapture info {box_path}",
+                f"slcapture refine {box_path} --frame 0 --calibration {cal_json} "
+                f"--primitive cuboid --overlay box.png",
+                f"slcapture calibrate {cal_rec_path} --out cal2 --checkerboard {CHECKERBOARD} "
+                f"--square-m {SQUARE_M}",
+                "slcapture serve    # REST service and workbench page on http://127.0.0.1:8000"):
+        print(f"  {cmd}")
+    elapsed = time.monotonic() - t0
+    print(f"done in {elapsed:.1f} s")
+
+    def box_json(prim: Cuboid, err) -> dict:
+        return {"size_m": prim.size_m.tolist(), "center_m": prim.center_m.tolist(),
+                "dimension_error_m": err.dimension_m, "center_error_m": err.center_m}
+
+    summary = {
+        "out": str(out), "elapsed_s": elapsed, "poses": [cal_scene.shots[k].name for k in poses],
+        "calibration": str(cal_json), "true_calibration": str(true_path),
+        "calibration_recording": str(cal_rec_path), "box_recording": str(box_path),
+        "projector_center_error_m": c_err.tolist(),
+        "box": {"truth_size_m": truth.size_m.tolist(),
+                "initial": box_json(det.primitive, result["initial_errors"]),
+                "refined": box_json(res.refined, result["refined_errors"]),
+                "refined_true_calibration": box_json(result["reference"].refined,
+                                                     result["reference_errors"])},
+        "png": str(side_png), "overlay_png": str(overlay_png),
+        "planes": [{"recording": label, "name": f["name"], "frame": f["frame"],
+                    "angle_deg": f["angle_deg"], "distance_m": f["distance_m"]}
+                   for label, group in fits.items() for f in group],
+    }
     atomic_write_bytes(out / "demo_summary.json", (json.dumps(summary, indent=1) + "\n").encode())
     return 0
 
