@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 __all__ = [
     "MIN_LOCAL_MEAN",
@@ -29,6 +30,8 @@ __all__ = [
     "masked_cost",
     "normalize_local_mean",
     "normalize_local_mean_jacobian",
+    "normalize_local_mean_labels",
+    "normalize_local_mean_labels_jacobian",
 ]
 
 MIN_LOCAL_MEAN = 1e-6
@@ -80,6 +83,62 @@ def normalize_local_mean(img: np.ndarray, window: int = 11,
     with np.errstate(divide="ignore", invalid="ignore"):
         out = np.where(ok, im * count / np.where(ok, mean_num, 1.0), 0.0)
     return out.astype(np.float32)
+
+
+def normalize_local_mean_labels(img: np.ndarray, labels: np.ndarray,
+                                window: int = 11) -> np.ndarray:
+    """``img`` normalised by its local mean within each region of ``labels`` separately.
+
+    ``labels`` ``(H, W)`` integers, 0 = outside; each pixel with label ``k > 0`` is
+    divided by the mean of the ``window × window`` neighbours that carry label ``k``
+    (``normalize_local_mean(img, window, labels == k)`` on those pixels). Regions of
+    different albedo or shading (the faces of a box, the floor around it) then do not
+    darken or brighten each other at their borders. Returns float32 ``(H, W)``, 0 at label 0.
+    """
+    img = np.asarray(img)
+    labels = np.asarray(labels)
+    if labels.shape != img.shape:
+        raise ValueError(f"labels shape {labels.shape} differs from the image's {img.shape}")
+    out = np.zeros(img.shape, dtype=np.float32)
+    for k, box in _label_boxes(labels):
+        region = labels[box] == k
+        out[box][region] = normalize_local_mean(img[box], window, region)[region]
+    return out
+
+
+def _label_boxes(labels: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
+    """``(label, bounding slices)`` of every label > 0 present (pixels outside a label's
+    bounding box do not enter its box sums: they are outside its mask)."""
+    labels = np.asarray(labels)
+    if labels.size == 0:
+        return []
+    if labels.min() < 0:
+        raise ValueError("labels must be >= 0 (0 = outside)")
+    boxes = ndimage.find_objects(labels.astype(np.int32, copy=False))
+    return [(k + 1, b) for k, b in enumerate(boxes) if b is not None]
+
+
+def normalize_local_mean_labels_jacobian(
+    img: np.ndarray, jac: np.ndarray, labels: np.ndarray, window: int = 11
+) -> tuple[np.ndarray, np.ndarray]:
+    """``normalize_local_mean_labels`` and its Jacobian (the labels held fixed).
+
+    ``img`` ``(H, W)``, ``jac`` ``(P, H, W)``, ``labels`` ``(H, W)`` (0 = outside);
+    returns ``(img' float32 (H, W), jac' float32 (P, H, W))``, 0 at label 0.
+    """
+    img = np.asarray(img)
+    labels = np.asarray(labels)
+    if labels.shape != img.shape:
+        raise ValueError(f"labels shape {labels.shape} differs from the image's {img.shape}")
+    jac = np.asarray(jac, dtype=np.float32)
+    out = np.zeros(img.shape, dtype=np.float32)
+    jout = np.zeros(jac.shape, dtype=np.float32)
+    for k, box in _label_boxes(labels):
+        region = labels[box] == k
+        o, j = normalize_local_mean_jacobian(img[box], jac[(slice(None), *box)], window, region)
+        out[box][region] = o[region]
+        jout[(slice(None), *box)][:, region] = j[:, region]
+    return out, jout
 
 
 def normalize_local_mean_jacobian(

@@ -36,7 +36,13 @@ import numpy as np
 
 from core._memory import keep_freed_memory
 from core.camera import CameraModel
-from core.cost import erode_mask, normalize_local_mean, normalize_local_mean_jacobian
+from core.cost import (
+    erode_mask,
+    normalize_local_mean,
+    normalize_local_mean_jacobian,
+    normalize_local_mean_labels,
+    normalize_local_mean_labels_jacobian,
+)
 from core.primitives import Cuboid, Plane, Sphere
 from core.render import (
     PatternLookup,
@@ -48,7 +54,7 @@ from core.render import (
     trace_rays,
 )
 from core.sensor import Calibration
-from core.transforms import matrix_to_rotvec
+from core.transforms import matrix_to_rotvec, rotvec_to_matrix
 
 __all__ = [
     "FAST_LEVELS",
@@ -211,13 +217,57 @@ def _odd(x: float) -> int:
     return k if k % 2 == 1 else k + 1
 
 
+def _label_gains(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
+                 window: int) -> np.ndarray:
+    """``(H, W)`` float32: per region of ``labels`` (0 = none) the local ratio of the observed
+    to the virtual brightness, ``B(I m_k) / B(V m_k)`` over a ``window`` box (1 where
+    undefined)."""
+    gains = np.ones(observed.shape, dtype=np.float32)
+    for k in range(1, int(labels.max()) + 1):
+        m = (labels == k).astype(np.float32)
+        if not m.any():
+            continue
+        num = cv2.boxFilter(observed * m, -1, (window, window), normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(virtual * m, -1, (window, window), normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)
+        ok = (m > 0) & (den > 1e-6)
+        gains[ok] = num[ok] / den[ok]
+    return gains
+
+
+def _bounding_corners(primitive: Sphere | Cuboid) -> np.ndarray:
+    """``(8, 3)`` corners of a box holding the primitive (camera frame): a cuboid's own, a
+    sphere's axis-aligned cube."""
+    if isinstance(primitive, Cuboid):
+        return primitive.corners()
+    signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)])
+    return primitive.center_m + primitive.radius_m * signs
+
+
+def _pattern_box(calibration: Calibration, primitive: Primitive):
+    """``(u0, u1, v0, v1)``: a pattern-pixel rectangle holding the projector's view of a sphere
+    or cuboid (that of its bounding corners, 1 px wider), or None when a corner is not in
+    front of the projector (or for a plane). A point whose pattern pixel lies outside it
+    cannot be in the primitive's projector shadow."""
+    if isinstance(primitive, Plane):
+        return None
+    pts = calibration.camera_to_projector.apply(_bounding_corners(primitive))
+    if np.any(pts[:, 2] <= 1e-9):
+        return None
+    uv = calibration.projector.project(pts)
+    lo, hi = uv.min(axis=0) - 1.0, uv.max(axis=0) + 1.0
+    return float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])
+
+
 class _Level:
     """Observed image, mask, rays and pattern at one scale and blur; evaluates cost and Jacobian."""
 
     def __init__(self, calibration: Calibration, ir: np.ndarray, region: np.ndarray,
                  scale: float, sigma_px: float, window: int, erode_px: int,
                  min_pixels: int, background: Plane | None = None,
-                 image_sigma_px: float = 0.0) -> None:
+                 image_sigma_px: float = 0.0, per_face: bool = False,
+                 gain_window: int = 0) -> None:
         cam = calibration.camera if scale == 1.0 else calibration.camera.scaled(scale)
         self.camera: CameraModel = cam
         self.scale = scale
@@ -235,6 +285,15 @@ class _Level:
         # an image-space blur of both views (on top of the pattern's): it turns the
         # silhouette's steps into slopes that finite differences can follow
         self.image_sigma = image_sigma_px * scale
+        # normalise each face of a cuboid and the background separately (``render`` then
+        # gives labels instead of a validity image): their albedo and shading differ
+        self.per_face = per_face
+        # with per_face and an image blur: each region's virtual view scaled by its local
+        # brightness in the observed image (window of gain_window px), so that the blur mixes
+        # a bright box and a darker floor at the silhouette as the optics do
+        self.gain_window = gain_window
+        self._observed_sharp = None
+        sharp = img
         if self.image_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.image_sigma)
         region_l = reg > 0.999
@@ -246,6 +305,7 @@ class _Level:
         crop = (slice(y0, y1), slice(x0, x1))
         self.origin = (y0, x0)
         self.observed = np.ascontiguousarray(img[crop], dtype=np.float32)
+        self._observed_sharp = np.ascontiguousarray(sharp[crop], dtype=np.float32)
         self.shape = self.observed.shape
         region_c = region_l[crop]
         self.dense = bool(region_c.all())
@@ -269,54 +329,92 @@ class _Level:
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
-            self.background = (bt.value, bt.valid, bt.points_c)
+            self.background = (bt.value, bt.valid, bt.points_c, bt.u, bt.v)
 
     def render(self, primitive: Primitive, gradient: bool):
-        """``(trace, valid image, virtual image)`` of the primitive, over the background if any."""
+        """``(trace, valid image, virtual image)`` of the primitive, over the background if any.
+
+        With ``per_face`` the second item is a label image instead (0 invalid, 1 the
+        background, 2 + face index on a cuboid's faces: ``_normalize`` takes either)."""
         tr = trace_rays(self.calibration, primitive, self.bundle, self.lookup, gradient)
         valid, value = tr.valid, tr.value
+        labels = None
+        if self.per_face:
+            labels = np.where(valid, 2, 0).astype(np.int8)
+            if isinstance(primitive, Cuboid):
+                idx = np.flatnonzero(valid)
+                n = tr.normals[idx]
+                proj = n @ primitive.rotation
+                k = np.argmax(np.abs(proj), axis=-1)
+                labels[idx] = 2 + 2 * k + (proj[np.arange(len(idx)), k] > 0)
         if self.background is not None:
-            b_value, b_valid, b_points = self.background
+            b_value, b_valid, b_points, b_u, b_v = self.background
             seen = b_valid & ~tr.hit
             idx = np.flatnonzero(seen)
-            lit = ~shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)
-            seen[idx[~lit]] = False
+            box = _pattern_box(self.calibration, primitive)
+            if box is not None:  # only points inside the primitive's pattern box can be shaded
+                u0, u1, v0, v1 = box
+                bu, bv = b_u[idx], b_v[idx]
+                idx = idx[(bu >= u0) & (bu <= u1) & (bv >= v0) & (bv <= v1)]
+            dark = shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)
+            seen[idx[dark]] = False
             valid = valid | seen
             value = np.where(seen, b_value, value)
+            if labels is not None:
+                labels[seen] = 1
         vimg = self._image(value, np.float32)
+        if labels is not None:
+            labels = self._image(labels, np.int8)
+            if self.gain_window and self.image_sigma > 0:
+                vimg = vimg * _label_gains(self._observed_sharp, vimg, labels, self.gain_window)
         if self.image_sigma > 0:
             vimg = cv2.GaussianBlur(vimg, (0, 0), self.image_sigma)
+        if labels is not None:
+            return tr, labels, vimg
         return tr, self._image(valid, bool), vimg
+
+    def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``img`` normalised over ``valid`` (bool), or per region of a label image."""
+        if valid.dtype == bool:
+            return normalize_local_mean(img, self.window, valid)
+        return normalize_local_mean_labels(img, valid, self.window)
 
     def _weights(self, valid: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         if self._cache is not None and np.array_equal(self._cache[0], valid):
             return self._cache[1:]
-        cmask = erode_mask(valid, self.erode_px)
+        if valid.dtype == bool or self.image_sigma > 0:
+            cmask = erode_mask(valid != 0, self.erode_px)
+        else:
+            # faces only (no silhouette in the analytic Jacobian): each region eroded apart
+            cmask = np.zeros(valid.shape, dtype=bool)
+            for k in range(1, int(valid.max()) + 1):
+                cmask |= erode_mask(valid == k, self.erode_px)
         n = int(np.count_nonzero(cmask))
         if n < self.min_pixels:
             raise _TooFewPixels(n)
         w = cmask.astype(np.float32)
-        obs_n = normalize_local_mean(self.observed, self.window, valid)
+        obs_n = self._normalize(self.observed, valid)
         self._cache = (valid, n, w, obs_n)
         return n, w, obs_n
 
-    def evaluate_fd(self, primitive: Primitive, steps: np.ndarray) -> _Eval:
+    def evaluate_fd(self, primitive: Primitive, steps: np.ndarray, step=primitive_step) -> _Eval:
         """Cost, and ``JᵀJ``, ``Jᵀr`` from forward differences of ``V'`` (step parameters
-        moved by ``steps``), all over the pixels valid at ``primitive``."""
+        of ``step(primitive, delta)`` moved by ``steps``), all over the pixels valid at
+        ``primitive``."""
         _, valid, vimg = self.render(primitive, False)
         n, w, obs_n = self._weights(valid)
-        v_n = normalize_local_mean(vimg, self.window, valid)
+        v_n = self._normalize(vimg, valid)
         res = ((obs_n - v_n) * w).reshape(-1)
         jac = np.zeros((len(steps), res.size), dtype=np.float32)
         for k, h in enumerate(steps):
             e = np.zeros(len(steps))
             e[k] = h
             try:
-                moved = primitive_step(primitive, e)
+                moved = step(primitive, e)
             except ValueError:
                 continue
             _, _, vk = self.render(moved, False)
-            jac[k] = ((normalize_local_mean(vk, self.window, valid) - v_n) * w).reshape(-1) / h
+            jac[k] = ((self._normalize(vk, valid) - v_n) * w).reshape(-1) / h
         return _Eval(primitive, float(np.dot(res, res)) / n, n,
                      (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64), jac)
 
@@ -325,7 +423,7 @@ class _Level:
         (one render instead of one per parameter)."""
         _, valid, vimg = self.render(primitive, False)
         n, w, obs_n = self._weights(valid)
-        res = ((obs_n - normalize_local_mean(vimg, self.window, valid)) * w).reshape(-1)
+        res = ((obs_n - self._normalize(vimg, valid)) * w).reshape(-1)
         return _Eval(primitive, float(np.dot(res, res)) / n, n,
                      (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64), jac)
 
@@ -338,19 +436,28 @@ class _Level:
         out[..., self.flat_idx] = values
         return out.reshape(lead + self.shape)
 
-    def evaluate(self, primitive: Primitive, jacobian: bool) -> _Eval:
-        """Cost, and with ``jacobian`` ``JᵀJ`` and ``Jᵀr`` of the analytic Jacobian."""
+    def evaluate(self, primitive: Primitive, jacobian: bool,
+                 param: _Parametrisation | None = None) -> _Eval:
+        """Cost, and with ``jacobian`` ``JᵀJ`` and ``Jᵀr`` of the analytic Jacobian (in the
+        step parameters of ``param``, default the primitive's own)."""
         if jacobian and self.image_sigma > 0:
             raise ValueError("an image-blurred level has no analytic Jacobian: use evaluate_fd")
         tr, valid, vimg = self.render(primitive, jacobian)
         n, w, obs_n = self._weights(valid)
         if not jacobian:
-            v_n = normalize_local_mean(vimg, self.window, valid)
+            v_n = self._normalize(vimg, valid)
             res = ((obs_n - v_n) * w).reshape(-1)
             return _Eval(primitive, float(np.dot(res, res)) / n, n)
-        # background pixels do not move with θ: their rows of the Jacobian are 0
-        jac = self._image(depth_jacobian(self.calibration, primitive, tr), np.float32)
-        v_n, j_n = normalize_local_mean_jacobian(vimg, jac, self.window, valid)
+        # background pixels do not move with θ: their rows of the Jacobian are 0 (and a
+        # silhouette's motion is not in it: the analytic Jacobian sees the faces only)
+        jac = depth_jacobian(self.calibration, primitive, tr)
+        if param is not None and param.free_map(primitive) is not None:
+            jac = param.free_map(primitive).T @ jac
+        jac = self._image(jac, np.float32)
+        if valid.dtype == bool:
+            v_n, j_n = normalize_local_mean_jacobian(vimg, jac, self.window, valid)
+        else:
+            v_n, j_n = normalize_local_mean_labels_jacobian(vimg, jac, valid, self.window)
         res = ((obs_n - v_n) * w).reshape(-1)
         jw = (j_n * w).reshape(len(jac), -1)
         normal = (jw @ jw.T).astype(np.float64)
@@ -406,8 +513,20 @@ def _auto_region(calibration: Calibration, primitive: Primitive) -> np.ndarray:
     cam = calibration.camera
     if isinstance(primitive, Plane):
         return np.ones(cam.shape, dtype=bool)
-    tr = trace_rays(calibration, primitive, camera_rays(cam).reshape(-1, 3))
-    seen = tr.valid.reshape(cam.shape).astype(np.uint8)
+    corners = _bounding_corners(primitive)
+    y0, y1, x0, x1 = 0, cam.height, 0, cam.width
+    if np.all(corners[:, 2] > 1e-6):  # only the rectangle of the image that can see it
+        uv = cam.project(corners)
+        m = _SIZE_AUTO_MARGIN_PX + 2
+        x0 = min(max(0, int(np.floor(uv[:, 0].min())) - m), cam.width)
+        y0 = min(max(0, int(np.floor(uv[:, 1].min())) - m), cam.height)
+        x1 = max(min(cam.width, int(np.ceil(uv[:, 0].max())) + m + 1), x0)
+        y1 = max(min(cam.height, int(np.ceil(uv[:, 1].max())) + m + 1), y0)
+    seen = np.zeros(cam.shape, dtype=np.uint8)
+    if x1 > x0 and y1 > y0:
+        tr = trace_rays(calibration, primitive, camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3),
+                        gradient=False)
+        seen[y0:y1, x0:x1] = tr.valid.reshape(y1 - y0, x1 - x0)
     k = 2 * _SIZE_AUTO_MARGIN_PX + 1
     return cv2.dilate(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
 
@@ -437,31 +556,155 @@ def _prior_residual(primitive: Primitive, initial: Primitive) -> np.ndarray:
     return diff / sigma
 
 
+class _Free:
+    """A primitive's own step parameters (``core.render.primitive_step``) and prior."""
+
+    def __init__(self, kind: str) -> None:
+        self.sigma = _PRIOR_SIGMA[kind]
+
+    @staticmethod
+    def step(primitive: Primitive, delta: np.ndarray) -> Primitive:
+        return primitive_step(primitive, delta)
+
+    @staticmethod
+    def prior_residual(primitive: Primitive, initial: Primitive) -> np.ndarray:
+        return _prior_residual(primitive, initial)
+
+    @staticmethod
+    def fd_steps(primitive: Primitive, focal_px: float) -> np.ndarray:
+        return _fd_steps(primitive, focal_px)
+
+    @staticmethod
+    def free_map(primitive: Primitive) -> None:
+        return None  # the primitive's own step parameters
+
+
+class _OnFloor:
+    """A cuboid standing on a plane (the floor): its height axis is the floor's normal
+    towards the camera (``up = −n``) and its bottom face lies in the floor.
+
+    Step parameters (6): ``(δl, δw, δh, δψ, δa, δb)`` — the sizes, the yaw about ``up``
+    (radians, on the left) and the foot's move along the floor's in-plane basis ``e1, e2``;
+    a change of height keeps the bottom on the floor (the centre moves by ``δh / 2`` up).
+    The top plane then fixes the height against the floor, which the free 9-parameter
+    cuboid could trade against its centre.
+    """
+
+    sigma = np.array([0.01] * 3 + [np.deg2rad(3.0)] + [0.01] * 2)
+
+    def __init__(self, floor: Plane) -> None:
+        self.floor = floor
+        self.up = -floor.normal
+        helper = np.array([1.0, 0.0, 0.0]) if abs(self.up[0]) < 0.9 else np.array([0, 1.0, 0])
+        e1 = helper - (helper @ self.up) * self.up
+        self.e1 = e1 / np.linalg.norm(e1)
+        self.e2 = np.cross(self.up, self.e1)
+
+    def canonical(self, box: Cuboid) -> Cuboid:
+        """``box`` stood on the floor: the axis nearest the floor's normal becomes the height
+        (third column, ``up``), the first remaining axis is projected into the floor, the
+        top face stays where it was and the bottom moves into the floor."""
+        rot = box.rotation
+        k = int(np.argmax(np.abs(self.up @ rot)))
+        others = [j for j in range(3) if j != k]
+        a1 = rot[:, others[0]] - (rot[:, others[0]] @ self.up) * self.up
+        a1 /= np.linalg.norm(a1)
+        a2 = np.cross(self.up, a1)
+        top = float(self.up @ box.center_m) + 0.5 * float(box.size_m[k])  # height of the top
+        floor_up = -self.floor.distance_m  # up·x on the floor (n·x = d)
+        height = top - floor_up
+        if height <= 0:
+            raise RefineError("the initial cuboid's top is not above the floor plane")
+        foot = box.center_m - (float(self.up @ box.center_m) - floor_up) * self.up
+        size = [box.size_m[others[0]], box.size_m[others[1]], height]
+        return Cuboid(foot + 0.5 * height * self.up, np.stack([a1, a2, self.up], axis=1), size)
+
+    def step(self, box: Cuboid, delta: np.ndarray) -> Cuboid:
+        delta = np.asarray(delta, dtype=np.float64)
+        rotation = rotvec_to_matrix(delta[3] * self.up) @ box.rotation
+        center = (box.center_m + delta[4] * self.e1 + delta[5] * self.e2
+                  + 0.5 * delta[2] * self.up)
+        return Cuboid(center, rotation, box.size_m + delta[0:3])
+
+    def prior_residual(self, box: Cuboid, initial: Cuboid) -> np.ndarray:
+        yaw = float(matrix_to_rotvec(box.rotation @ initial.rotation.T) @ self.up)
+        dc = box.center_m - initial.center_m
+        diff = np.array([*(box.size_m - initial.size_m), yaw, dc @ self.e1, dc @ self.e2])
+        return diff / self.sigma
+
+    def free_map(self, box: Cuboid) -> np.ndarray:
+        """``(9, 6)``: these step parameters in those of ``primitive_step`` (to first order)."""
+        m = np.zeros((9, 6))
+        m[0:3, 0:3] = np.eye(3)
+        m[3:6, 3] = self.up
+        m[6:9, 2] = 0.5 * self.up
+        m[6:9, 4] = self.e1
+        m[6:9, 5] = self.e2
+        return m
+
+
+class _HiddenFaces:
+    """Moves of single side faces of a standing cuboid along their outward normals (the
+    other faces, the height and the yaw stay): step parameter ``i`` moves face
+    ``faces[i] = (axis k, sign ±1)`` by ``δ_i`` (``size_k += δ_i``, the centre by ``δ_i / 2``
+    along ``±R e_k``). For the faces only the silhouette shows."""
+
+    def __init__(self, faces: list[tuple[int, int]]) -> None:
+        self.faces = list(faces)
+        self.sigma = np.full(len(self.faces), 0.01)
+
+    def step(self, box: Cuboid, delta: np.ndarray) -> Cuboid:
+        size = box.size_m.copy()
+        center = box.center_m.copy()
+        for (k, sg), d in zip(self.faces, np.asarray(delta, dtype=np.float64), strict=True):
+            size[k] += d
+            center += 0.5 * sg * d * box.rotation[:, k]
+        return Cuboid(center, box.rotation, size)
+
+    def prior_residual(self, box: Cuboid, initial: Cuboid) -> np.ndarray:
+        out = np.empty(len(self.faces))
+        for i, (k, sg) in enumerate(self.faces):
+            axis = initial.rotation[:, k]
+            moved = sg * (axis @ (box.center_m - initial.center_m))
+            out[i] = moved + 0.5 * (box.size_m[k] - initial.size_m[k])
+        return out / self.sigma
+
+    def fd_steps(self, box: Cuboid, focal_px: float) -> np.ndarray:
+        return np.full(len(self.faces), 0.5 * max(float(box.center_m[2]), 0.1) / focal_px)
+
+
+_Parametrisation = _Free | _OnFloor | _HiddenFaces
+
+
 def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
-        initial: Primitive, rel_tol: float = 1e-4, refresh=None) -> tuple[_Eval, int, str]:
+        initial: Primitive, rel_tol: float = 1e-4, refresh=None,
+        param: _Parametrisation | None = None, complete=None) -> tuple[_Eval, int, str]:
     """Levenberg–Marquardt on ``Σ r² + w |(θ − θ0)/σ|²`` (``w``: the starting per-pixel cost,
     ``θ0`` = ``initial``); ``evaluate(primitive, current)`` gives cost, ``JᵀJ`` and ``Jᵀr``.
 
     With ``refresh(primitive)`` (a finite-difference Jacobian), candidates are evaluated
     with the current Jacobian (a chord step) and the Jacobian is refreshed every second
-    accepted step, and once more before giving up."""
+    accepted step, and once more before giving up. ``param`` replaces the primitive's own
+    step parameters and prior (default ``_Free``). With ``complete(ev)`` candidates are
+    evaluated without Jacobian and ``complete`` adds it to the accepted one."""
+    param = _Free(initial.kind) if param is None else param
     cur = start
     lam = 1e-3
     iterations = 0
     reason = "max_iterations"
     w = start.cost
-    inv_sigma = 1.0 / _PRIOR_SIGMA[initial.kind]
+    inv_sigma = 1.0 / param.sigma
     n0 = start.n
     stale = 0
 
     def objective(ev: _Eval) -> float:
-        e = _prior_residual(ev.primitive, initial)
+        e = param.prior_residual(ev.primitive, initial)
         return ev.cost + w * float(e @ e) / n0
 
     f_cur = objective(cur)
     while iterations < max_iterations:
         iterations += 1
-        e = _prior_residual(cur.primitive, initial)
+        e = param.prior_residual(cur.primitive, initial)
         a = cur.normal + np.diag(w * inv_sigma**2)
         g = cur.gradient - w * e * inv_sigma
         d = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-30))
@@ -469,7 +712,7 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
         for _try in range(_LM_TRIES):
             try:
                 delta = np.linalg.solve(a + lam * np.diag(d), g)
-                cand = evaluate(primitive_step(cur.primitive, delta), cur)
+                cand = evaluate(param.step(cur.primitive, delta), cur)
             except (ValueError, np.linalg.LinAlgError, _TooFewPixels):
                 lam *= 10.0
                 continue
@@ -487,6 +730,8 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
             reason = "no_decrease"
             break
         decrease = (f_cur - f_cand) / max(f_cur, 1e-30)
+        if complete is not None and decrease >= rel_tol and iterations < max_iterations:
+            accepted = complete(accepted)  # the Jacobian only where the next step starts
         cur, f_cur = accepted, f_cand
         history.append(cur.cost)
         if decrease < rel_tol:
@@ -569,6 +814,140 @@ def reference_cost(ir: np.ndarray, calibration: Calibration, primitive: Primitiv
         raise RefineError(f"the {primitive.kind} covers too few valid pixels") from exc
 
 
+ON_FLOOR_LEVELS: tuple[tuple[float, float, float, int], ...] = ((1.0, 1.0, 0.0, 8),
+                                                                (1.0, 1.0, 1.0, 12))
+"""A cuboid standing on its ``background`` plane (the floor): ``(scale, pattern blur σ, image
+blur σ, iterations)`` of its two levels — the faces with the analytic Jacobian (the box's
+six on-floor parameters, each face normalised and eroded apart), then the silhouette for
+the side faces the camera barely sees (forward differences over the pixels they change)."""
+HIDDEN_FACE_PX = 2000
+"""A side face seen by fewer pixels than this is placed by the silhouette level."""
+HIDDEN_FACE_REACH_PX = 4.0
+"""The silhouette level of the hidden faces runs over the pixels a move of this much changes."""
+GAIN_WINDOW = 21
+"""Window (px) of the per-region brightness gains of the hidden faces' silhouette level."""
+_STANDS_ON_ANGLE = np.deg2rad(10.0)
+"""A cuboid stands on its background plane when an axis is within this of the plane's normal…"""
+_STANDS_ON_GAP = 0.25
+"""…and its bottom face is within this fraction of its height (plus 1 cm) of the plane."""
+_FLOOR_RING_PX = (12, 80)
+"""The floor is refined on the pixels from 12 to 80 px around the initial cuboid's silhouette
+and its projector shadow (clear of the box's edges, near enough to be the box's floor)."""
+_FLOOR_MIN_PIXELS = 2000
+FLOOR_LEVELS = ((0.25, 4.0, 8), (0.5, 1.0, 6))
+"""The floor's levels (``FAST_LEVELS`` without the full-resolution one)."""
+
+
+def _stands_on(box: Cuboid, plane: Plane) -> bool:
+    """Whether ``box`` stands on ``plane``: an axis along its normal, the bottom in it."""
+    cosines = np.abs(plane.normal @ box.rotation)
+    k = int(np.argmax(cosines))
+    if cosines[k] < np.cos(_STANDS_ON_ANGLE):
+        return False
+    half = 0.5 * float(box.size_m[k]) * cosines[k]
+    gap = plane.distance_m - (float(plane.normal @ box.center_m) + half)
+    return abs(gap) <= _STANDS_ON_GAP * float(box.size_m[k]) + 0.01
+
+
+def _floor_ring(calibration: Calibration, box: Cuboid, floor: Plane) -> np.ndarray:
+    """``(H, W)`` bool: floor pixels around ``box`` clear of it and of its projector shadow.
+
+    The box and its shadow lie inside the convex hull of the box's corners and of their
+    shadows on the floor (the points where the projector's rays through the corners meet
+    it), projected into the image; the ring is the pixels from ``_FLOOR_RING_PX[0]`` to
+    ``[1]`` away from that hull, where the floor is seen lit."""
+    cam = calibration.camera
+    near, far = _FLOOR_RING_PX
+    corners = box.corners()
+    p = calibration.projector_center_c
+    toward = corners - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (floor.distance_m - floor.normal @ p) / (toward @ floor.normal)
+    if np.any(corners[:, 2] <= 1e-6) or not np.all(np.isfinite(s) & (s > 0)):
+        return np.zeros(cam.shape, dtype=bool)  # the hull is not a bounded image polygon
+    pts = np.concatenate([corners, p + s[:, None] * toward])
+    if np.any(pts[:, 2] <= 1e-6):
+        return np.zeros(cam.shape, dtype=bool)
+    uv = cam.project(pts)
+    covered = np.zeros(cam.shape, dtype=np.uint8)
+    hull = cv2.convexHull(np.round(uv).astype(np.int32))
+    cv2.fillConvexPoly(covered, hull, 1)
+    dist = cv2.distanceTransform(1 - covered, cv2.DIST_L2, 3)
+    ring = (dist > near) & (dist <= far)
+    ys, xs = np.nonzero(ring)
+    if len(ys) == 0:
+        return ring
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    rays = camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3)
+    seen = trace_rays(calibration, floor, rays, gradient=False).valid.reshape(y1 - y0, x1 - x0)
+    ring[y0:y1, x0:x1] &= seen
+    return ring
+
+
+def _refine_floor(ir: np.ndarray, calibration: Calibration, box: Cuboid, floor: Plane,
+                  window: int, erode_px: int) -> Plane:
+    """The floor under ``box`` refined as a plane on the ring of ``_floor_ring`` (``floor``
+    as given when the ring is too small)."""
+    ring = _floor_ring(calibration, box, floor)
+    if int(np.count_nonzero(ring)) < _FLOOR_MIN_PIXELS:
+        return floor
+    try:
+        return refine(ir, calibration, floor, ring, "fast", window=window,
+                      erode_px=erode_px, levels=FLOOR_LEVELS).refined
+    except RefineError:
+        return floor
+
+
+def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]]:
+    """The side faces ``(axis k, sign)`` of a standing ``box`` (axes 0 and 1) that fewer than
+    ``HIDDEN_FACE_PX`` pixels see lit: only the silhouette places them."""
+    y0, y1, x0, x1 = _image_rect(calibration.camera, box, 2)
+    if y1 <= y0 or x1 <= x0:
+        return []
+    rays = camera_rays(calibration.camera)[y0:y1, x0:x1].reshape(-1, 3)
+    tr = trace_rays(calibration, box, rays, gradient=False)
+    proj = tr.normals[tr.valid] @ box.rotation
+    k_hit = np.argmax(np.abs(proj), axis=-1)
+    positive = proj[np.arange(len(k_hit)), k_hit] > 0
+    return [(k, sg) for k in (0, 1) for sg in (-1, 1)
+            if np.count_nonzero((k_hit == k) & (positive == (sg > 0))) < HIDDEN_FACE_PX]
+
+
+def _image_rect(cam: CameraModel, primitive: Sphere | Cuboid, margin_px: int):
+    """``(y0, y1, x0, x1)``: the image rectangle holding the primitive's projection (its
+    bounding corners'), grown by ``margin_px`` and clipped (the whole image when a corner is
+    not in front of the camera)."""
+    corners = _bounding_corners(primitive)
+    if not np.all(corners[:, 2] > 1e-6):
+        return 0, cam.height, 0, cam.width
+    uv = cam.project(corners)
+    x0 = min(max(0, int(np.floor(uv[:, 0].min())) - margin_px), cam.width)
+    y0 = min(max(0, int(np.floor(uv[:, 1].min())) - margin_px), cam.height)
+    x1 = max(min(cam.width, int(np.ceil(uv[:, 0].max())) + margin_px + 1), x0)
+    y1 = max(min(cam.height, int(np.ceil(uv[:, 1].max())) + margin_px + 1), y0)
+    return y0, y1, x0, x1
+
+
+def _change_band(calibration: Calibration, mover: _HiddenFaces, box: Cuboid, reach_px: float,
+                 window: int) -> np.ndarray:
+    """``(H, W)`` bool: the pixels whose view changes when ``mover`` moves its faces of ``box``
+    by up to ``±reach_px`` pixels (at the box's depth), grown by the normalisation window and
+    the blur."""
+    cam = calibration.camera
+    reach_m = reach_px * max(float(box.center_m[2]), 0.1) / cam.fx
+    moved = [mover.step(box, np.full(len(mover.faces), d)) for d in (-reach_m, reach_m)]
+    r = window // 2 + 6
+    y0, y1, x0, x1 = _image_rect(cam, moved[1], r + 1)
+    change = np.zeros(cam.shape, dtype=np.uint8)
+    if y1 <= y0 or x1 <= x0:
+        return change > 0
+    rays = camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3)
+    hits = [trace_rays(calibration, b, rays, gradient=False).hit for b in moved]
+    change[y0:y1, x0:x1] = (hits[0] != hits[1]).reshape(y1 - y0, x1 - x0)
+    k = 2 * r + 1
+    return cv2.dilate(change, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+
+
 def refine(
     ir: np.ndarray,
     calibration: Calibration,
@@ -614,6 +993,7 @@ def refine(
     region = mask if mask is not None else _auto_region(calibration, initial)
     if background is not None and not isinstance(background, Plane):
         raise RefineError(f"background must be a Plane, got {type(background).__name__}")
+    levels_default = levels is None
     if levels is None:
         large = int(np.count_nonzero(region)) > FULL_RES_MAX_PIXELS
         if background is not None:
@@ -660,18 +1040,44 @@ def refine(
         current = start.primitive
         final, final_is_reference = start, True
         reason = "max_iterations"
+        param: _Parametrisation | None = None
+        if isinstance(initial, Cuboid) and background is not None and _stands_on(initial,
+                                                                                 background):
+            background = _refine_floor(ir, calibration, initial, background, window, erode_px)
+            param = _OnFloor(background)
+            current = param.canonical(initial)
+            levels = ON_FLOOR_LEVELS if levels_default else levels
         for scale, sigma, image_sigma, max_it in levels:
+            hidden: list[tuple[int, int]] = []
             try:
                 if (scale, sigma, image_sigma) == (1.0, 0.0, 0.0) and background is None:
                     lev = ref
                     ev = start if current is initial else ref.evaluate(current, True)
                 else:
-                    lev = _Level(calibration, ir, region, scale, sigma, window, erode_px,
-                                 MIN_PIXELS, background, image_sigma)
+                    lev_region, lev_background = region, background
+                    if param is not None and image_sigma == 0:
+                        # faces only, each normalised and eroded apart: the floor (fixed, its
+                        # own region) adds nothing
+                        lev_background = None
+                    elif param is not None:
+                        hidden = _hidden_faces(calibration, current)
+                        if not hidden:
+                            continue
+                        lev_region = region & _change_band(calibration, _HiddenFaces(hidden),
+                                                           current, HIDDEN_FACE_REACH_PX, window)
+                    lev = _Level(calibration, ir, lev_region, scale, sigma, window, erode_px,
+                                 MIN_PIXELS, lev_background, image_sigma,
+                                 per_face=param is not None,
+                                 gain_window=GAIN_WINDOW if param is not None else 0)
                     ev = None
-                refresh = None
+                refresh = complete = None
+                lparam = param
+                if hidden:
+                    lparam = _HiddenFaces(hidden)
                 if image_sigma > 0:
-                    refresh = partial(lev.evaluate_fd, steps=_fd_steps(current, lev.camera.fx))
+                    prm = _Free(current.kind) if lparam is None else lparam
+                    refresh = partial(lev.evaluate_fd, steps=prm.fd_steps(current, lev.camera.fx),
+                                      step=prm.step)
 
                     def evaluate(p, at, lev=lev):
                         return lev.evaluate_chord(p, at.jac)
@@ -680,12 +1086,16 @@ def refine(
                 else:
 
                     def evaluate(p, at, lev=lev):
-                        return lev.evaluate(p, jacobian=True)
+                        return lev.evaluate(p, jacobian=False)
 
-                    ev = evaluate(current, None) if ev is None else ev
+                    def complete(e, lev=lev, lparam=lparam):
+                        return lev.evaluate(e.primitive, jacobian=True, param=lparam)
+
+                    ev = complete(_Eval(current, 0.0, 0)) if ev is None else ev
             except _TooFewPixels:
                 continue  # too small at this scale: start finer
-            ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh)
+            ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh,
+                                 param=lparam, complete=None if refresh else complete)
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it

@@ -171,10 +171,12 @@ def test_box_refinement_on_the_simulator(simulate):
     det = detect_box(_depth_m(frame), cal.camera)
     r = refine(frame.ir, cal, det.primitive, background=det.extra["floor_plane"])
     e0, e1 = cuboid_errors(det.primitive, truth), cuboid_errors(r.refined, truth)
-    # the centre improves; the dimensions do not on this frame (13.8 → 14.3 mm; see the
-    # benchmark's boxes in docs/readme/refiner.md for the average): only sanity here
-    assert e1.center_m < e0.center_m
-    assert e1.dimension_m < 0.03
+    # measured: dimensions 9.8 → 3.2 mm, centre 7.0 → 1.3 mm (the box stands on the refined
+    # floor: its height comes from the top face against it)
+    assert e1.dimension_m < 0.6 * e0.dimension_m
+    assert e1.center_m < 0.4 * e0.center_m
+    assert abs(e1.dims_m[2]) < 0.5 * abs(e0.dims_m[2])
+    assert r.levels[0]["image_sigma_px"] == 0 and r.levels[-1]["image_sigma_px"] > 0
 
 
 # -- bad input: a clear RefineError, never a NaN ---------------------------------------------
