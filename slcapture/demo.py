@@ -26,13 +26,15 @@ in a folder it names (a new temporary one unless ``--out``):
 ``--poses N`` simulates only N of the six calibration poses (spread over the
 distances; at least 2) and ``--box-frames`` the box frames: the test runs the
 same code with fewer of both. Everything printed is also in
-``demo_summary.json``.
+``demo_summary.json``. ``--out`` must be a new or empty folder, or one an
+earlier demo wrote (its recordings and calibrations are then replaced).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import tempfile
 import time
@@ -82,6 +84,8 @@ ERODE_PX = 5
 MIN_FIT_PIXELS = 500
 CHECKERBOARD = "8x6"  # inner corners of the calibration scene's 9 x 7 squares of 5 cm
 SQUARE_M = 0.05
+#: the demo's summary file; a folder holding one may be written into again (--out)
+SUMMARY_JSON = "demo_summary.json"
 
 
 def truth_labels(camera: CameraModel, truth: list[dict]) -> tuple[np.ndarray, list[dict]]:
@@ -221,6 +225,7 @@ def _simulate(scene, indices: list[int], out: Path):
     device = {"vendor": p.vendor, "model": p.model, "serial": f"SIM-{p.name.upper()}-"
               f"{sim.unit.seed}", "backend": "sim"}
     with RecordingWriter(out, device=device, camera=sim.camera, depth_unit_m=0.001,
+                         overwrite=True,  # main() admits only new, empty or demo folders
                          extra={"sim_scene": scene.name, "sim_preset": p.name}) as writer, \
             tqdm(total=len(indices), unit="frame", desc=f"simulate {scene.name}",
                  file=sys.stderr, leave=False, disable=None) as bar:
@@ -303,7 +308,8 @@ def _truth_cuboid(frame) -> Cuboid:
 
 def _print_summary(name: str, s: dict) -> None:
     d = s.get("depth") or {}
-    print(f"{name}: {s['n_frames']} frames ({s['emitter']['on']} emitter on, "
+    n = s["n_frames"]
+    print(f"{name}: {n} frame{'' if n == 1 else 's'} ({s['emitter']['on']} emitter on, "
           f"{s['emitter']['off']} off), {s['camera']['width']}x{s['camera']['height']}, "
           f"{s['device']['vendor']} {s['device']['model']} {s['device']['serial']}")
     if d.get("median_m") is not None:
@@ -350,6 +356,12 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(str(exc))
     if args.box_frames < 1:
         ap.error(f"--box-frames: expected at least 1, got {args.box_frames}")
+    if args.out is not None and args.out.exists():
+        if not args.out.is_dir():
+            ap.error(f"--out {args.out}: exists and is not a folder")
+        if any(args.out.iterdir()) and not (args.out / SUMMARY_JSON).is_file():
+            ap.error(f"--out {args.out}: not empty and not a folder of an earlier demo "
+                     f"(no {SUMMARY_JSON}); give a new or empty folder")
     out = args.out or Path(tempfile.mkdtemp(prefix="slcapture-demo-"))
     out.mkdir(parents=True, exist_ok=True)
     print(f"slcapture demo: writing into {out}")
@@ -359,11 +371,13 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\n1. calibration: {len(poses)} checkerboard poses "
           f"({', '.join(cal_scene.shots[k].name for k in poses)})")
     cal_rec_path = out / "calibration_recording"
+    t_sim = time.monotonic()
     sim = _simulate(cal_scene, [2 * k + e for k in poses for e in (0, 1)], cal_rec_path)
+    t_sim = time.monotonic() - t_sim
     true_cal = sim.true_calibration()
     true_path = save_calibration(true_cal, out / "true_calibration")
     cal_rec = load_recording(cal_rec_path)  # everything below reads the files back
-    _print_summary("  recording", summarize_recording(cal_rec))
+    _print_summary(f"  recording (simulated in {t_sim:.1f} s)", summarize_recording(cal_rec))
     t_cal = time.monotonic()
     cal, cal_path = _calibrate(cal_rec_path, out / "calibration")
     t_cal = time.monotonic() - t_cal
@@ -380,9 +394,11 @@ def main(argv: list[str] | None = None) -> int:
     # 2. the box on the floor, with the same unit
     print(f"\n2. dimensioning: {box_scene.name}, recorded by the same unit")
     box_path = out / "box"
+    t_sim = time.monotonic()
     _simulate(box_scene, list(range(args.box_frames)), box_path)
+    t_sim = time.monotonic() - t_sim
     box = load_recording(box_path)
-    _print_summary("  recording", summarize_recording(box))
+    _print_summary(f"  recording (simulated in {t_sim:.1f} s)", summarize_recording(box))
     frame = box.load_frame(0)
     truth = _truth_cuboid(frame)
     t_box = time.monotonic()
@@ -399,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{t_box:.1f} s")
 
     # 3. least-squares planes and pictures
-    fits = {"calibration boards": _plane_fits(cal_rec), "box scene": _plane_fits(box)}
+    fits = {"calibration scene": _plane_fits(cal_rec), "box scene": _plane_fits(box)}
     print(f"\n3. least-squares planes on the depth vs the truth (points ≥ {ERODE_PX} px inside "
           "each surface): the factory error the refinement removes")
     for label, group in fits.items():
@@ -422,9 +438,12 @@ def main(argv: list[str] | None = None) -> int:
                         ("true calibration", true_path), ("box recording", box_path),
                         ("IR | depth", side_png), ("overlay (blue initial, green refined)",
                                                    overlay_png),
-                        ("summary", out / "demo_summary.json")):
+                        ("summary", out / SUMMARY_JSON)):
         print(f"  {label + ':':<40s} {path}")
-    print("next:")
+    exe = shutil.which("slcapture")
+    local = Path(sys.executable).parent / "slcapture"
+    where = "" if exe or not local.exists() else f" (slcapture is {local})"
+    print(f"next{where}:")
     for cmd in (f"slcapture info {box_path}",
                 f"slcapture refine {box_path} --frame 0 --calibration {cal_json} "
                 f"--primitive cuboid --overlay box.png",
@@ -454,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
                     "angle_deg": f["angle_deg"], "distance_m": f["distance_m"]}
                    for label, group in fits.items() for f in group],
     }
-    atomic_write_bytes(out / "demo_summary.json", (json.dumps(summary, indent=1) + "\n").encode())
+    atomic_write_bytes(out / SUMMARY_JSON, (json.dumps(summary, indent=1) + "\n").encode())
     return 0
 
 

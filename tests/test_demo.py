@@ -5,6 +5,7 @@ simulator's scene files and true calibration."""
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import cv2
@@ -118,14 +119,22 @@ def test_demo_pose_selection_refuses(n_poses):
 @pytest.mark.parametrize(("argv", "message"), [
     (["--poses", "1"], "--poses: expected 2 to 6 calibration poses, got 1"),
     (["--box-frames", "0"], "--box-frames: expected at least 1, got 0"),
+    (["--out", "{tmp}/file"], "--out {tmp}/file: exists and is not a folder"),
+    (["--out", "{tmp}/other"], "--out {tmp}/other: not empty and not a folder of an earlier "
+                               "demo (no demo_summary.json); give a new or empty folder"),
 ])
 def test_demo_argument_errors(tmp_path, capsys, argv, message):
     import slcapture.demo as demo
 
+    (tmp_path / "file").write_text("x")
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("a user's file")
+    argv = [a.format(tmp=tmp_path) for a in argv]
     with pytest.raises(SystemExit) as exc:
         demo.main(["--out", str(tmp_path / "d"), *argv])
-    assert exc.value.code == 2 and message in capsys.readouterr().err
-    assert not (tmp_path / "d").exists()  # refused before anything is written
+    assert exc.value.code == 2 and message.format(tmp=tmp_path) in capsys.readouterr().err
+    # refused before anything is written
+    assert not (tmp_path / "d").exists() and os.listdir(tmp_path / "other") == ["notes.txt"]
 
 
 def test_demo_box_scene_uses_the_calibration_unit():
