@@ -5,6 +5,7 @@
 Generates its set with the simulator (``drivers.sim``) — white walls at
 several distances and tilts, noise-textured boards before a wall, spheres of
 r = 10.5 cm at 0.75–1.3 m before a wall, 32.4 × 26.4 × 10 cm boxes on a floor
+(10 poses: camera pitch 35–55° to the floor, floor at 0.7–1.0 m, yaws −70…75°)
 — and refines each object with both methods from the same initial estimate,
 using the simulator's exported true calibration:
 
@@ -87,21 +88,24 @@ def _sphere_scenes(quick: bool) -> list[dict]:
 
 
 def _box_scenes(quick: bool) -> list[dict]:
-    pitch = np.deg2rad(45.0)
-    n = np.array([0.0, np.sin(pitch), np.cos(pitch)])  # floor normal, away from the camera
-    d = 0.85
-    up = -n
-    e1 = np.array([1.0, 0.0, 0.0])
-    e2 = np.cross(up, e1)
+    # (camera pitch to the floor [deg], floor distance [m], yaw [deg], shift along the floor [m])
+    poses = [(45, 0.85, 20, (0.0, 0.0)), (45, 0.85, -35, (0.06, -0.05)),
+             (45, 0.85, 60, (-0.08, 0.04)), (45, 0.85, 5, (0.03, 0.08)),
+             (45, 0.85, -70, (-0.04, -0.06)), (45, 0.85, 40, (0.1, 0.0)),
+             (35, 0.75, 15, (0.02, 0.03)), (55, 0.95, -25, (-0.05, 0.02)),
+             (40, 1.0, 75, (0.04, -0.04)), (50, 0.7, -50, (0.0, 0.05))]
     size = np.array([0.324, 0.264, 0.1])
-    yaws = [20, -35, 60, 5, -70, 40][: 2 if quick else 6]
-    shifts = [(0.0, 0.0), (0.06, -0.05), (-0.08, 0.04), (0.03, 0.08), (-0.04, -0.06), (0.1, 0.0)]
     out = []
-    for k, yaw in enumerate(yaws):
+    for k, (pitch_deg, d, yaw, shift) in enumerate(poses[: 2 if quick else len(poses)]):
+        pitch = np.deg2rad(pitch_deg)
+        n = np.array([0.0, np.sin(pitch), np.cos(pitch)])  # floor normal, away from the camera
+        up = -n
+        e1 = np.array([1.0, 0.0, 0.0])
+        e2 = np.cross(up, e1)
         a = np.deg2rad(yaw)
         a1 = np.cos(a) * e1 + np.sin(a) * e2
         a2 = np.cross(up, a1)
-        foot = np.array([0.0, 0.0, d / n[2]]) + shifts[k][0] * e1 + shifts[k][1] * e2
+        foot = np.array([0.0, 0.0, d / n[2]]) + shift[0] * e1 + shift[1] * e2
         center = foot + up * size[2] / 2
         out.append(_scene(f"box_{k}", [
             {"name": "floor", "type": "plane", "normal": n.tolist(), "distance_m": d,

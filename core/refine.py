@@ -245,6 +245,22 @@ def _bounding_corners(primitive: Sphere | Cuboid) -> np.ndarray:
     return primitive.center_m + primitive.radius_m * signs
 
 
+# Products over the pixels without BLAS: on a loaded 2-core machine OpenBLAS's threads made
+# a box refinement 2.5x slower in wall time (884 vs 330 ms with OPENBLAS_NUM_THREADS=1)
+def _gram(j: np.ndarray) -> np.ndarray:
+    """``J Jᵀ`` ``(P, P)`` float64 of ``J`` ``(P, N)``."""
+    return np.einsum("ij,kj->ik", j, j).astype(np.float64)
+
+
+def _matvec(j: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """``J r`` ``(P,)`` float64 of ``J`` ``(P, N)``, ``r`` ``(N,)``."""
+    return np.einsum("ij,j->i", j, r).astype(np.float64)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.einsum("i,i->", a, b))
+
+
 def _pattern_box(calibration: Calibration, primitive: Primitive):
     """``(u0, u1, v0, v1)``: a pattern-pixel rectangle holding the projector's view of a sphere
     or cuboid (that of its bounding corners, 1 px wider), or None when a corner is not in
@@ -344,7 +360,7 @@ class _Level:
             if isinstance(primitive, Cuboid):
                 idx = np.flatnonzero(valid)
                 n = tr.normals[idx]
-                proj = n @ primitive.rotation
+                proj = np.einsum("ij,jk->ik", n, primitive.rotation)
                 k = np.argmax(np.abs(proj), axis=-1)
                 labels[idx] = 2 + 2 * k + (proj[np.arange(len(idx)), k] > 0)
         if self.background is not None:
@@ -415,8 +431,7 @@ class _Level:
                 continue
             _, _, vk = self.render(moved, False)
             jac[k] = ((self._normalize(vk, valid) - v_n) * w).reshape(-1) / h
-        return _Eval(primitive, float(np.dot(res, res)) / n, n,
-                     (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64), jac)
+        return _Eval(primitive, _dot(res, res) / n, n, _gram(jac), _matvec(jac, res), jac)
 
     def evaluate_chord(self, primitive: Primitive, jac: np.ndarray) -> _Eval:
         """Cost, and ``JᵀJ``, ``Jᵀr`` with a Jacobian ``J`` kept from an earlier evaluation
@@ -424,8 +439,7 @@ class _Level:
         _, valid, vimg = self.render(primitive, False)
         n, w, obs_n = self._weights(valid)
         res = ((obs_n - self._normalize(vimg, valid)) * w).reshape(-1)
-        return _Eval(primitive, float(np.dot(res, res)) / n, n,
-                     (jac @ jac.T).astype(np.float64), (jac @ res).astype(np.float64), jac)
+        return _Eval(primitive, _dot(res, res) / n, n, _gram(jac), _matvec(jac, res), jac)
 
     def _image(self, values: np.ndarray, dtype) -> np.ndarray:
         """Per-ray values ``(N,)`` or ``(P, N)`` → crop images ``(H, W)`` / ``(P, H, W)``."""
@@ -447,12 +461,12 @@ class _Level:
         if not jacobian:
             v_n = self._normalize(vimg, valid)
             res = ((obs_n - v_n) * w).reshape(-1)
-            return _Eval(primitive, float(np.dot(res, res)) / n, n)
+            return _Eval(primitive, _dot(res, res) / n, n)
         # background pixels do not move with θ: their rows of the Jacobian are 0 (and a
         # silhouette's motion is not in it: the analytic Jacobian sees the faces only)
         jac = depth_jacobian(self.calibration, primitive, tr)
         if param is not None and param.free_map(primitive) is not None:
-            jac = param.free_map(primitive).T @ jac
+            jac = np.einsum("ji,jk->ik", param.free_map(primitive), jac)
         jac = self._image(jac, np.float32)
         if valid.dtype == bool:
             v_n, j_n = normalize_local_mean_jacobian(vimg, jac, self.window, valid)
@@ -460,9 +474,7 @@ class _Level:
             v_n, j_n = normalize_local_mean_labels_jacobian(vimg, jac, valid, self.window)
         res = ((obs_n - v_n) * w).reshape(-1)
         jw = (j_n * w).reshape(len(jac), -1)
-        normal = (jw @ jw.T).astype(np.float64)
-        gradient = (jw @ res).astype(np.float64)
-        return _Eval(primitive, float(np.dot(res, res)) / n, n, normal, gradient)
+        return _Eval(primitive, _dot(res, res) / n, n, _gram(jw), _matvec(jw, res))
 
 
 # -- input checks ----------------------------------------------------------------------------
@@ -820,6 +832,7 @@ ON_FLOOR_LEVELS: tuple[tuple[float, float, float, int], ...] = ((1.0, 1.0, 0.0, 
 blur σ, iterations)`` of its two levels — the faces with the analytic Jacobian (the box's
 six on-floor parameters, each face normalised and eroded apart), then the silhouette for
 the side faces the camera barely sees (forward differences over the pixels they change)."""
+ON_FLOOR_REL_TOL = 3e-3
 HIDDEN_FACE_PX = 2000
 """A side face seen by fewer pixels than this is placed by the silhouette level."""
 HIDDEN_FACE_REACH_PX = 4.0
@@ -906,7 +919,7 @@ def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]
         return []
     rays = camera_rays(calibration.camera)[y0:y1, x0:x1].reshape(-1, 3)
     tr = trace_rays(calibration, box, rays, gradient=False)
-    proj = tr.normals[tr.valid] @ box.rotation
+    proj = np.einsum("ij,jk->ik", tr.normals[tr.valid], box.rotation)
     k_hit = np.argmax(np.abs(proj), axis=-1)
     positive = proj[np.arange(len(k_hit)), k_hit] > 0
     return [(k, sg) for k in (0, 1) for sg in (-1, 1)
@@ -1095,7 +1108,8 @@ def refine(
             except _TooFewPixels:
                 continue  # too small at this scale: start finer
             ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh,
-                                 param=lparam, complete=None if refresh else complete)
+                                 param=lparam, complete=None if refresh else complete,
+                                 rel_tol=1e-4 if param is None else ON_FLOOR_REL_TOL)
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it

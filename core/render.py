@@ -396,8 +396,8 @@ def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
     d = center_p - points_c
     if isinstance(primitive, Cuboid):
         rot = primitive.rotation
-        o = (points_c - primitive.center_m) @ rot
-        dl = d @ rot
+        o = np.einsum("ij,jk->ik", points_c - primitive.center_m, rot)  # no BLAS threads
+        dl = np.einsum("ij,jk->ik", d, rot)
         t_enter, t_exit, _, _ = _slabs(primitive, tuple(o.T), tuple(dl.T), len(points_c))
         # the segment (0 < t < 1) meets the box: entry before its end, exit after its start
         return (t_exit >= t_enter) & (t_enter < 1.0 - 1e-9) & (t_exit > 1e-9)
@@ -499,7 +499,7 @@ def _dt_dtheta(primitive: Plane | Sphere | Cuboid, tr: Trace) -> np.ndarray:
     if isinstance(primitive, Cuboid):
         # the face hit: g = n·(x − c) − size_k / 2 with n = s R e_k
         n = tr.normals
-        k = np.argmax(np.abs(n @ primitive.rotation), axis=-1)
+        k = np.argmax(np.abs(np.einsum("ij,jk->ik", n, primitive.rotation)), axis=-1)
         xc = tr.points_c - primitive.center_m
         denom = np.einsum("ij,ij->i", n, tr.rays)
         denom[~valid | (np.abs(denom) < 1e-12)] = 1.0
