@@ -260,12 +260,14 @@ class _StageBar:
 
 def _calibrate(rec_path: Path, out: Path) -> tuple[Calibration, Path]:
     """Calibrate from the reference planes of a recording, as ``slcapture calibrate REC --out
-    DIR`` does; the calibration is saved into ``out`` and returned as read back."""
+    DIR`` does (default options, wall quality included); the calibration is saved into
+    ``out`` and returned as read back."""
     rec = load_recording(rec_path)
     shots, sources = gather_shots(rec, list(range(len(rec))), rec.camera)
     bar = _StageBar()
     try:
-        cal = calibrate(rec.camera, shots, CalibrationOptions(), progress=bar)
+        cal = calibrate(rec.camera, shots, CalibrationOptions(), progress=bar,
+                        depths_m=[s.depth_m for s in sources])  # the walls' flatness, as the CLI
     finally:
         bar.close()
     quality = {**cal.quality, "recording": str(rec_path),

@@ -189,6 +189,7 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert cal.camera.shape == (480, 640)
     assert cal.pattern.shape == (cal.projector.height, cal.projector.width)
     assert cal.quality["images_used"] == 2 and cal.quality["frames"] == [1, 3]
+    assert len(cal.quality["walls"]) == 2 and cal.quality["fd_refined_mean_fd_mm"] > 0
     truth_cal = Simulator(load_scene(SCENES / "calibration_sequence.json")).true_calibration()
     err_m = np.linalg.norm(cal.projector_center_c - truth_cal.projector_center_c)
     assert err_m < 0.002  # 0.4 mm measured; docs/readme/calibration.md: within 1.5 mm
