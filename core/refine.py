@@ -833,8 +833,9 @@ blur σ, iterations)`` of its two levels — the faces with the analytic Jacobia
 six on-floor parameters, each face normalised and eroded apart), then the silhouette for
 the side faces the camera barely sees (forward differences over the pixels they change)."""
 ON_FLOOR_REL_TOL = 3e-3
-HIDDEN_FACE_PX = 2000
-"""A side face seen by fewer pixels than this is placed by the silhouette level."""
+HIDDEN_FACE_FRACTION = 2000 / (640 * 480)
+"""A side face seen by fewer pixels than this fraction of the image (2000 px at VGA) is placed
+by the silhouette level."""
 HIDDEN_FACE_REACH_PX = 4.0
 """The silhouette level of the hidden faces runs over the pixels a move of this much changes."""
 GAIN_WINDOW = 21
@@ -913,7 +914,7 @@ def _refine_floor(ir: np.ndarray, calibration: Calibration, box: Cuboid, floor: 
 
 def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]]:
     """The side faces ``(axis k, sign)`` of a standing ``box`` (axes 0 and 1) that fewer than
-    ``HIDDEN_FACE_PX`` pixels see lit: only the silhouette places them."""
+    ``HIDDEN_FACE_FRACTION`` of the image's pixels see lit: only the silhouette places them."""
     y0, y1, x0, x1 = _image_rect(calibration.camera, box, 2)
     if y1 <= y0 or x1 <= x0:
         return []
@@ -922,8 +923,9 @@ def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]
     proj = np.einsum("ij,jk->ik", tr.normals[tr.valid], box.rotation)
     k_hit = np.argmax(np.abs(proj), axis=-1)
     positive = proj[np.arange(len(k_hit)), k_hit] > 0
+    least = HIDDEN_FACE_FRACTION * calibration.camera.width * calibration.camera.height
     return [(k, sg) for k in (0, 1) for sg in (-1, 1)
-            if np.count_nonzero((k_hit == k) & (positive == (sg > 0))) < HIDDEN_FACE_PX]
+            if np.count_nonzero((k_hit == k) & (positive == (sg > 0))) < least]
 
 
 def _image_rect(cam: CameraModel, primitive: Sphere | Cuboid, margin_px: int):

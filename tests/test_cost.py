@@ -14,6 +14,8 @@ from core.cost import (
     masked_cost,
     normalize_local_mean,
     normalize_local_mean_jacobian,
+    normalize_local_mean_labels,
+    normalize_local_mean_labels_jacobian,
 )
 
 
@@ -128,3 +130,46 @@ def test_bad_arguments_name_the_problem():
         normalize_local_mean(img, 3, np.ones((4, 4)))
     with pytest.raises(ValueError, match=r"\(P, H, W\)"):
         normalize_local_mean_jacobian(img, np.ones((5, 5, 2)), 3)
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    arrays(np.float32, (9, 13), elements=st.floats(0.125, 10.0, width=32)),
+    arrays(np.int8, (9, 13), elements=st.integers(0, 3)),
+    st.sampled_from([1, 3, 5]),
+)
+def test_label_normalisation_is_the_brute_force_mean_within_each_region(img, labels, window):
+    out = normalize_local_mean_labels(img, labels, window)
+    expected = np.zeros(img.shape)
+    for k in (1, 2, 3):
+        region = labels == k
+        expected[region] = _brute_force(img, region, window)[region]
+    np.testing.assert_allclose(out, expected, rtol=2e-5, atol=1e-6)
+    assert np.all(out[labels == 0] == 0)
+
+
+def test_label_normalisation_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(4)
+    img = (rng.random((30, 40)) + 0.2).astype(np.float32)
+    jac = rng.standard_normal((2, 30, 40)).astype(np.float32)
+    labels = np.zeros((30, 40), dtype=np.int8)
+    labels[3:20, 2:28] = 1
+    labels[12:28, 18:38] = 4
+    out, jout = normalize_local_mean_labels_jacobian(img, jac, labels, 7)
+    np.testing.assert_allclose(out, normalize_local_mean_labels(img, labels, 7), atol=1e-6)
+    h = 1e-3
+    for k in range(2):
+        plus = normalize_local_mean_labels(img + h * jac[k], labels, 7)
+        minus = normalize_local_mean_labels(img - h * jac[k], labels, 7)
+        np.testing.assert_allclose(jout[k], (plus - minus) / (2 * h), atol=2e-3)
+    assert np.all(jout[:, labels == 0] == 0)
+
+
+def test_label_normalisation_rejects_bad_labels():
+    img = np.ones((4, 5), dtype=np.float32)
+    with pytest.raises(ValueError, match="labels shape"):
+        normalize_local_mean_labels(img, np.ones((5, 4), dtype=np.int8))
+    with pytest.raises(ValueError, match="labels shape"):
+        normalize_local_mean_labels_jacobian(img, np.ones((1, 4, 5)), np.ones((5, 4)))
+    with pytest.raises(ValueError, match=">= 0"):
+        normalize_local_mean_labels(img, -np.ones((4, 5), dtype=np.int8))
