@@ -19,7 +19,12 @@ observed image ``I'`` and virtual view ``V'(θ)`` over the primitive's mask
   images (``FAST_LEVELS``: a wide basin, and no bias from the optics' blur).
   With a ``background`` plane (the wall behind a sphere, the floor under a
   box) the silhouette counts too: ``SILHOUETTE_LEVELS`` blur both images in
-  image space and take the Jacobian from forward differences.
+  image space and take the Jacobian from forward differences. A cuboid standing
+  on its background (a box on a floor) is refined standing on it: the floor is
+  refined first as a plane on a ring around the box and its shadow, then the
+  box's six on-floor parameters on its faces (analytic Jacobian, each face
+  normalised apart), then the side faces the camera barely sees by the
+  silhouette (``ON_FLOOR_LEVELS``).
 
 ``cost_initial`` and ``cost_final`` are always the paper's cost at full
 resolution (raw pattern, raw image), so that both methods compare directly.
@@ -991,8 +996,12 @@ def refine(
     the primitive is not (the wall behind a sphere, the floor under a box), rendered
     with the primitive's projector shadow so that the silhouette counts (``fast``
     only: ``paper`` keeps the paper's cost of the primitive alone). It is used as
-    given: refining it first on the pixels around the primitive made spheres and
-    boxes worse (the primitive's projector shadow on it pulls the plane).
+    given (refining it first on the pixels around the primitive made spheres and
+    boxes worse: the primitive's projector shadow on it pulls the plane) — except
+    under a cuboid standing on it (an axis within 10° of its normal, the bottom in
+    it): then it is refined on a ring clear of the box and its shadow, and the box is
+    refined standing on it (``ON_FLOOR_LEVELS``, 6 parameters; the refined rotation's
+    third column is the height axis, ``−normal``).
 
     Raises ``RefineError`` (a ``ValueError``) for an image whose size differs
     from the calibration's, an empty or tiny mask, a primitive not in view or
