@@ -151,6 +151,17 @@ def test_floor_ring_avoids_the_box_and_its_shadow():
     assert R._refine_floor(np.ones(cal.camera.shape), cal, behind, floor, 11, 3) is floor
 
 
+def test_a_floor_that_cannot_be_refined_is_kept(monkeypatch):
+    cal = _calibration()
+    floor, box = _floor_and_box()
+
+    def failing(*args, **kwargs):
+        raise RefineError("diverged")
+
+    monkeypatch.setattr(R, "refine", failing)
+    assert R._refine_floor(np.ones(cal.camera.shape), cal, box, floor, 11, 3) is floor
+
+
 def test_products_without_blas_equal_matmul():
     rng = np.random.default_rng(0)
     j = rng.standard_normal((5, 1000)).astype(np.float32)
