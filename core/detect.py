@@ -43,12 +43,14 @@ from core.camera import CameraModel
 from core.pointcloud import cached_ray_image, points_from_depth
 from core.primitives import Cuboid, Plane, Sphere
 from core.ransac import fit_sphere, fixed_normal_plane, ransac_plane, ransac_sphere
+from core.render import render_virtual_view
 from core.segment import Segmentation, depth_noise_m, segment_planes
 from core.transforms import RigidTransform
 
 __all__ = [
     "Detection",
     "DetectionError",
+    "detect_background_plane",
     "detect_box",
     "detect_plane",
     "detect_primitive",
@@ -615,3 +617,21 @@ def _cuboid_support(cuboid: Cuboid, points, valid, top_mask, camera: CameraModel
     sel = m[vv, uu]
     rms = float(np.sqrt(np.mean(dist[sel] ** 2))) if np.any(sel) else 0.0
     return m, rms
+
+
+def detect_background_plane(depth_m: np.ndarray, camera: CameraModel, calibration,
+                            primitive, margin_px: int = 10) -> Plane | None:
+    """The largest plane of the depth image outside ``primitive``'s silhouette grown by
+    ``margin_px``: the wall behind a sphere or the floor under a box, for refining a
+    primitive given without a detection. ``None`` when there is none.
+
+    ``depth_m`` ``(H, W)`` metres (NaN invalid); ``calibration`` a ``core.sensor.Calibration``
+    whose virtual view of ``primitive`` gives the silhouette.
+    """
+    _, seen = render_virtual_view(calibration, primitive, camera=camera)
+    k = 2 * int(margin_px) + 1
+    grown = cv2.dilate(seen.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
+    try:
+        return detect_primitive("plane", depth_m, camera, ~grown).primitive
+    except DetectionError:
+        return None

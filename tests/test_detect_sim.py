@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from core.detect import detect_box, detect_plane, detect_sphere
+from core.detect import detect_background_plane, detect_box, detect_plane, detect_sphere
 from core.metrics import cuboid_errors, plane_errors, sphere_errors
-from core.primitives import primitive_from_json
-from drivers.storage import load_recording
+from core.primitives import Plane, primitive_from_json
+from drivers.storage import load_calibration, load_recording
 from slcapture.cli import main
 
 RECORDINGS = Path(__file__).resolve().parent.parent / "fixtures" / "recordings"
@@ -86,3 +86,20 @@ def test_cli_detect_on_the_fixture_box(capsys, tmp_path):
     f = _frames("box")[1]
     err = cuboid_errors(primitive_from_json(out["detected"], "cuboid"), _truth(f, "cuboid"))
     assert err.dimension_m < 0.012 and mask.is_file()
+
+
+def test_background_plane_behind_a_given_sphere_is_the_wall():
+    """With a sphere given (not detected), the wall behind it is found outside its silhouette;
+    with no depth outside the silhouette there is none."""
+    frame = _frames("sphere")[0]
+    cal = load_calibration(RECORDINGS / "true_calibration" / "calibration.json")
+    sphere, wall = _truth(frame, "sphere"), _truth(frame, "plane")
+    depth_m = frame.depth_m()
+    found = detect_background_plane(depth_m, frame.camera, cal, sphere)
+    assert isinstance(found, Plane)
+    angle_deg, dist_m = plane_errors(found, wall)
+    assert angle_deg < 2.0 and abs(dist_m) < 0.03
+    # depth only inside the silhouette: nothing to find
+    inside = np.full_like(depth_m, np.nan)
+    inside[240, 320] = depth_m[240, 320]
+    assert detect_background_plane(inside, frame.camera, cal, sphere) is None

@@ -26,11 +26,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.detect import DetectionError, detect_primitive
+from core.detect import DetectionError, detect_background_plane, detect_primitive
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, RefineResult, refine
-from core.render import render_virtual_view
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
 from slcapture.cli.cmd_detect import read_mask_png
@@ -96,16 +95,12 @@ def _finite_json(value):
 
 
 def _background_plane(frame, cam, cal, initial) -> Plane | None:
-    """The largest plane of the depth image outside the primitive's silhouette (grown by
-    10 px): the wall behind a sphere or the floor under a box; None if there is none."""
-    _, seen = render_virtual_view(cal, initial)
-    grown = cv2.dilate(seen.astype(np.uint8), np.ones((21, 21), np.uint8)) > 0
+    """The wall behind a sphere or the floor under a box of a primitive given with ``--init``."""
     depth_m = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
-    try:
-        return detect_primitive("plane", depth_m, cam, ~grown).primitive
-    except DetectionError as exc:
-        log.info("no background plane found (%s): refining the %s alone", exc, initial.kind)
-        return None
+    plane = detect_background_plane(depth_m, cam, cal, initial)
+    if plane is None:
+        log.info("no background plane found: refining the %s alone", initial.kind)
+    return plane
 
 
 def run(args) -> int:

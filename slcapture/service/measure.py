@@ -25,7 +25,7 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from core.detect import DetectionError, detect_plane, detect_primitive
+from core.detect import DetectionError, detect_background_plane, detect_plane, detect_primitive
 from core.feedback import floor_change, plane_figures
 from core.formats import jsonable
 from core.overlay import BLUE, GREEN, draw_overlay
@@ -33,7 +33,6 @@ from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
 from drivers.storage import atomic_write_bytes
-from slcapture.cli.cmd_refine import _background_plane
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
 from slcapture.service.imaging import encode_png8
@@ -252,7 +251,8 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method) -> 
             raise ApiError(422, "invalid_request", f"init: {exc}") from None
         if initial.kind != "plane" and frame.depth is not None:
             # the CLI's rule (slcapture refine), so that both give the same result
-            background = _background_plane(frame, frame.camera, calibration, initial)
+            background = detect_background_plane(_depth_m(frame), frame.camera, calibration,
+                                                 initial)
     else:
         try:
             det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi))
