@@ -362,12 +362,8 @@ class _Level:
         labels = None
         if self.per_face:
             labels = np.where(valid, 2, 0).astype(np.int8)
-            if isinstance(primitive, Cuboid):
-                idx = np.flatnonzero(valid)
-                n = tr.normals[idx]
-                proj = np.einsum("ij,jk->ik", n, primitive.rotation)
-                k = np.argmax(np.abs(proj), axis=-1)
-                labels[idx] = 2 + 2 * k + (proj[np.arange(len(idx)), k] > 0)
+            if tr.face is not None:  # a cuboid: 2 + its face id (2 k + outward along +R e_k)
+                np.add(tr.face, 2, out=labels, where=valid, casting="unsafe")
         if self.background is not None:
             b_value, b_valid, b_points, b_u, b_v = self.background
             seen = b_valid & ~tr.hit
@@ -925,9 +921,9 @@ def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]
         return []
     rays = camera_rays(calibration.camera)[y0:y1, x0:x1].reshape(-1, 3)
     tr = trace_rays(calibration, box, rays, gradient=False)
-    proj = np.einsum("ij,jk->ik", tr.normals[tr.valid], box.rotation)
-    k_hit = np.argmax(np.abs(proj), axis=-1)
-    positive = proj[np.arange(len(k_hit)), k_hit] > 0
+    face = tr.face[tr.valid]
+    k_hit = face // 2
+    positive = face % 2 == 1
     least = HIDDEN_FACE_FRACTION * calibration.camera.width * calibration.camera.height
     return [(k, sg) for k in (0, 1) for sg in (-1, 1)
             if np.count_nonzero((k_hit == k) & (positive == (sg > 0))) < least]

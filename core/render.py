@@ -204,7 +204,9 @@ class Trace:
     the pattern pixel (0 where invalid), ``valid`` the validity mask, ``value``
     the pattern intensity and ``grad_u, grad_v`` its derivatives with respect to
     ``(u, v)`` (float32, 0 where invalid; ``None`` when traced without gradient);
-    ``bundle`` the rays; ``hit`` whether the ray meets the primitive at all (lit or not).
+    ``bundle`` the rays; ``hit`` whether the ray meets the primitive at all (lit or not);
+    ``face`` for a cuboid the face each ray meets, ``2 k + (outward normal is +R e_k)`` (int8,
+    −1 on a miss; ``None`` for planes and spheres).
     """
 
     bundle: RayBundle
@@ -220,6 +222,7 @@ class Trace:
     grad_u: np.ndarray | None
     grad_v: np.ndarray | None
     hit: np.ndarray
+    face: np.ndarray | None = None
 
     @property
     def rays(self) -> np.ndarray:
@@ -242,9 +245,11 @@ class Trace:
 
 
 def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
-         center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
-    """``(t, normals, hit, lit)``: first hit along the rays (``t`` 0 on a miss), whether there
-    is one, and whether the surface there faces the projector centre ``center_p``."""
+         center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray,
+                                        np.ndarray | None]:
+    """``(t, normals, hit, lit, face)``: first hit along the rays (``t`` 0 on a miss), whether
+    there is one, whether the surface there faces the projector centre ``center_p``, and for a
+    cuboid the face id hit (``_slabs``; −1 on a miss; ``None`` otherwise)."""
     if isinstance(primitive, Plane):
         n, d = primitive.normal, primitive.distance_m
         s = b.rx * n[0]
@@ -256,7 +261,7 @@ def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
         t[~hit] = 0.0
         # the face the camera sees is −n; it is lit when the projector is on the camera's side
         lit = hit if n @ center_p < d else np.zeros_like(hit)
-        return t, None, hit, lit
+        return t, None, hit, lit, None
     if isinstance(primitive, Sphere):
         c, rho = primitive.center_m, primitive.radius_m
         bb = b.rx * c[0]
@@ -278,22 +283,23 @@ def _hit(primitive: Plane | Sphere | Cuboid, b: RayBundle,
         for k in range(3):
             facing += (xs[k] - c[k]) * (center_p[k] - xs[k])
         normals = np.stack([(xs[k] - c[k]) / rho for k in range(3)], axis=-1)
-        return t, normals, hit, hit & (facing > 0.0)
+        return t, normals, hit, hit & (facing > 0.0), None
     if isinstance(primitive, Cuboid):
         return _hit_cuboid(primitive, b, center_p)
     raise TypeError(f"cannot render a {type(primitive).__name__}")
 
 
 def _slabs(box: Cuboid, origins_local: tuple, dirs_local: tuple, n: int):
-    """Slab test in box coordinates: ``(t_enter, t_exit, face axis, face sign)`` per ray.
+    """Slab test in box coordinates: ``(t_enter, t_exit, face id)`` per ray.
 
-    ``origins_local`` / ``dirs_local``: per axis a scalar or an ``(n,)`` array.
+    ``origins_local`` / ``dirs_local``: per axis a scalar or an ``(n,)`` array. The face id
+    of the face a ray enters is ``2 k + (its outward normal is +R e_k)`` (0–5; a face faces
+    against the ray that enters it); meaningless where the ray misses.
     """
     h = box.half_extents
     t_enter = np.full(n, -np.inf)
     t_exit = np.full(n, np.inf)
-    face = np.zeros(n, dtype=np.intp)
-    sign = np.zeros(n)
+    face = np.zeros(n, dtype=np.int8)
     for k in range(3):
         dk, ok = dirs_local[k], origins_local[k]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -306,28 +312,43 @@ def _slabs(box: Cuboid, origins_local: tuple, dirs_local: tuple, n: int):
             t1 = np.where(parallel, np.where(inside, -np.inf, np.inf), t1)
             t2 = np.where(parallel, np.where(inside, np.inf, -np.inf), t2)
         lo = np.minimum(t1, t2)
+        np.maximum(t1, t2, out=t2)
         later = lo > t_enter
-        face = np.where(later, k, face)
-        sign = np.where(later, -np.sign(dk), sign)  # the face a ray enters faces against it
+        # entering through −e_k when dk > 0 (id 2k), through +e_k when dk < 0 (id 2k + 1)
+        np.copyto(face, (dk < 0.0).astype(np.int8) + np.int8(2 * k), where=later)
         np.maximum(t_enter, lo, out=t_enter)
-        np.minimum(t_exit, np.maximum(t1, t2), out=t_exit)
-    return t_enter, t_exit, face, sign
+        np.minimum(t_exit, t2, out=t_exit)
+    return t_enter, t_exit, face
+
+
+def _face_normals(box: Cuboid) -> np.ndarray:
+    """``(6, 3)`` outward unit normals (camera frame) of the face ids of ``_slabs``."""
+    rot = box.rotation
+    return np.stack([sg * rot[:, k] for k in range(3) for sg in (-1.0, 1.0)])
 
 
 def _hit_cuboid(box: Cuboid, b: RayBundle,
-                center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Slab intersection of rays from the camera centre with a cuboid, component-wise."""
+                center_p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                               np.ndarray]:
+    """Slab intersection of rays from the camera centre with a cuboid, component-wise;
+    ``(t, normals, hit, lit, face id)``."""
     rot = box.rotation
     o = -(box.center_m @ rot)  # the camera centre in box coordinates
     dirs = tuple(b.rx * rot[0, k] + b.ry * rot[1, k] + b.rz * rot[2, k] for k in range(3))
-    t_enter, t_exit, face, sign = _slabs(box, tuple(o), dirs, len(b))
+    t_enter, t_exit, face = _slabs(box, tuple(o), dirs, len(b))
     hit = (t_exit >= t_enter) & (t_enter > 1e-9)
     t = np.where(hit, t_enter, 0.0)
-    normals = rot.T[face] * sign[:, None]
-    normals[~hit] = 0.0
-    x = b.rays * t[:, None]
-    lit = hit & (np.einsum("ij,ij->i", normals, center_p - x) > 0.0)
-    return t, normals, hit, lit
+    face[~hit] = -1
+    table = np.concatenate([_face_normals(box), np.zeros((1, 3))])  # id −1: no face
+    normals = table.take(face, axis=0)
+    # a hit x on face (k, s) has s·x_k = h_k in box coordinates, so the face is lit, n·(P − x)
+    # > 0, exactly when s·P_k > h_k: one test per face instead of one per ray
+    p_local = (center_p - box.center_m) @ rot
+    h = box.half_extents
+    lit_face = np.array([sg * p_local[k] > h[k] for k in range(3) for sg in (-1.0, 1.0)]
+                        + [False])
+    lit = lit_face.take(face)
+    return t, normals, hit, lit, face
 
 
 def trace_rays(
@@ -359,7 +380,7 @@ def trace_rays(
     else:
         b = RayBundle.make(rays, rot)
     tx, ty, tz = calibration.camera_to_projector.translation_m
-    t, normals, hit, valid = _hit(primitive, b, calibration.projector_center_c)
+    t, normals, hit, valid, face = _hit(primitive, b, calibration.projector_center_c)
     xp = b.qx * t
     xp += tx
     yp = b.qy * t
@@ -383,7 +404,7 @@ def trace_rays(
     if gradient:
         gu[invalid] = 0.0
         gv[invalid] = 0.0
-    return Trace(b, t, xp, yp, zp, normals, u, v, valid, value, gu, gv, hit)
+    return Trace(b, t, xp, yp, zp, normals, u, v, valid, value, gu, gv, hit, face)
 
 
 def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
@@ -398,7 +419,7 @@ def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
         rot = primitive.rotation
         o = np.einsum("ij,jk->ik", points_c - primitive.center_m, rot)  # no BLAS threads
         dl = np.einsum("ij,jk->ik", d, rot)
-        t_enter, t_exit, _, _ = _slabs(primitive, tuple(o.T), tuple(dl.T), len(points_c))
+        t_enter, t_exit, _ = _slabs(primitive, tuple(o.T), tuple(dl.T), len(points_c))
         # the segment (0 < t < 1) meets the box: entry before its end, exit after its start
         return (t_exit >= t_enter) & (t_enter < 1.0 - 1e-9) & (t_exit > 1e-9)
     if isinstance(primitive, Sphere):
@@ -499,7 +520,10 @@ def _dt_dtheta(primitive: Plane | Sphere | Cuboid, tr: Trace) -> np.ndarray:
     if isinstance(primitive, Cuboid):
         # the face hit: g = n·(x − c) − size_k / 2 with n = s R e_k
         n = tr.normals
-        k = np.argmax(np.abs(np.einsum("ij,jk->ik", n, primitive.rotation)), axis=-1)
+        if tr.face is not None:
+            k = np.maximum(tr.face, 0) // 2
+        else:
+            k = np.argmax(np.abs(np.einsum("ij,jk->ik", n, primitive.rotation)), axis=-1)
         xc = tr.points_c - primitive.center_m
         denom = np.einsum("ij,ij->i", n, tr.rays)
         denom[~valid | (np.abs(denom) < 1e-12)] = 1.0

@@ -279,3 +279,32 @@ def test_pattern_lookup_equals_the_plain_bilinear_lookup():
     for x, y in zip(a, b, strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     assert pattern_lookup(img) is pattern_lookup(img)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000))
+def test_cuboid_trace_faces_normals_and_lighting_match_a_brute_force(seed):
+    # independent truth: Cuboid.intersect (the primitive's own slab test) for depth and normal,
+    # and the lit test n·(P − x) > 0 evaluated per ray at the hit point
+    rng = np.random.default_rng(seed)
+    cal = _calibration(_smooth_pattern(), rotvec=rng.normal(0, 0.05, 3))
+    box = Cuboid(rng.uniform([-0.1, -0.1, 0.8], [0.1, 0.1, 1.4]),
+                 rotvec_to_matrix(rng.normal(0, 1.0, 3)), rng.uniform(0.1, 0.4, 3))
+    rays = camera_rays(cal.camera).reshape(-1, 3)
+    tr = trace_rays(cal, box, rays, gradient=False)
+    t_ref, n_ref = box.intersect(np.zeros((len(rays), 3)), rays)
+    hit = np.isfinite(t_ref)
+    assert hit.any()
+    np.testing.assert_array_equal(tr.hit, hit)
+    np.testing.assert_array_equal(tr.face[~hit], -1)
+    np.testing.assert_allclose(tr.normals[hit], n_ref[hit], atol=1e-12)
+    k, positive = tr.face[hit] // 2, tr.face[hit] % 2 == 1
+    axes = box.rotation.T[k] * np.where(positive, 1.0, -1.0)[:, None]
+    np.testing.assert_allclose(axes, n_ref[hit], atol=1e-12)
+    x = rays[hit] * t_ref[hit, None]
+    facing = np.einsum("ij,ij->i", n_ref[hit], cal.projector_center_c - x)
+    clear = np.abs(facing) > 1e-9  # grazing faces: either answer is right
+    uv = cal.projector.project(cal.camera_to_projector.apply(x))
+    valid_ref = (facing > 0) & cal.projector.in_pattern(uv)
+    assert valid_ref.any()
+    np.testing.assert_array_equal(tr.valid[hit][clear], valid_ref[clear])
