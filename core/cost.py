@@ -99,10 +99,19 @@ def normalize_local_mean_labels(img: np.ndarray, labels: np.ndarray,
     labels = np.asarray(labels)
     if labels.shape != img.shape:
         raise ValueError(f"labels shape {labels.shape} differs from the image's {img.shape}")
+    window = _check_window(window)
+    img = img.astype(np.float32, copy=False)
     out = np.zeros(img.shape, dtype=np.float32)
     for k, box in _label_boxes(labels):
+        # normalize_local_mean(img[box], window, region) on the region's pixels, inlined: the
+        # label's bounding box holds all its pixels, so its box sums there are exact
         region = labels[box] == k
-        out[box][region] = normalize_local_mean(img[box], window, region)[region]
+        m = region.astype(np.float32)
+        im = img[box] * m
+        mean_num = _box_sum(im, window)
+        count = _box_sum(m, window)
+        ok = region & (mean_num > MIN_LOCAL_MEAN * np.maximum(count, 1.0))
+        out[box][ok] = im[ok] * count[ok] / mean_num[ok]
     return out
 
 

@@ -38,6 +38,7 @@ from functools import partial
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from core._memory import keep_freed_memory
 from core.camera import CameraModel
@@ -228,16 +229,19 @@ def _label_gains(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
     to the virtual brightness, ``B(I m_k) / B(V m_k)`` over a ``window`` box (1 where
     undefined)."""
     gains = np.ones(observed.shape, dtype=np.float32)
-    for k in range(1, int(labels.max()) + 1):
-        m = (labels == k).astype(np.float32)
-        if not m.any():
+    boxes = ndimage.find_objects(labels.astype(np.int32, copy=False))
+    for k, box in enumerate(boxes, start=1):
+        if box is None:
             continue
-        num = cv2.boxFilter(observed * m, -1, (window, window), normalize=False,
+        # within the region's bounding box: every pixel of the region is there (exact sums)
+        region = labels[box] == k
+        m = region.astype(np.float32)
+        num = cv2.boxFilter(observed[box] * m, -1, (window, window), normalize=False,
                             borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(virtual * m, -1, (window, window), normalize=False,
+        den = cv2.boxFilter(virtual[box] * m, -1, (window, window), normalize=False,
                             borderType=cv2.BORDER_CONSTANT)
-        ok = (m > 0) & (den > 1e-6)
-        gains[ok] = num[ok] / den[ok]
+        ok = region & (den > 1e-6)
+        gains[box][ok] = num[ok] / den[ok]
     return gains
 
 
