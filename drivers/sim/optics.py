@@ -18,7 +18,10 @@ import numpy as np
 
 from drivers.sim.scene import Material
 
-__all__ = ["albedo_at", "blur_sigma_px", "defocus", "sensor_readout", "value_noise"]
+__all__ = ["albedo_at", "blur_sigma_px", "defocus", "masked_blur", "sensor_readout",
+           "speckle_intensity", "value_noise"]
+
+_SPECKLE_TABLE = 1 << 20  # complex Gaussian values hashed from the lattice cells
 
 
 def value_noise(points: np.ndarray, seed: int) -> np.ndarray:
@@ -72,6 +75,54 @@ def albedo_at(material: Material, local: np.ndarray) -> np.ndarray:
     noise = 0.65 * value_noise(local / s, tex.params["seed"])
     noise += 0.35 * value_noise(local / (0.4 * s), tex.params["seed"] + 1)
     return np.clip(albedo * (1.0 + tex.params["contrast"] * 2.0 * (noise - 0.5)), 0.0, 1.0)
+
+
+def speckle_intensity(points: np.ndarray, grain_m: float, seed: int) -> np.ndarray:
+    """Fully developed speckle intensity ``(N,)`` (exponential statistics, mean 1, contrast 1)
+    at surface points ``points (N, 3)`` (camera frame, metres).
+
+    The complex amplitude is a circular Gaussian random field over space: unit-variance
+    complex normals on a lattice of spacing ``grain_m`` (hashed from the cell), blended with
+    smoothstep weights and renormalised by ``sqrt(Σ w²)`` so that the amplitude is a unit
+    circular Gaussian at every point; ``|A|²`` is then exactly exponential with mean 1. The
+    field is a function of the point: static for a static scene, decorrelated when the
+    surface moves or tilts by more than about a grain.
+    """
+    rng = np.random.default_rng([int(seed), 0x5BEC])
+    table = (rng.normal(size=_SPECKLE_TABLE) + 1j * rng.normal(size=_SPECKLE_TABLE)) / np.sqrt(2)
+    q = np.asarray(points, dtype=np.float64) / float(grain_m)
+    base = np.floor(q)
+    f = q - base
+    f = f * f * (3.0 - 2.0 * f)
+    b = base.astype(np.int64)
+    amp = np.zeros(len(q), dtype=np.complex128)
+    wsum = np.zeros(len(q))
+    for dx in (0, 1):
+        wx = f[:, 0] if dx else 1.0 - f[:, 0]
+        for dy in (0, 1):
+            wy = f[:, 1] if dy else 1.0 - f[:, 1]
+            for dz in (0, 1):
+                wz = f[:, 2] if dz else 1.0 - f[:, 2]
+                w = wx * wy * wz
+                h = ((b[:, 0] + dx) * 73856093) ^ ((b[:, 1] + dy) * 19349663) \
+                    ^ ((b[:, 2] + dz) * 83492791)
+                amp += w * table[h & (_SPECKLE_TABLE - 1)]
+                wsum += w * w
+    return (amp.real**2 + amp.imag**2) / wsum
+
+
+def masked_blur(image: np.ndarray, mask: np.ndarray, sigma_px: np.ndarray) -> np.ndarray:
+    """Blur ``image (H, W)`` inside ``mask`` only (normalised convolution: light does not leak
+    in from outside the mask), with a per-pixel Gaussian ``sigma_px (H, W)``; pixels outside
+    the mask are returned unchanged."""
+    m = mask.astype(np.float32)
+    img = np.asarray(image, dtype=np.float32)
+    sig = np.where(mask, sigma_px, float(np.max(sigma_px[mask])) if np.any(mask) else 0.0)
+    num = defocus(img * m, sig)
+    den = defocus(m, sig)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(mask & (den > 1e-6), num / np.maximum(den, 1e-6), img)
+    return out.astype(np.float32)
 
 
 def blur_sigma_px(depth_m: np.ndarray, psf_sigma_px: float, defocus_px_m: float,

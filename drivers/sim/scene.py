@@ -28,6 +28,17 @@ Materials: ``albedo`` in [0, 1] and an optional ``texture``: ``checker``
 (``square_m``, ``squares`` [columns, rows] or unbounded if absent, ``dark_albedo``,
 ``offset_m`` [x, y]) or ``noise`` (``scale_m``, ``contrast`` in [0, 1], ``seed``).
 Textures are solid, in object coordinates (a board's x, y; a plane's in-plane axes).
+A material may scatter light under its surface: ``subsurface_sigma_m`` (metres on the
+surface, default 0) blurs the dots on it (wood, foam, cardboard).
+
+Opt-in realism effects of the unit (absent = off, the output is unchanged):
+``unit.speckle`` = ``{contrast (0..1, required), grain_m (1e-3), seed (0)}``;
+``unit.thermal`` = ``{delta_t_k (required), baseline_m_per_k (1.7e-6), offset_m_per_k
+([y, z], [0, 0]), rotation_deg_per_k ([0, 5e-4, 0])}`` — the projector pose the frames
+are rendered with, relative to the calibration-time pose; ``unit.intrinsics_error`` =
+``{fx_rel (0.003), cxy_px (1.0), seed (0)}`` — the error of the intrinsics the recording
+and the exported calibration report (rendering uses the truth). See
+docs/readme/simulator.md, "Realism effects (opt-in)".
 
 A scene with ``shots`` is a calibration sequence: shot ``k`` moves the named
 object to the pose given (``normal``/``distance_m`` for a plane, ``center_m``
@@ -71,8 +82,12 @@ class Texture:
 
 @dataclass(frozen=True)
 class Material:
+    """``subsurface_sigma_m``: standard deviation (metres, on the surface) of the extra blur
+    of projected dots by light scattered inside the material (0: an opaque surface)."""
+
     albedo: float = 0.9
     texture: Texture | None = None
+    subsurface_sigma_m: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -104,6 +119,7 @@ class Scene:
     shots: tuple[Shot, ...] = ()
     frames: int = 1
     reference: str | None = None
+    realism: dict = field(default_factory=dict)  # unit.speckle / thermal / intrinsics_error
 
     def object(self, name: str) -> SceneObject:
         for obj in self.objects:
@@ -249,6 +265,8 @@ def _parse_object(ctx: _Ctx, o, i: int) -> SceneObject:
     material = Material(
         albedo=ctx.number(m, "albedo", f"{where}.material", lo=0.0, hi=1.0, default=0.9),
         texture=_parse_texture(ctx, m.get("texture"), f"{where}.material.texture"),
+        subsurface_sigma_m=ctx.number(m, "subsurface_sigma_m", f"{where}.material", lo=0.0,
+                                      hi=0.05, default=0.0),
     )
     return SceneObject(name=name, type=typ, geometry=_parse_geometry(ctx, typ, o, where),
                        material=material)
@@ -295,6 +313,8 @@ def parse_scene(data, source: str = "<scene>") -> Scene:
     seed = unit.pop("seed", 0)
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ctx.fail("unit.seed", f"expected a non-negative integer, got {seed!r}")
+    realism = {key: _parse_realism(ctx, key, unit.pop(key)) for key in _REALISM_KEYS
+               if key in unit}
     _check_unit(ctx, unit)
     lighting = data.get("lighting", {})
     if not isinstance(lighting, dict):
@@ -330,7 +350,7 @@ def parse_scene(data, source: str = "<scene>") -> Scene:
         raise ctx.fail("name", f"expected a string, got {name!r}")
     return Scene(source=source, name=name, sensor=sensor, unit_seed=seed, unit_overrides=unit,
                  lighting=lighting, objects=tuple(objects), shots=shots, frames=frames,
-                 reference=reference)
+                 reference=reference, realism=realism)
 
 
 _UNIT_SHAPES = {"fx": 0, "fy": 0, "cx": 0, "cy": 0, "baseline_m": 0, "projector_f": 0,
@@ -338,11 +358,55 @@ _UNIT_SHAPES = {"fx": 0, "fy": 0, "cx": 0, "cy": 0, "baseline_m": 0, "projector_
                 "projector_rotation_deg": 3, "reference_tilt_deg": 2, "distortion": -1}
 
 
+# opt-in realism effects of the unit (all off unless given): field → (default, lo, hi, size)
+# size 0 = a number, n > 0 = a list of n numbers, -1 = a non-negative integer
+_REALISM_KEYS: dict[str, dict[str, tuple]] = {
+    "speckle": {"contrast": (None, 0.0, 1.0, 0), "grain_m": (0.001, 1e-5, 0.1, 0),
+                "seed": (0, 0, None, -1)},
+    "thermal": {"delta_t_k": (None, -100.0, 100.0, 0),
+                "baseline_m_per_k": (1.7e-6, -1e-4, 1e-4, 0),
+                "offset_m_per_k": ([0.0, 0.0], -1e-4, 1e-4, 2),
+                "rotation_deg_per_k": ([0.0, 5e-4, 0.0], -0.01, 0.01, 3)},
+    "intrinsics_error": {"fx_rel": (0.003, 0.0, 0.05, 0), "cxy_px": (1.0, 0.0, 20.0, 0),
+                         "seed": (0, 0, None, -1)},
+}
+
+
+def _parse_realism(ctx: _Ctx, key: str, value) -> dict:
+    """``unit.speckle`` / ``unit.thermal`` / ``unit.intrinsics_error`` → validated floats."""
+    where = f"unit.{key}"
+    if not isinstance(value, dict):
+        raise ctx.fail(where, f"expected an object, got {type(value).__name__}")
+    spec = _REALISM_KEYS[key]
+    for k in value:
+        if k not in spec:
+            raise ctx.fail(f"{where}.{k}", f"unknown field; expected {', '.join(spec)}")
+    out: dict = {}
+    for k, (default, lo, hi, size) in spec.items():
+        if k not in value and default is None:
+            raise ctx.fail(f"{where}.{k}", "missing (expected a number)")
+        if size == -1:
+            v = value.get(k, default)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ctx.fail(f"{where}.{k}", f"expected a non-negative integer, got {v!r}")
+            out[k] = int(v)
+        elif size == 0:
+            out[k] = ctx.number(value, k, where, lo=lo, hi=hi, default=default)
+        else:
+            v = ctx.vector(value, k, where, size) if k in value else np.array(default, float)
+            if np.any(v < lo) or np.any(v > hi):
+                raise ctx.fail(f"{where}.{k}", f"expected numbers in [{lo}, {hi}], "
+                                               f"got {v.tolist()}")
+            out[k] = v
+    return out
+
+
 def _check_unit(ctx: _Ctx, unit: dict) -> None:
     for key, value in unit.items():
         if key not in _UNIT_SHAPES:
             raise ctx.fail(f"unit.{key}",
-                           f"unknown field; expected seed or {', '.join(_UNIT_SHAPES)}")
+                           f"unknown field; expected seed, {', '.join(_REALISM_KEYS)} or "
+                           f"{', '.join(_UNIT_SHAPES)}")
         n = _UNIT_SHAPES[key]
         if n == 0:
             ctx.number(unit, key, "unit")

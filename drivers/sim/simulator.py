@@ -14,6 +14,16 @@ Per frame (see docs/readme/simulator.md for the model and its parameters):
 5. Depth: block matching against the factory reference image, converted with the
    firmware's generic calibration (``depth_engine``).
 
+Opt-in realism effects (scene ``unit.speckle``, ``unit.thermal``,
+``unit.intrinsics_error``, material ``subsurface_sigma_m``; all off by default, and then
+the output is bit-identical to the simulator without them): laser speckle multiplies the
+projector light by ``1 − c + c·I`` (``I`` fully developed speckle of the surface point);
+thermal drift renders live frames with a drifted projector pose (the factory reference
+and the exported calibration keep the calibration-time pose); an intrinsics error makes
+the recording and the exported calibration report perturbed intrinsics (rendering uses
+the truth); subsurface scattering blurs the dots on a material by a Gaussian of
+``σ_m · fx / z`` pixels inside that object's pixels.
+
 Noise-free renders are cached per (shot, emitter); every frame draws its own
 noise (seeded by ``seed`` and the frame index) and runs its own block matching.
 """
@@ -27,12 +37,20 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from core.camera import CameraModel
 from core.primitives import Cuboid, Plane, Sphere
 from core.sensor import Calibration, Projector
-from core.transforms import rotvec_to_matrix
+from core.transforms import RigidTransform, rotvec_to_matrix
 from drivers.base import Frame
 from drivers.sim.depth_engine import DepthEngine
-from drivers.sim.optics import albedo_at, blur_sigma_px, defocus, sensor_readout
+from drivers.sim.optics import (
+    albedo_at,
+    blur_sigma_px,
+    defocus,
+    masked_blur,
+    sensor_readout,
+    speckle_intensity,
+)
 from drivers.sim.pattern import DotPattern, dot_pattern
 from drivers.sim.presets import PRESETS, SensorPreset, Unit, sample_unit
 from drivers.sim.raytrace import (
@@ -47,7 +65,7 @@ from drivers.sim.raytrace import (
 )
 from drivers.sim.scene import Material, Scene, SceneObject
 
-__all__ = ["Render", "Simulator", "shape_of", "truth_of"]
+__all__ = ["Render", "Simulator", "perturbed_intrinsics", "shape_of", "thermal_pose", "truth_of"]
 
 DEPTH_UNIT_M = 0.001
 
@@ -98,6 +116,35 @@ def truth_of(obj: SceneObject) -> dict:
             "json": prim.to_json(), **extra}
 
 
+def perturbed_intrinsics(camera: CameraModel, fx_rel: float, cxy_px: float,
+                         seed: int) -> CameraModel:
+    """``camera`` as an imperfect intrinsics calibration reports it: ``fx`` and ``fy`` scaled by
+    ``1 ± fx_rel`` (one sign: focal-length errors of a calibration are common to both axes),
+    ``cx ± cxy_px`` and ``cy ± cxy_px`` (independent signs from ``seed``); distortion kept."""
+    sign = np.random.default_rng([int(seed), 0x1E77]).choice([-1.0, 1.0], 3)
+    scale = 1.0 + sign[0] * fx_rel
+    return CameraModel(camera.width, camera.height, camera.fx * scale, camera.fy * scale,
+                       camera.cx + sign[1] * cxy_px, camera.cy + sign[2] * cxy_px,
+                       camera.distortion)
+
+
+def thermal_pose(center_m: np.ndarray, rotation: np.ndarray, thermal: dict
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The projector pose at ``ΔT = thermal["delta_t_k"]`` from the calibration-time pose.
+
+    ``center_m (3,)`` the projector centre in the camera frame (at ``x = -baseline``),
+    ``rotation (3, 3)`` camera axes → projector axes. The baseline grows by
+    ``baseline_m_per_k · ΔT`` (the centre moves to more negative x), y and z move by
+    ``offset_m_per_k · ΔT``, and the projector turns by ``rotation_deg_per_k · ΔT``
+    (a rotation vector in the camera frame): ``R' = R · exp(ω)``.
+    Returns ``(center' (3,), R' (3, 3))``.
+    """
+    dt = float(thermal["delta_t_k"])
+    shift = np.array([-thermal["baseline_m_per_k"], *np.asarray(thermal["offset_m_per_k"])]) * dt
+    turn = rotvec_to_matrix(np.deg2rad(np.asarray(thermal["rotation_deg_per_k"]) * dt))
+    return np.asarray(center_m, dtype=np.float64) + shift, np.asarray(rotation) @ turn
+
+
 @dataclass(frozen=True)
 class Render:
     """A noise-free render at pixel resolution.
@@ -137,7 +184,20 @@ class Simulator:
         self.seed = int(seed)
         self.preset: SensorPreset = base
         self.unit: Unit = sample_unit(base, scene.unit_seed, scene.unit_overrides)
-        self.camera = self.unit.camera
+        self.realism: dict = dict(scene.realism)
+        err = self.realism.get("intrinsics_error")
+        # the intrinsics the recording reports (rendering always uses self.unit.camera)
+        self.camera = self.unit.camera if err is None else perturbed_intrinsics(
+            self.unit.camera, err["fx_rel"], err["cxy_px"], err["seed"])
+        thermal = self.realism.get("thermal")
+        if thermal is None:
+            self._live_center_m = self.unit.projector_center_m
+            self._live_c2p = self.unit.camera_to_projector
+        else:
+            c, r = thermal_pose(self.unit.projector_center_m, self.unit.projector_rotation,
+                                thermal)
+            self._live_center_m = c
+            self._live_c2p = RigidTransform(r, -r @ c)
         self.pattern: DotPattern = dot_pattern(base, base.projector_f_nominal)
         self.projector = Projector(self.pattern.width, self.pattern.height, self.unit.projector_f,
                                    (self.pattern.width - 1) / 2.0, (self.pattern.height - 1) / 2.0)
@@ -207,10 +267,22 @@ class Simulator:
                  for t in self.truth(index)]
         for t in truth:
             t.pop("json")
-        return {"sim_truth": truth,
-                "sim": {"preset": self.preset.name, "seed": self.seed,
-                        "unit_seed": self.unit.seed, "shot": self.shot_of(index),
-                        "scene": self.scene.name}}
+        sim = {"preset": self.preset.name, "seed": self.seed, "unit_seed": self.unit.seed,
+               "shot": self.shot_of(index), "scene": self.scene.name}
+        if self.realism:
+            sim["realism"] = self.realism_json()
+        return {"sim_truth": truth, "sim": sim}
+
+    def realism_json(self) -> dict:
+        """The realism effects in force (JSON): the scene's parameters, plus the drifted
+        projector pose and the true intrinsics where those effects are on."""
+        out = {k: {f: (v.tolist() if isinstance(v, np.ndarray) else v) for f, v in d.items()}
+               for k, d in self.realism.items()}
+        if "thermal" in out:
+            out["thermal"]["camera_to_projector"] = self._live_c2p.to_dict()
+        if "intrinsics_error" in out:
+            out["intrinsics_error"]["true_camera"] = self.unit.camera.to_dict()
+        return out
 
     def render_arrays(self, index: int, emitter: bool | None = None
                       ) -> tuple[np.ndarray, np.ndarray, Plane | None]:
@@ -255,7 +327,8 @@ class Simulator:
             pattern=np.array(self.pattern.native, dtype=np.float32),
             quality={"source": "simulator ground truth"},
             extra={"sim": {"preset": self.preset.name, "unit_seed": u.seed,
-                           "deviations": u.deviations}},
+                           "deviations": u.deviations}
+                   | ({"realism": self.realism_json()} if self.realism else {})},
         )
 
     # -- rendering ------------------------------------------------------------------------
@@ -265,14 +338,14 @@ class Simulator:
         over the supersampled grid (shared between simulators of the same camera)."""
         if self._rays is None:
             s = self.preset.supersample
-            key = (self.camera, s)
+            key = (self.unit.camera, s)
             rays = _RAYS.get(key)
             if rays is None:
-                h, w = self.camera.height, self.camera.width
+                h, w = self.unit.camera.height, self.unit.camera.width
                 u = (np.arange(w * s) + 0.5) / s - 0.5
                 v = (np.arange(h * s) + 0.5) / s - 0.5
                 uu, vv = np.meshgrid(u, v)
-                rays = self.camera.unproject(np.stack([uu, vv], axis=-1)).reshape(-1, 3)
+                rays = self.unit.camera.unproject(np.stack([uu, vv], axis=-1)).reshape(-1, 3)
                 rays.setflags(write=False)
                 if len(_RAYS) >= _MAX_RAYS:
                     _RAYS.pop(next(iter(_RAYS)))
@@ -298,10 +371,11 @@ class Simulator:
         return self._cache[key]
 
     def _render(self, objects: tuple[SceneObject, ...], emitter: bool, ambient_dn: float,
-                power_dn: float) -> Render:
+                power_dn: float, live: bool = True) -> Render:
+        """``live`` False: the calibration-time projector pose (the factory reference)."""
         p = self.preset
         s = p.supersample
-        h, w = self.camera.height, self.camera.width
+        h, w = self.unit.camera.height, self.unit.camera.width
         rays = self._camera_rays()
         shapes = [shape_of(o) for o in objects]
         textured = [o.material.texture is not None for o in objects]
@@ -323,14 +397,21 @@ class Simulator:
         irradiance = np.full(len(pts), ambient_dn)
         lit = np.zeros(len(pts), dtype=bool)
         if emitter and len(pts):
-            pattern_value, inside = self._pattern_at(pts)
-            c_p = self.unit.projector_center_m
+            c2p = self._live_c2p if live else self.unit.camera_to_projector
+            c_p = self._live_center_m if live else self.unit.projector_center_m
+            pattern_value, inside = self._pattern_at(pts, c2p)
             to_proj = c_p - pts
             r2 = np.einsum("ij,ij->i", to_proj, to_proj)
             cos_i = np.maximum(np.einsum("ij,ij->i", nrm, to_proj) / np.sqrt(r2), 0.0)
             shadow = occluded(shapes, c_p, pts)
             lit = inside & ~shadow & (cos_i > 0)
-            irradiance += np.where(lit, power_dn * pattern_value * cos_i / r2, 0.0)
+            light = power_dn * pattern_value * cos_i / r2
+            speckle = self.realism.get("speckle")
+            if speckle is not None and speckle["contrast"] > 0:
+                c = speckle["contrast"]
+                light *= (1.0 - c) + c * speckle_intensity(pts, speckle["grain_m"],
+                                                           speckle["seed"])
+            irradiance += np.where(lit, light, 0.0)
         signal_ss = np.zeros(len(rays), dtype=np.float32)
         signal_ss[hit] = albedo * irradiance * self._camera_vignetting()[hit]
         signal = cv2.resize(signal_ss.reshape(h * s, w * s), (w, h), interpolation=cv2.INTER_AREA)
@@ -339,13 +420,19 @@ class Simulator:
         inv_z = cv2.resize(inv_z_ss.reshape(h * s, w * s), (w, h), interpolation=cv2.INTER_AREA)
         with np.errstate(divide="ignore"):
             depth_px = np.where(inv_z > 0, 1.0 / inv_z.astype(np.float64), np.inf)
-        sigma = blur_sigma_px(depth_px, p.psf_sigma_px, p.defocus_px_m, p.focus_distance_m)
-        signal = defocus(signal, sigma)
         # labels: the object covering all samples of a pixel
         lab = hits.index.reshape(h, s, w, s)
         first = lab[:, 0, :, 0]
         same = np.all(lab == first[:, None, :, None], axis=(1, 3))
         labels = np.where(same, first, -1).astype(np.int16)
+        for k, o in enumerate(objects):  # subsurface scattering: σ on the surface → pixels
+            sigma_m = o.material.subsurface_sigma_m
+            inside_k = labels == k
+            if sigma_m > 0 and np.any(inside_k):
+                sigma_k = sigma_m * self.unit.camera.fx / np.where(inside_k, depth_px, 1.0)
+                signal = masked_blur(signal, inside_k, sigma_k)
+        sigma = blur_sigma_px(depth_px, p.psf_sigma_px, p.defocus_px_m, p.focus_distance_m)
+        signal = defocus(signal, sigma)
         unlit = np.ones(len(rays), dtype=bool)
         if emitter:
             unlit[np.flatnonzero(hit)[lit]] = False
@@ -356,9 +443,10 @@ class Simulator:
         return Render(signal_dn=signal.astype(np.float32), labels=labels, shadow=shadow_px,
                       depth_m=depth_px)
 
-    def _pattern_at(self, points_c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pattern value (oversampled image, bilinear) at camera-frame points ``(N, 3)``."""
-        c2p = self.unit.camera_to_projector
+    def _pattern_at(self, points_c: np.ndarray, c2p: RigidTransform
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Pattern value (oversampled image, bilinear) at camera-frame points ``(N, 3)``
+        for the projector pose ``c2p`` (camera → projector)."""
         pts_p = rows_times(points_c, c2p.rotation.T) + c2p.translation_m
         pr = self.projector
         z = pts_p[:, 2]
@@ -386,15 +474,16 @@ class Simulator:
     def reference_image(self) -> np.ndarray:
         """The factory reference IR image (float32): a white wall at the unit's TRUE reference pose,
         dark room, averaged exposures (a quarter of the frame noise)."""
+        speckle = self.realism.get("speckle")
         key = (self.preset, self.unit.seed, json.dumps(self.unit.deviations, sort_keys=True),
-               self.projector_power_dn)
+               self.projector_power_dn, json.dumps(speckle, sort_keys=True))
         cached = _REFERENCES.get(key)
         if cached is not None:
             return cached
         wall = SceneObject("factory_wall", "plane",
                            {"normal": self.unit.reference_normal,
                             "distance_m": self.unit.reference_distance_m}, Material(albedo=1.0))
-        rend = self._render((wall,), True, 0.0, self.projector_power_dn)
+        rend = self._render((wall,), True, 0.0, self.projector_power_dn, live=False)
         rng = np.random.default_rng([self.unit.seed, 0xFAC7])
         p = self.preset
         ref = sensor_readout(rend.signal_dn, rng, p.electrons_per_dn, p.read_noise_dn,
