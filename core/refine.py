@@ -118,6 +118,9 @@ PAPER_TOLERANCE = 1e-5
 
 _SIZE_AUTO_MARGIN_PX = 16  # without a mask: the initial silhouette grown by this much
 _LM_TRIES = 6  # damped steps tried per iteration before the level gives up
+_LM_SAME_STEP = 0.02
+"""A damped step within this fraction of the step just rejected is not evaluated (a small
+damping barely changes a Gauss–Newton step: its render would be wasted)."""
 
 
 class RefineError(ValueError):
@@ -726,9 +729,14 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
         g = cur.gradient - w * e * inv_sigma
         d = np.maximum(np.diag(a), 1e-12 * max(float(np.max(np.diag(a))), 1e-30))
         accepted = None
+        rejected = None  # the last step that did not decrease the objective
         for _try in range(_LM_TRIES):
             try:
                 delta = np.linalg.solve(a + lam * np.diag(d), g)
+                if rejected is not None and (np.linalg.norm(delta - rejected)
+                                             <= _LM_SAME_STEP * np.linalg.norm(delta)):
+                    lam *= 4.0  # (nearly) the step just rejected: damp more without a render
+                    continue
                 cand = evaluate(param.step(cur.primitive, delta), cur)
             except (ValueError, np.linalg.LinAlgError, _TooFewPixels):
                 lam *= 10.0
@@ -738,6 +746,7 @@ def _lm(evaluate, start: _Eval, max_iterations: int, history: list[float],
                 accepted = cand
                 lam = max(lam / 3.0, 1e-7)
                 break
+            rejected = delta
             lam *= 4.0
         if accepted is None:
             if refresh is not None and stale:
