@@ -902,13 +902,11 @@ def _floor_ring(calibration: Calibration, box: Cuboid, floor: Plane) -> np.ndarr
     cv2.fillConvexPoly(covered, hull, 1)
     dist = cv2.distanceTransform(1 - covered, cv2.DIST_L2, 3)
     ring = (dist > near) & (dist <= far)
-    ys, xs = np.nonzero(ring)
-    if len(ys) == 0:
+    idx = np.flatnonzero(ring)
+    if len(idx) == 0:
         return ring
-    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-    rays = camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3)
-    seen = trace_rays(calibration, floor, rays, gradient=False).valid.reshape(y1 - y0, x1 - x0)
-    ring[y0:y1, x0:x1] &= seen
+    rays = camera_rays(cam).reshape(-1, 3)[idx]  # the ring's pixels only
+    ring.reshape(-1)[idx] = trace_rays(calibration, floor, rays, gradient=False).valid
     return ring
 
 
