@@ -547,8 +547,25 @@ def _auto_region(calibration: Calibration, primitive: Primitive) -> np.ndarray:
         tr = trace_rays(calibration, primitive, camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3),
                         gradient=False)
         seen[y0:y1, x0:x1] = tr.valid.reshape(y1 - y0, x1 - x0)
-    k = 2 * _SIZE_AUTO_MARGIN_PX + 1
-    return cv2.dilate(seen, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+    return _dilate_disc(seen, (y0, y1, x0, x1), _SIZE_AUTO_MARGIN_PX)
+
+
+def _dilate_disc(image: np.ndarray, rect: tuple[int, int, int, int], radius_px: int) -> np.ndarray:
+    """``(H, W)`` bool: ``image`` (uint8, zero outside ``rect = (y0, y1, x0, x1)``) dilated
+    by a disc of ``radius_px``, computed on ``rect`` grown by the radius only (the same as
+    dilating the whole image: nothing outside reaches further)."""
+    h, w = image.shape
+    y0, y1, x0, x1 = rect
+    out = np.zeros((h, w), dtype=bool)
+    if y1 <= y0 or x1 <= x0:
+        return out
+    y0, x0 = max(0, y0 - radius_px), max(0, x0 - radius_px)
+    y1, x1 = min(h, y1 + radius_px), min(w, x1 + radius_px)
+    k = 2 * radius_px + 1
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    # outside the image the default border value never wins a dilation (as for the full image)
+    out[y0:y1, x0:x1] = cv2.dilate(np.ascontiguousarray(image[y0:y1, x0:x1]), disc) > 0
+    return out
 
 
 # -- the methods -------------------------------------------------------------------------------
@@ -971,8 +988,7 @@ def _change_band(calibration: Calibration, mover: _HiddenFaces, box: Cuboid, rea
     rays = camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3)
     hits = [trace_rays(calibration, b, rays, gradient=False).hit for b in moved]
     change[y0:y1, x0:x1] = (hits[0] != hits[1]).reshape(y1 - y0, x1 - x0)
-    k = 2 * r + 1
-    return cv2.dilate(change, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))) > 0
+    return _dilate_disc(change, (y0, y1, x0, x1), r)
 
 
 def refine(

@@ -248,3 +248,18 @@ def test_a_diverging_refinement_is_an_error_not_a_nan(synthetic_plane, monkeypat
     with pytest.raises(RefineError, match="diverged"):
         refine(ir, cal, truth, method="paper", max_iterations=1)
 
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dilation_on_the_rectangle_equals_the_whole_image_dilation(seed):
+    rng = np.random.default_rng(seed)
+    h, w = 60, 80
+    y0, x0 = rng.integers(0, 40), rng.integers(0, 60)
+    y1, x1 = y0 + rng.integers(1, 20), x0 + rng.integers(1, 20)
+    image = np.zeros((h, w), dtype=np.uint8)
+    image[y0:y1, x0:x1] = rng.random((y1 - y0, x1 - x0)) < 0.2
+    r = int(rng.integers(1, 12))
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    expected = cv2.dilate(image, disc) > 0
+    np.testing.assert_array_equal(refine_mod._dilate_disc(image, (y0, y1, x0, x1), r), expected)
+    assert not refine_mod._dilate_disc(image, (5, 5, 0, w), r).any()  # an empty rectangle
