@@ -1,0 +1,199 @@
+"""What the simulator's opt-in realism effects do to the plane refinement's figures.
+
+    .venv/bin/python benchmarks/realism.py [--quick] [--seed S]
+
+The wall set of ``benchmarks/refine.py`` (white walls at 0.7–1.7 m, tilts of up to
+±15° about x and y, unit seed 7; reproduced here rather than imported, so that this
+benchmark does not move when that one changes) rendered under each realism condition:
+none, every effect alone at a realistic magnitude, and all of them together
+(magnitudes and their sources: docs/readme/simulator.md, "Realism effects (opt-in)").
+For every frame: the least-squares plane of the device depth inside the wall's true
+pixels eroded by 5 px (the paper's baseline; points from the intrinsics the recording
+reports), then ``core.refine.refine(..., method="fast")`` from it with the simulator's
+exported true calibration (which carries the reported intrinsics and the
+calibration-time projector pose). Errors against the simulator's ground truth
+(``core.metrics.plane_errors``).
+
+A true calibration with perturbed intrinsics is not what a user gets: a projector
+calibration made with the same wrong intrinsics absorbs much of the error. The
+``recalibrated`` rows therefore calibrate the unit (``core.calibrate.calibrate``, paper
+§4) from walls of a calibration sequence (10 walls at 0.7–1.7 m, 5 with ``--quick``;
+reference planes at checkerboard accuracy) rendered under the condition's effects except
+thermal drift (the calibration is made at the calibration-time temperature), with the
+intrinsics the recording reports, and refine with that calibration; "none, recalibrated"
+is the calibration's own share. Prints one table; the full set takes about four
+minutes, ``--quick`` about two.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from core.calib_refine import CalibrationShot
+from core.calibrate import CalibrationOptions, calibrate, shot_mask
+from core.cost import erode_mask
+from core.metrics import plane_errors
+from core.primitives import Plane
+from core.refine import refine
+from core.transforms import rotvec_to_matrix
+from drivers.sim import Simulator, parse_scene
+
+UNIT_SEED = 7
+
+# realistic magnitudes (justified in docs/readme/simulator.md)
+SPECKLE = {"contrast": 0.8, "grain_m": 0.0015, "seed": 0}
+THERMAL = {"delta_t_k": 15.0, "baseline_m_per_k": 1.7e-6, "offset_m_per_k": [0.0, 0.0],
+           "rotation_deg_per_k": [0.0, 5e-4, 0.0]}
+INTRINSICS = {"fx_rel": 0.003, "cxy_px": 1.0, "seed": 0}
+SUBSURFACE_M = 0.001
+
+CONDITIONS: dict[str, tuple[dict, float]] = {
+    "none": ({}, 0.0),
+    "speckle": ({"speckle": SPECKLE}, 0.0),
+    "thermal drift": ({"thermal": THERMAL}, 0.0),
+    "intrinsics error": ({"intrinsics_error": INTRINSICS}, 0.0),
+    "subsurface 1 mm": ({}, SUBSURFACE_M),
+    "all": ({"speckle": SPECKLE, "thermal": THERMAL, "intrinsics_error": INTRINSICS},
+            SUBSURFACE_M),
+}
+
+
+# recalibrated rows: (condition whose effects the calibration walls and the evaluation share)
+RECALIBRATED = {"none, recalibrated": "none",
+                "intrinsics error, recalibrated": "intrinsics error",
+                "all, recalibrated": "all"}
+
+
+def wall_shots(n: int, rng_seed: int = 1) -> list[dict]:
+    """``n`` wall poses at 0.7–1.7 m, tilts ±15° (rng seed 1: those of benchmarks/refine.py)."""
+    rng = np.random.default_rng(rng_seed)
+    shots = []
+    for d in np.linspace(0.7, 1.7, n):
+        tilt = np.deg2rad(rng.uniform(-15, 15, 2))
+        n = rotvec_to_matrix([tilt[0], tilt[1], 0.0]) @ np.array([0.0, 0.0, 1.0])
+        shots.append({"object": "wall", "normal": n.tolist(), "distance_m": float(d)})
+    return shots
+
+
+def scene(realism: dict, subsurface_m: float, shots: list[dict]):
+    material = {"albedo": 0.9} | ({"subsurface_sigma_m": subsurface_m} if subsurface_m else {})
+    return parse_scene({
+        "format": "slcapture.scene/1", "name": "walls", "sensor": "astra",
+        "unit": {"seed": UNIT_SEED, **realism},
+        "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": 1.0,
+                     "material": material}],
+        "shots": shots}, "realism walls")
+
+
+def recalibrate(name: str, n_walls: int, seed: int):
+    """The unit calibrated (paper §4) from ``n_walls`` walls under condition ``name``'s
+    effects without thermal drift, with the intrinsics the recording reports."""
+    realism, subsurface_m = CONDITIONS[name]
+    realism = {k: v for k, v in realism.items() if k != "thermal"}
+    sim = Simulator(scene(realism, subsurface_m, wall_shots(n_walls, 11)), seed=seed)
+    shots = []
+    for k in range(n_walls):
+        f = sim.render(2 * k + 1)
+        depth = np.where(f.depth > 0, f.depth * f.depth_unit_m, np.nan)
+        mask = shot_mask(f.ir, f.camera, f.reference_plane, depth)
+        shots.append(CalibrationShot(f.ir, f.reference_plane, mask, name=f"wall {k}"))
+    return calibrate(sim.camera, shots, CalibrationOptions())
+
+
+def run_condition(name: str, quick: bool, seed: int, calibration=None) -> np.ndarray:
+    """Rows ``[distance_m, lsq normal deg, lsq distance mm, refined normal deg, refined mm]``;
+    ``calibration`` None: the simulator's exported true calibration."""
+    realism, subsurface_m = CONDITIONS[name]
+    sim = Simulator(scene(realism, subsurface_m, wall_shots(4 if quick else 11)), seed=seed)
+    cal = sim.true_calibration() if calibration is None else calibration
+    rays = cal.camera.ray_image()  # the reported intrinsics, as a user would have them
+    rows = []
+    for k in range(len(sim.scene.shots)):
+        index = 2 * k + 1  # the emitter-on frame of shot k
+        frame = sim.render(index)
+        truth = sim.truth(index)[0]["primitive"]
+        mask = erode_mask(sim.noise_free(k, True).labels == 0, 5)
+        depth = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
+        lsq = Plane.fit((rays * depth[..., None])[mask & np.isfinite(depth)])
+        refined = refine(frame.ir, cal, lsq, mask, "fast").refined
+        e0, e1 = plane_errors(lsq, truth), plane_errors(refined, truth)
+        rows.append([truth.distance_m, e0.angle_deg, abs(e0.distance_m) * 1000,
+                     e1.angle_deg, abs(e1.distance_m) * 1000])
+    return np.array(rows)
+
+
+def observed_speckle_contrast(distance_m: float = 1.0) -> float:
+    """Pixel-level speckle contrast on the dots of a frontal wall: std / mean of the ratio of
+    the noise-free renders with and without ``SPECKLE`` over the brightest 30 % pixels (what
+    the camera sees after the pixel area, the 2 × 2 supersampling and the lens blur)."""
+    def signal(realism: dict) -> np.ndarray:
+        doc = {"format": "slcapture.scene/1", "sensor": "astra",
+               "unit": {"seed": UNIT_SEED, **realism}, "lighting": {"ambient_dn": 0.0},
+               "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1],
+                            "distance_m": distance_m, "material": {"albedo": 0.9}}]}
+        sim = Simulator(parse_scene(doc, "speckle wall"))
+        return sim.noise_free(None, True).signal_dn.astype(np.float64)
+    off, on = signal({}), signal({"speckle": SPECKLE})
+    sel = off > np.percentile(off, 70)
+    ratio = on[sel] / off[sel]
+    return float(ratio.std() / ratio.mean())
+
+
+def table(results: dict[str, np.ndarray]) -> str:
+    lines = ["| condition | LSQ normal [°] | refined normal [°] (change) | LSQ distance [mm] | "
+             "refined distance [mm] (change) | refined distance, walls ≥ 1.4 m [mm] |",
+             "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        m = r.mean(axis=0)
+        far = r[r[:, 0] >= 1.4, 4].mean()
+        lines.append(f"| {name} | {m[1]:.3f} | {m[3]:.3f} ({(m[3] - m[1]) / m[1] * 100:+.0f} %) "
+                     f"| {m[2]:.2f} | {m[4]:.2f} ({(m[4] - m[2]) / m[2] * 100:+.0f} %) "
+                     f"| {far:.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="4 walls instead of 11")
+    ap.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
+    ap.add_argument("--no-recalibration", action="store_true",
+                    help="only the rows refined with the exported true calibration")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    results = {}
+    for name in CONDITIONS:
+        t = time.perf_counter()
+        results[name] = run_condition(name, args.quick, args.seed)
+        r = results[name].mean(axis=0)
+        print(f"  {name:18s} LSQ {r[1]:.3f}° / {r[2]:.2f} mm → refined {r[3]:.3f}° / "
+              f"{r[4]:.2f} mm ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+    if not args.no_recalibration:
+        for name, base in RECALIBRATED.items():
+            t = time.perf_counter()
+            cal = recalibrate(base, 5 if args.quick else 10, args.seed)
+            results[name] = run_condition(base, args.quick, args.seed, cal)
+            r = results[name].mean(axis=0)
+            print(f"  {name:18s} LSQ {r[1]:.3f}° / {r[2]:.2f} mm → refined {r[3]:.3f}° / "
+                  f"{r[4]:.2f} mm ({time.perf_counter() - t:.0f} s, baseline "
+                  f"{cal.baseline_m * 1000:.2f} mm)", file=sys.stderr)
+    print(table(results))
+    print(f"\nspeckle contrast {SPECKLE['contrast']} at a {SPECKLE['grain_m'] * 1000:g} mm grain "
+          f"→ pixel-level contrast on the dots {observed_speckle_contrast(1.0):.2f} at 1 m, "
+          f"{observed_speckle_contrast(1.7):.2f} at 1.7 m")
+    n = len(next(iter(results.values())))
+    print(f"\n{n} walls × {len(results)} conditions, {time.perf_counter() - t0:.0f} s in all "
+          f"(seed {args.seed}); errors are means against the simulator's ground truth; "
+          "refinement (method fast) with the exported true calibration, or with a "
+          "calibration of the unit (recalibrated rows).")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
