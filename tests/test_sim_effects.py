@@ -8,6 +8,7 @@ ambient light; the crop is the central 240 × 320 pixels.
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,8 @@ from scipy.optimize import minimize_scalar
 
 from drivers.sim import SceneError, Simulator, load_scene, parse_scene
 from drivers.sim.optics import speckle_intensity
+from drivers.storage import load_calibration, load_recording
+from slcapture.cli import main
 
 SCENES = Path(__file__).resolve().parent.parent / "fixtures" / "scenes"
 
@@ -246,3 +249,31 @@ def test_realism_fields_parse_with_defaults():
     assert scene.realism["intrinsics_error"] == {"fx_rel": 0.003, "cxy_px": 1.0, "seed": 0}
     assert scene.objects[0].material.subsurface_sigma_m == 0.001
     assert scene.unit_overrides == {}
+
+
+def test_recording_and_exported_calibration_carry_the_perturbed_intrinsics(tmp_path, capsys):
+    doc = json.loads((SCENES / "white_wall_1.2m.json").read_text())
+    doc["unit"]["intrinsics_error"] = {"fx_rel": 0.002, "cxy_px": 1.5, "seed": 1}
+    doc["unit"]["thermal"] = {"delta_t_k": 10.0}
+    path = tmp_path / "wall.json"
+    path.write_text(json.dumps(doc))
+    rec, cal_dir = tmp_path / "rec", tmp_path / "cal"
+    assert main(["simulate", str(path), "--out", str(rec), "--frames", "1",
+                 "--export-calibration", str(cal_dir)]) == 0
+    capsys.readouterr()
+    true = Simulator(load_scene(SCENES / "white_wall_1.2m.json")).unit.camera
+    recorded = load_recording(rec).camera
+    assert abs(recorded.fx / true.fx - 1.0) == pytest.approx(0.002, abs=1e-9)
+    assert abs(recorded.fy / true.fy - 1.0) == pytest.approx(0.002, abs=1e-9)
+    assert abs(recorded.cx - true.cx) == pytest.approx(1.5, abs=1e-9)
+    assert abs(recorded.cy - true.cy) == pytest.approx(1.5, abs=1e-9)
+    loaded = load_calibration(cal_dir / "calibration.json")
+    assert loaded.camera == recorded
+    frame = load_recording(rec).load_frame(0)
+    realism = frame.extra["sim"]["realism"]
+    assert realism["intrinsics_error"]["true_camera"]["fx"] == pytest.approx(true.fx)
+    # the drifted pose is recorded: the baseline grew by 1.7 µm/K × 10 K (the default drift
+    # rotation, 0.005° here, mixes ≈ 2e-8 m of the other axes into t_x through the unit's R)
+    t_drift = realism["thermal"]["camera_to_projector"]["translation_m"][0]
+    assert t_drift - loaded.camera_to_projector.translation_m[0] == pytest.approx(1.7e-5,
+                                                                                   abs=5e-8)
