@@ -27,6 +27,7 @@ __all__ = [
     "MIN_LOCAL_MEAN",
     "cost_mask",
     "erode_mask",
+    "label_boxes",
     "masked_cost",
     "normalize_local_mean",
     "normalize_local_mean_jacobian",
@@ -86,7 +87,7 @@ def normalize_local_mean(img: np.ndarray, window: int = 11,
 
 
 def normalize_local_mean_labels(img: np.ndarray, labels: np.ndarray,
-                                window: int = 11) -> np.ndarray:
+                                window: int = 11, *, boxes: list | None = None) -> np.ndarray:
     """``img`` normalised by its local mean within each region of ``labels`` separately.
 
     ``labels`` ``(H, W)`` integers, 0 = outside; each pixel with label ``k > 0`` is
@@ -94,6 +95,7 @@ def normalize_local_mean_labels(img: np.ndarray, labels: np.ndarray,
     (``normalize_local_mean(img, window, labels == k)`` on those pixels). Regions of
     different albedo or shading (the faces of a box, the floor around it) then do not
     darken or brighten each other at their borders. Returns float32 ``(H, W)``, 0 at label 0.
+    ``boxes``: ``label_boxes(labels)`` when the caller has it already.
     """
     img = np.asarray(img)
     labels = np.asarray(labels)
@@ -102,7 +104,7 @@ def normalize_local_mean_labels(img: np.ndarray, labels: np.ndarray,
     window = _check_window(window)
     img = img.astype(np.float32, copy=False)
     out = np.zeros(img.shape, dtype=np.float32)
-    for k, box in _label_boxes(labels):
+    for k, box in label_boxes(labels) if boxes is None else boxes:
         # normalize_local_mean(img[box], window, region) on the region's pixels, inlined: the
         # label's bounding box holds all its pixels, so its box sums there are exact
         region = labels[box] == k
@@ -115,7 +117,7 @@ def normalize_local_mean_labels(img: np.ndarray, labels: np.ndarray,
     return out
 
 
-def _label_boxes(labels: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
+def label_boxes(labels: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
     """``(label, bounding slices)`` of every label > 0 present (pixels outside a label's
     bounding box do not enter its box sums: they are outside its mask)."""
     labels = np.asarray(labels)
@@ -128,7 +130,8 @@ def _label_boxes(labels: np.ndarray) -> list[tuple[int, tuple[slice, slice]]]:
 
 
 def normalize_local_mean_labels_jacobian(
-    img: np.ndarray, jac: np.ndarray, labels: np.ndarray, window: int = 11
+    img: np.ndarray, jac: np.ndarray, labels: np.ndarray, window: int = 11, *,
+    boxes: list | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """``normalize_local_mean_labels`` and its Jacobian (the labels held fixed).
 
@@ -142,7 +145,7 @@ def normalize_local_mean_labels_jacobian(
     jac = np.asarray(jac, dtype=np.float32)
     out = np.zeros(img.shape, dtype=np.float32)
     jout = np.zeros(jac.shape, dtype=np.float32)
-    for k, box in _label_boxes(labels):
+    for k, box in label_boxes(labels) if boxes is None else boxes:
         region = labels[box] == k
         o, j = normalize_local_mean_jacobian(img[box], jac[(slice(None), *box)], window, region)
         out[box][region] = o[region]

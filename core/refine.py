@@ -38,12 +38,12 @@ from functools import partial
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from core._memory import keep_freed_memory
 from core.camera import CameraModel
 from core.cost import (
     erode_mask,
+    label_boxes,
     normalize_local_mean,
     normalize_local_mean_jacobian,
     normalize_local_mean_labels,
@@ -227,15 +227,12 @@ def _odd(x: float) -> int:
 
 
 def _label_gains(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
-                 window: int) -> np.ndarray:
+                 window: int, boxes: list) -> np.ndarray:
     """``(H, W)`` float32: per region of ``labels`` (0 = none) the local ratio of the observed
     to the virtual brightness, ``B(I m_k) / B(V m_k)`` over a ``window`` box (1 where
-    undefined)."""
+    undefined); ``boxes`` ``core.cost.label_boxes(labels)``."""
     gains = np.ones(observed.shape, dtype=np.float32)
-    boxes = ndimage.find_objects(labels.astype(np.int32, copy=False))
-    for k, box in enumerate(boxes, start=1):
-        if box is None:
-            continue
+    for k, box in boxes:
         # within the region's bounding box: every pixel of the region is there (exact sums)
         region = labels[box] == k
         m = region.astype(np.float32)
@@ -325,11 +322,11 @@ class _Level:
         if self.image_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.image_sigma)
         region_l = reg > 0.999
-        ys, xs = np.nonzero(region_l)
-        if len(ys) == 0:
+        rows, cols = np.flatnonzero(region_l.any(axis=1)), np.flatnonzero(region_l.any(axis=0))
+        if len(rows) == 0:
             raise _TooFewPixels(0)
-        y0, y1 = int(ys.min()), int(ys.max()) + 1
-        x0, x1 = int(xs.min()), int(xs.max()) + 1
+        y0, y1 = int(rows[0]), int(rows[-1]) + 1
+        x0, x1 = int(cols[0]), int(cols[-1]) + 1
         crop = (slice(y0, y1), slice(x0, x1))
         self.origin = (y0, x0)
         self.observed = np.ascontiguousarray(img[crop], dtype=np.float32)
@@ -353,6 +350,7 @@ class _Level:
                                        calibration.camera_to_projector, pattern)
         # (valid, n, cost weights, normalised observation) of the last evaluation
         self._cache: tuple | None = None
+        self._last_boxes: tuple | None = None
         self.background = None
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
@@ -390,7 +388,8 @@ class _Level:
         if labels is not None:
             labels = self._image(labels, np.int8)
             if self.gain_window and self.image_sigma > 0:
-                vimg = vimg * _label_gains(self._observed_sharp, vimg, labels, self.gain_window)
+                vimg = vimg * _label_gains(self._observed_sharp, vimg, labels, self.gain_window,
+                                           self._boxes(labels))
         if self.image_sigma > 0:
             vimg = cv2.GaussianBlur(vimg, (0, 0), self.image_sigma)
         if labels is not None:
@@ -401,7 +400,14 @@ class _Level:
         """``img`` normalised over ``valid`` (bool), or per region of a label image."""
         if valid.dtype == bool:
             return normalize_local_mean(img, self.window, valid)
-        return normalize_local_mean_labels(img, valid, self.window)
+        return normalize_local_mean_labels(img, valid, self.window, boxes=self._boxes(valid))
+
+    def _boxes(self, labels: np.ndarray) -> list:
+        """``core.cost.label_boxes(labels)``, kept for the label image last asked about (one
+        render's labels serve its gains, its normalisation and the observation's)."""
+        if self._last_boxes is None or self._last_boxes[0] is not labels:
+            self._last_boxes = (labels, label_boxes(labels))
+        return self._last_boxes[1]
 
     def _weights(self, valid: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         if self._cache is not None and np.array_equal(self._cache[0], valid):
@@ -411,8 +417,8 @@ class _Level:
         else:
             # faces only (no silhouette in the analytic Jacobian): each region eroded apart
             cmask = np.zeros(valid.shape, dtype=bool)
-            for k in range(1, int(valid.max()) + 1):
-                cmask |= erode_mask(valid == k, self.erode_px)
+            for k, box in self._boxes(valid):
+                cmask[box] |= erode_mask(valid[box] == k, self.erode_px)
         n = int(np.count_nonzero(cmask))
         if n < self.min_pixels:
             raise _TooFewPixels(n)
@@ -479,7 +485,8 @@ class _Level:
         if valid.dtype == bool:
             v_n, j_n = normalize_local_mean_jacobian(vimg, jac, self.window, valid)
         else:
-            v_n, j_n = normalize_local_mean_labels_jacobian(vimg, jac, valid, self.window)
+            v_n, j_n = normalize_local_mean_labels_jacobian(vimg, jac, valid, self.window,
+                                                            boxes=self._boxes(valid))
         res = ((obs_n - v_n) * w).reshape(-1)
         jw = (j_n * w).reshape(len(jac), -1)
         return _Eval(primitive, _dot(res, res) / n, n, _gram(jw), _matvec(jw, res))
