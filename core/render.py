@@ -518,20 +518,28 @@ def _dt_dtheta(primitive: Plane | Sphere | Cuboid, tr: Trace) -> np.ndarray:
         np.multiply(inv, primitive.radius_m, out=out[3])
         return out
     if isinstance(primitive, Cuboid):
-        # the face hit: g = n·(x − c) − size_k / 2 with n = s R e_k
-        n = tr.normals
+        # the face hit: g = n·(x − c) − size_k / 2 with n = s R e_k; component-wise
+        nrm = tr.normals
         if tr.face is not None:
             k = np.maximum(tr.face, 0) // 2
         else:
-            k = np.argmax(np.abs(np.einsum("ij,jk->ik", n, primitive.rotation)), axis=-1)
-        xc = tr.points_c - primitive.center_m
-        denom = np.einsum("ij,ij->i", n, tr.rays)
+            k = np.argmax(np.abs(np.einsum("ij,jk->ik", nrm, primitive.rotation)), axis=-1)
+        n = [np.ascontiguousarray(nrm[:, j]) for j in range(3)]
+        c = primitive.center_m
+        xc = [r[j] * t - c[j] for j in range(3)]
+        denom = n[0] * r[0] + n[1] * r[1] + n[2] * r[2]
         denom[~valid | (np.abs(denom) < 1e-12)] = 1.0
         inv = 1.0 / denom
-        out = np.zeros((9, len(t)))
-        out[k, np.arange(len(t))] = 0.5 * inv              # ∂g/∂size_k = −1/2
-        out[3:6] = (-np.cross(n, xc) * inv[:, None]).T      # ∂g/∂δω = n × (x − c)
-        out[6:9] = (n * inv[:, None]).T                     # ∂g/∂c = −n
+        out = np.empty((9, len(t)))
+        half = 0.5 * inv
+        for j in range(3):
+            np.multiply(half, k == j, out=out[j])          # ∂g/∂size_k = −1/2
+        for j in range(3):  # ∂g/∂δω = n × (x − c)
+            a1, a2 = (j + 1) % 3, (j + 2) % 3
+            np.multiply(n[a1], xc[a2], out=out[3 + j])
+            out[3 + j] -= n[a2] * xc[a1]
+            out[3 + j] *= -inv
+            np.multiply(n[j], inv, out=out[6 + j])          # ∂g/∂c = −n
         return out
     raise TypeError(f"cannot differentiate a {type(primitive).__name__}")
 
