@@ -351,6 +351,7 @@ class _Level:
         # (valid, n, cost weights, normalised observation) of the last evaluation
         self._cache: tuple | None = None
         self._last_boxes: tuple | None = None
+        self._last_view: tuple | None = None
         self.background = None
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
@@ -431,7 +432,7 @@ class _Level:
         """Cost, and ``JᵀJ``, ``Jᵀr`` from forward differences of ``V'`` (step parameters
         of ``step(primitive, delta)`` moved by ``steps``), all over the pixels valid at
         ``primitive``."""
-        _, valid, vimg = self.render(primitive, False)
+        valid, vimg = self._render_view(primitive)
         n, w, obs_n = self._weights(valid)
         v_n = self._normalize(vimg, valid)
         res = ((obs_n - v_n) * w).reshape(-1)
@@ -450,10 +451,19 @@ class _Level:
     def evaluate_chord(self, primitive: Primitive, jac: np.ndarray) -> _Eval:
         """Cost, and ``JᵀJ``, ``Jᵀr`` with a Jacobian ``J`` kept from an earlier evaluation
         (one render instead of one per parameter)."""
-        _, valid, vimg = self.render(primitive, False)
+        valid, vimg = self._render_view(primitive)
         n, w, obs_n = self._weights(valid)
         res = ((obs_n - self._normalize(vimg, valid)) * w).reshape(-1)
         return _Eval(primitive, _dot(res, res) / n, n, _gram(jac), _matvec(jac, res), jac)
+
+    def _render_view(self, primitive: Primitive) -> tuple[np.ndarray, np.ndarray]:
+        """``(valid or labels, virtual image)`` of ``render(primitive, False)``, kept for the
+        last primitive asked about: a finite-difference refresh starts where the chord step
+        just accepted was rendered."""
+        if self._last_view is None or self._last_view[0] is not primitive:
+            _, valid, vimg = self.render(primitive, False)
+            self._last_view = (primitive, valid, vimg)
+        return self._last_view[1], self._last_view[2]
 
     def _image(self, values: np.ndarray, dtype) -> np.ndarray:
         """Per-ray values ``(N,)`` or ``(P, N)`` → crop images ``(H, W)`` / ``(P, H, W)``."""
