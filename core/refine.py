@@ -352,6 +352,7 @@ class _Level:
         self._cache: tuple | None = None
         self._last_boxes: tuple | None = None
         self._last_view: tuple | None = None
+        self._kept: tuple | None = None  # (primitive, trace, valid, image) of evaluate(keep=True)
         self.background = None
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
@@ -475,12 +476,20 @@ class _Level:
         return out.reshape(lead + self.shape)
 
     def evaluate(self, primitive: Primitive, jacobian: bool,
-                 param: _Parametrisation | None = None) -> _Eval:
+                 param: _Parametrisation | None = None, keep: bool = False) -> _Eval:
         """Cost, and with ``jacobian`` ``JᵀJ`` and ``Jᵀr`` of the analytic Jacobian (in the
-        step parameters of ``param``, default the primitive's own)."""
+        step parameters of ``param``, default the primitive's own). With ``keep`` the render
+        is made with the pattern's gradient and kept, so that asking for the Jacobian at the
+        same primitive next does not render it again (LM candidates, of which the accepted
+        one gets its Jacobian)."""
         if jacobian and self.image_sigma > 0:
             raise ValueError("an image-blurred level has no analytic Jacobian: use evaluate_fd")
-        tr, valid, vimg = self.render(primitive, jacobian)
+        kept = self._kept
+        if jacobian and kept is not None and kept[0] is primitive:
+            tr, valid, vimg = kept[1:]
+        else:
+            tr, valid, vimg = self.render(primitive, jacobian or keep)
+        self._kept = (primitive, tr, valid, vimg) if keep else None
         n, w, obs_n = self._weights(valid)
         if not jacobian:
             v_n = self._normalize(vimg, valid)
@@ -1150,7 +1159,7 @@ def refine(
                 else:
 
                     def evaluate(p, at, lev=lev):
-                        return lev.evaluate(p, jacobian=False)
+                        return lev.evaluate(p, jacobian=False, keep=True)
 
                     def complete(e, lev=lev, lparam=lparam):
                         return lev.evaluate(e.primitive, jacobian=True, param=lparam)
