@@ -206,3 +206,28 @@ def test_floor_refinement_on_the_simulator(simulate):
     assert abs(plane_errors(refined, floor).distance_m) < 0.2 * abs(
         plane_errors(start, floor).distance_m)
     assert erode_mask(R._floor_ring(cal, det.primitive, start), 0).sum() > R._FLOOR_MIN_PIXELS
+
+
+def test_a_kept_candidate_render_gives_the_same_jacobian_as_a_fresh_one():
+    # LM candidates are rendered once with the pattern gradient and kept: the Jacobian asked
+    # for next at the same box must equal one from a fresh render, per face (labels)
+    from core.refine import _Level, _OnFloor
+
+    cal = _calibration()
+    floor, box = _floor_and_box()
+    ir = _observe(cal, floor, box)
+    shift = np.array([0.004, -0.003, 0.002])
+    moved = Cuboid(box.center_m + shift, box.rotation, box.size_m + 0.003)
+    region = np.ones(cal.camera.shape, bool)
+    param = _OnFloor(floor)
+    kept = _Level(cal, ir, region, 1.0, 1.0, 11, 3, 100, per_face=True)
+    fresh = _Level(cal, ir, region, 1.0, 1.0, 11, 3, 100, per_face=True)
+    a = kept.evaluate(moved, jacobian=False, keep=True)
+    b = kept.evaluate(moved, jacobian=True, param=param)
+    c = fresh.evaluate(moved, jacobian=True, param=param)
+    assert b.cost == c.cost and a.cost == pytest.approx(b.cost, rel=1e-5)
+    np.testing.assert_array_equal(b.normal, c.normal)
+    np.testing.assert_array_equal(b.gradient, c.gradient)
+    other = kept.evaluate(box, jacobian=True, param=param)  # not the kept box: rendered anew
+    np.testing.assert_array_equal(other.gradient,
+                                  fresh.evaluate(box, jacobian=True, param=param).gradient)
