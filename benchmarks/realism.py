@@ -21,8 +21,13 @@ calibration made with the same wrong intrinsics absorbs much of the error. The
 reference planes at checkerboard accuracy) rendered under the condition's effects except
 thermal drift (the calibration is made at the calibration-time temperature), with the
 intrinsics the recording reports, and refine with that calibration; "none, recalibrated"
-is the calibration's own share. Prints one table; the full set takes about four
-minutes, ``--quick`` about two.
+is the calibration's own share.
+
+``--boxes`` adds 32.4 × 26.4 × 10 cm boxes on a floor (the first 5 poses of
+``benchmarks/refine.py``, 2 with ``--quick``; the box cardboard-like in the
+subsurface conditions), detected (``core.detect.detect_box``) and refined with the
+detected floor, under none / all / all recalibrated. Prints one table (two with
+``--boxes``); the full set takes about three minutes, 3½ with ``--boxes``.
 """
 
 from __future__ import annotations
@@ -39,7 +44,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from core.calib_refine import CalibrationShot
 from core.calibrate import CalibrationOptions, calibrate, shot_mask
 from core.cost import erode_mask
-from core.metrics import plane_errors
+from core.detect import DetectionError, detect_box
+from core.metrics import cuboid_errors, plane_errors
 from core.primitives import Plane
 from core.refine import refine
 from core.transforms import rotvec_to_matrix
@@ -48,7 +54,7 @@ from drivers.sim import Simulator, parse_scene
 UNIT_SEED = 7
 
 # realistic magnitudes (justified in docs/readme/simulator.md)
-SPECKLE = {"contrast": 0.8, "grain_m": 0.0015, "seed": 0}
+SPECKLE = {"contrast": 0.5, "grain_m": 0.0015, "seed": 0}
 THERMAL = {"delta_t_k": 15.0, "baseline_m_per_k": 1.7e-6, "offset_m_per_k": [0.0, 0.0],
            "rotation_deg_per_k": [0.0, 5e-4, 0.0]}
 INTRINSICS = {"fx_rel": 0.003, "cxy_px": 1.0, "seed": 0}
@@ -129,6 +135,73 @@ def run_condition(name: str, quick: bool, seed: int, calibration=None) -> np.nda
     return np.array(rows)
 
 
+BOX_POSES = [(45, 0.85, 20, (0.0, 0.0)), (45, 0.85, -35, (0.06, -0.05)),
+             (45, 0.85, 60, (-0.08, 0.04)), (45, 0.85, 5, (0.03, 0.08)),
+             (45, 0.85, -70, (-0.04, -0.06))]
+BOX_SIZE_M = np.array([0.324, 0.264, 0.1])
+
+
+def box_scene(pose: tuple, realism: dict, subsurface_m: float):
+    """A box on a floor (pitch [deg], floor distance [m], yaw [deg], shift [m]) as in
+    benchmarks/refine.py; the box gets ``subsurface_m``, the floor stays opaque."""
+    pitch_deg, d, yaw, shift = pose
+    pitch = np.deg2rad(pitch_deg)
+    n = np.array([0.0, np.sin(pitch), np.cos(pitch)])  # floor normal, away from the camera
+    up = -n
+    e1 = np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(up, e1)
+    a = np.deg2rad(yaw)
+    a1 = np.cos(a) * e1 + np.sin(a) * e2
+    a2 = np.cross(up, a1)
+    center = np.array([0.0, 0.0, d / n[2]]) + shift[0] * e1 + shift[1] * e2 \
+        + up * BOX_SIZE_M[2] / 2
+    material = {"albedo": 0.8} | ({"subsurface_sigma_m": subsurface_m} if subsurface_m else {})
+    return parse_scene({
+        "format": "slcapture.scene/1", "name": "box", "sensor": "astra",
+        "unit": {"seed": UNIT_SEED, **realism},
+        "objects": [
+            {"name": "floor", "type": "plane", "normal": n.tolist(), "distance_m": d,
+             "material": {"albedo": 0.55}},
+            {"name": "box", "type": "box", "center_m": center.tolist(),
+             "rotation": np.stack([a1, a2, up], axis=1).tolist(),
+             "size_m": BOX_SIZE_M.tolist(), "material": material}]}, "realism box")
+
+
+def run_boxes(name: str, quick: bool, seed: int, calibration=None) -> np.ndarray:
+    """Rows ``[detected dims mm, detected centre mm, refined dims mm, refined centre mm]``
+    (dims: sum of absolute errors) of the box poses under condition ``name``."""
+    realism, subsurface_m = CONDITIONS[name]
+    rows = []
+    for pose in BOX_POSES[: 2 if quick else len(BOX_POSES)]:
+        sim = Simulator(box_scene(pose, realism, subsurface_m), seed=seed)
+        cal = sim.true_calibration() if calibration is None else calibration
+        frame = sim.render(0)
+        truth = next(t for t in sim.truth(0) if t["kind"] == "cuboid")["primitive"]
+        depth = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
+        try:
+            det = detect_box(depth, cal.camera)
+        except DetectionError as exc:
+            print(f"  box {pose}: detection failed ({exc}); skipped", file=sys.stderr)
+            continue
+        refined = refine(frame.ir, cal, det.primitive, None, "fast",
+                         background=det.extra.get("floor_plane")).refined
+        e0, e1 = cuboid_errors(det.primitive, truth), cuboid_errors(refined, truth)
+        rows.append([e0.dimension_m * 1000, e0.center_m * 1000, e1.dimension_m * 1000,
+                     e1.center_m * 1000])
+    return np.array(rows)
+
+
+def box_table(results: dict[str, np.ndarray]) -> str:
+    lines = ["| condition | n | detected dims [mm] | refined dims [mm] (change) | "
+             "detected centre [mm] | refined centre [mm] (change) |", "|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        m = r.mean(axis=0)
+        lines.append(f"| {name} | {len(r)} | {m[0]:.1f} | {m[2]:.1f} "
+                     f"({(m[2] - m[0]) / m[0] * 100:+.0f} %) | {m[1]:.1f} | {m[3]:.1f} "
+                     f"({(m[3] - m[1]) / m[1] * 100:+.0f} %) |")
+    return "\n".join(lines)
+
+
 def observed_speckle_contrast(distance_m: float = 1.0) -> float:
     """Pixel-level speckle contrast on the dots of a frontal wall: std / mean of the ratio of
     the noise-free renders with and without ``SPECKLE`` over the brightest 30 % pixels (what
@@ -165,6 +238,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
     ap.add_argument("--no-recalibration", action="store_true",
                     help="only the rows refined with the exported true calibration")
+    ap.add_argument("--boxes", action="store_true",
+                    help="also boxes on a floor: none / all / all recalibrated")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     results = {}
@@ -174,16 +249,24 @@ def main(argv: list[str] | None = None) -> int:
         r = results[name].mean(axis=0)
         print(f"  {name:18s} LSQ {r[1]:.3f}° / {r[2]:.2f} mm → refined {r[3]:.3f}° / "
               f"{r[4]:.2f} mm ({time.perf_counter() - t:.0f} s)", file=sys.stderr)
+    cals = {}
     if not args.no_recalibration:
         for name, base in RECALIBRATED.items():
             t = time.perf_counter()
-            cal = recalibrate(base, 5 if args.quick else 10, args.seed)
+            cal = cals[base] = recalibrate(base, 5 if args.quick else 10, args.seed)
             results[name] = run_condition(base, args.quick, args.seed, cal)
             r = results[name].mean(axis=0)
             print(f"  {name:18s} LSQ {r[1]:.3f}° / {r[2]:.2f} mm → refined {r[3]:.3f}° / "
                   f"{r[4]:.2f} mm ({time.perf_counter() - t:.0f} s, baseline "
                   f"{cal.baseline_m * 1000:.2f} mm)", file=sys.stderr)
     print(table(results))
+    if args.boxes:
+        boxes = {}
+        for name in ("none", "all"):
+            boxes[name] = run_boxes(name, args.quick, args.seed)
+        if "all" in cals:
+            boxes["all, recalibrated"] = run_boxes("all", args.quick, args.seed, cals["all"])
+        print("\n" + box_table(boxes))
     print(f"\nspeckle contrast {SPECKLE['contrast']} at a {SPECKLE['grain_m'] * 1000:g} mm grain "
           f"→ pixel-level contrast on the dots {observed_speckle_contrast(1.0):.2f} at 1 m, "
           f"{observed_speckle_contrast(1.7):.2f} at 1.7 m")
