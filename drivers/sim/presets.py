@@ -124,7 +124,8 @@ PRESETS: dict[str, SensorPreset] = {
 class Unit:
     """One physical device: true optics and the factory errors of its depth firmware.
 
-    - ``camera``: the TRUE IR camera intrinsics (what the recording reports).
+    - ``camera``: the TRUE IR camera intrinsics (what the recording reports, unless the
+      scene has ``unit.intrinsics_error``: then ``Simulator.camera`` is reported).
     - ``projector_center_m``: the projector centre in the camera frame.
     - ``projector_rotation``: 3×3, camera axes → projector axes.
     - ``projector_f``: the TRUE projector focal length (pattern pixels).

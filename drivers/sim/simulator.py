@@ -319,7 +319,11 @@ class Simulator:
         return Plane(n, true_plane.distance_m + 0.0005 * rng.normal())
 
     def true_calibration(self) -> Calibration:
-        """The unit's true calibration; the pattern is the native-resolution area average."""
+        """The unit's true calibration; the pattern is the native-resolution area average.
+
+        The camera block is :attr:`camera` — the reported intrinsics, perturbed when the
+        scene has ``unit.intrinsics_error`` — and the projector pose the calibration-time one
+        (without ``unit.thermal``'s drift), as a real calibration of the unit would hold."""
         u = self.unit
         return Calibration(
             camera=self.camera, projector=self.projector,
