@@ -961,10 +961,37 @@ def _refine_floor(ir: np.ndarray, calibration: Calibration, box: Cuboid, floor: 
     if int(np.count_nonzero(ring)) < _FLOOR_MIN_PIXELS:
         return floor
     try:
-        return refine(ir, calibration, floor, ring, "fast", window=window,
-                      erode_px=erode_px, levels=FLOOR_LEVELS).refined
+        return _plane_levels(ir, calibration, floor, ring, FLOOR_LEVELS, window, erode_px)
     except RefineError:
         return floor
+
+
+def _plane_levels(ir: np.ndarray, calibration: Calibration, plane: Plane, region: np.ndarray,
+                  levels: tuple, window: int, erode_px: int) -> Plane:
+    """``refine(ir, calibration, plane, region, "fast", levels=levels, ...).refined`` without
+    the full-resolution reference costs it reports (the floor under a box needs only the
+    plane): the same levels and LM steps, so the same plane. ``ir`` float32 ``(H, W)``,
+    ``levels`` ``(scale, blur σ px, iterations)``. Raises ``RefineError`` when it diverges."""
+    current = plane
+    history: list[float] = []
+    for scale, sigma, max_it in levels:
+        try:
+            lev = _Level(calibration, ir, region, scale, sigma, window, erode_px, MIN_PIXELS)
+
+            def evaluate(p, at, lev=lev):
+                return lev.evaluate(p, jacobian=False, keep=True)
+
+            def complete(e, lev=lev):
+                return lev.evaluate(e.primitive, jacobian=True)
+
+            ev = complete(_Eval(current, 0.0, 0))
+        except _TooFewPixels:
+            continue  # too small at this scale: start finer
+        ev, _, _ = _lm(evaluate, ev, max_it, history, current, complete=complete, rel_tol=1e-4)
+        current = ev.primitive
+    if not np.all(np.isfinite(current.to_params())):
+        raise RefineError("the refinement of the plane diverged")
+    return current
 
 
 def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]]:

@@ -158,8 +158,22 @@ def test_a_floor_that_cannot_be_refined_is_kept(monkeypatch):
     def failing(*args, **kwargs):
         raise RefineError("diverged")
 
-    monkeypatch.setattr(R, "refine", failing)
+    monkeypatch.setattr(R, "_plane_levels", failing)
     assert R._refine_floor(np.ones(cal.camera.shape), cal, box, floor, 11, 3) is floor
+
+
+def test_the_floor_levels_give_the_plane_refine_gives():
+    # the floor skips refine()'s reference costs: its plane must be refine()'s to the bit
+    cal = _calibration()
+    floor, box = _floor_and_box()
+    ir = _observe(cal, floor, box).astype(np.float32)
+    start = Plane(floor.normal, floor.distance_m + 0.004)
+    ring = R._floor_ring(cal, box, start)
+    assert ring.sum() > 2000
+    fast = R._plane_levels(ir, cal, start, ring, R.FLOOR_LEVELS, 11, 3)
+    full = refine(ir, cal, start, ring, "fast", levels=R.FLOOR_LEVELS).refined
+    np.testing.assert_array_equal(fast.to_params(), full.to_params())
+    assert abs(plane_errors(fast, floor).distance_m) < 0.2 * 0.004
 
 
 def test_products_without_blas_equal_matmul():
