@@ -15,25 +15,10 @@ from drivers.base import Camera, DeviceInfo, EndOfStream, StreamError
 SMALL_CAMERA = CameraModel(64, 48, 60.0, 60.0, 31.5, 23.5)
 
 
-class FakeCamera(Camera):
-    """A deterministic camera: IR = sequence-dependent ramp, depth = 1 m; ``limit`` frames."""
+class _InMemoryCamera(Camera):
+    """What the test cameras share: a switchable emitter flag and nothing to open or close."""
 
-    def __init__(self, uri: str = "fake://cam", *, limit: int | None = None,
-                 fail_after: int | None = None, period_s: float = 0.005) -> None:
-        super().__init__(uri)
-        self._emitter = True
-        self._n = 0
-        self._limit = limit
-        self._fail_after = fail_after
-        self._period_s = period_s
-
-    @property
-    def info(self) -> DeviceInfo:
-        return DeviceInfo(uri=self.uri, backend="fake", vendor="Test", model="Fake", serial="0")
-
-    @property
-    def camera_model(self) -> CameraModel:
-        return SMALL_CAMERA
+    _emitter = True
 
     @property
     def emitter(self) -> bool:
@@ -53,6 +38,28 @@ class FakeCamera(Camera):
 
     def _close(self) -> None:
         pass
+
+
+class FakeCamera(_InMemoryCamera):
+    """A deterministic camera: IR = sequence-dependent ramp, depth = 1 m; ``limit`` frames."""
+
+    def __init__(self, uri: str = "fake://cam", *, limit: int | None = None,
+                 fail_after: int | None = None, period_s: float = 0.005) -> None:
+        super().__init__(uri)
+        self._emitter = True
+        self._n = 0
+        self._limit = limit
+        self._fail_after = fail_after
+        self._period_s = period_s
+
+    @property
+    def info(self) -> DeviceInfo:
+        return DeviceInfo(uri=self.uri, backend="fake", vendor="Test", model="Fake", serial="0")
+
+    @property
+    def camera_model(self) -> CameraModel:
+        return SMALL_CAMERA
+
 
     @staticmethod
     def ir_for(n: int, emitter: bool) -> np.ndarray:
@@ -90,7 +97,7 @@ def zip_members(members: dict[str, bytes]) -> bytes:
     return buf.getvalue()
 
 
-class ShotCamera(Camera):
+class ShotCamera(_InMemoryCamera):
     """Serves pre-rendered calibration shots: ``pose`` picks the shot, the emitter its frame."""
 
     def __init__(self, frames) -> None:
@@ -108,24 +115,6 @@ class ShotCamera(Camera):
     def camera_model(self):
         return self._frames[0].camera
 
-    @property
-    def emitter(self) -> bool:
-        return self._emitter
-
-    def set_emitter(self, on: bool) -> None:
-        self._emitter = bool(on)
-
-    def _open(self) -> None:
-        pass
-
-    def _start(self) -> None:
-        pass
-
-    def _stop(self) -> None:
-        pass
-
-    def _close(self) -> None:
-        pass
 
     def _read(self, timeout_s: float):
         time.sleep(0.01)
