@@ -297,7 +297,7 @@ class _Level:
                  scale: float, sigma_px: float, window: int, erode_px: int,
                  min_pixels: int, background: Plane | None = None,
                  image_sigma_px: float = 0.0, per_face: bool = False,
-                 gain_window: int = 0) -> None:
+                 gain_window: int = 0, scene: bool = False, psf_sigma_px: float = 0.0) -> None:
         cam = calibration.camera if scale == 1.0 else calibration.camera.scaled(scale)
         self.camera: CameraModel = cam
         self.scale = scale
@@ -362,7 +362,25 @@ class _Level:
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
-            self.background = (bt.value, bt.valid, bt.points_c, bt.u, bt.v)
+            self.background = (bt.value, bt.valid, bt.points_c, bt.u, bt.v, bt.hit)
+        # the scene cost (``SCENE_COST``): a fixed support, one normalisation over it
+        self.scene = scene
+        self.support = None
+        if scene:
+            if background is None or self.image_sigma <= 0:
+                raise ValueError("a scene level needs a background plane and an image blur")
+            self.per_face = True
+            self.gain_window = gain_window or GAIN_WINDOW
+            # the virtual view is blurred by the camera's PSF on top of the level's blur
+            self.virtual_sigma = float(np.hypot(self.image_sigma, psf_sigma_px * scale))
+            seen = self._image(self.background[5], bool)  # rays that meet the background
+            support = region_c & seen
+            n = int(np.count_nonzero(support))
+            if n < self.min_pixels:
+                raise _TooFewPixels(n)
+            self.support = support
+            self._scene_weights = (n, support.astype(np.float32),
+                                   normalize_local_mean(self.observed, self.window, support))
 
     def _scene(self, primitive) -> tuple[Calibration, Primitive]:
         """The calibration and primitive to render: with a ``_WithFocal``, the level's
@@ -386,8 +404,10 @@ class _Level:
             labels = np.where(valid, 2, 0).astype(np.int8)
             if tr.face is not None:  # a cuboid: 2 + its face id (2 k + outward along +R e_k)
                 np.add(tr.face, 2, out=labels, where=valid, casting="unsafe")
+        if self.scene:
+            return self._render_scene(primitive, tr)
         if self.background is not None:
-            b_value, b_valid, b_points, b_u, b_v = self.background
+            b_value, b_valid, b_points, b_u, b_v, _ = self.background
             seen = b_valid & ~tr.hit
             idx = np.flatnonzero(seen)
             box = _pattern_box(self.calibration, primitive)
@@ -413,8 +433,48 @@ class _Level:
             return tr, labels, vimg
         return tr, self._image(valid, bool), vimg
 
+    def _render_scene(self, primitive: Primitive, tr) -> tuple:
+        """``(trace, labels, virtual image)`` of the scene: the primitive and the background
+        with the primitive's projector shadow, each lit region scaled by its local brightness
+        in the observed image (``_label_gains``), shadow at the observed local brightness of
+        the shadow (no dots), then blurred in image space like the camera (the level's blur
+        and the PSF) — so that a pixel at an edge mixes both sides as the optics do.
+
+        Labels: 0 nothing, 1 the lit background, 2 + face (a sphere: 2) the lit primitive,
+        ``SHADOW_LABEL`` every surface the projector does not light."""
+        b_value, b_valid, b_points, b_u, b_v, b_hit = self.background
+        labels = np.zeros(len(tr.valid), dtype=np.int8)
+        labels[tr.valid] = 2
+        if tr.face is not None:
+            np.add(tr.face, 2, out=labels, where=tr.valid, casting="unsafe")
+        value = np.where(tr.valid, tr.value, 0.0).astype(np.float32)
+        dark = tr.hit & ~tr.valid          # the primitive's own unlit parts
+        behind = b_hit & ~tr.hit           # the background where the primitive is not
+        lit = behind & b_valid
+        idx = np.flatnonzero(lit)
+        box = _pattern_box(self.calibration, primitive)
+        if box is not None:  # only points inside the primitive's pattern box can be shaded
+            u0, u1, v0, v1 = box
+            bu, bv = b_u[idx], b_v[idx]
+            idx = idx[(bu >= u0) & (bu <= u1) & (bv >= v0) & (bv <= v1)]
+        lit[idx[shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)]] = False
+        dark |= behind & ~lit
+        labels[lit] = 1
+        value[lit] = b_value[lit]
+        labels[dark] = SHADOW_LABEL
+        value[dark] = 1.0  # a flat "pattern": its gain is the shadow's observed brightness
+        labels = self._image(labels, np.int8)
+        vimg = self._image(value, np.float32)
+        vimg = vimg * _label_gains(self._observed_sharp, vimg, labels, self.gain_window,
+                                   self._boxes(labels))
+        vimg = cv2.GaussianBlur(vimg, (0, 0), self.virtual_sigma)
+        return tr, labels, vimg
+
     def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
-        """``img`` normalised over ``valid`` (bool), or per region of a label image."""
+        """``img`` normalised over ``valid`` (bool), or per region of a label image (a scene
+        level: over its fixed support, whatever the labels)."""
+        if self.scene:
+            return normalize_local_mean(img, self.window, self.support)
         if valid.dtype == bool:
             return normalize_local_mean(img, self.window, valid)
         return normalize_local_mean_labels(img, valid, self.window, boxes=self._boxes(valid))
@@ -427,6 +487,8 @@ class _Level:
         return self._last_boxes[1]
 
     def _weights(self, valid: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        if self.scene:  # the support is fixed by the data, not by the estimate
+            return self._scene_weights
         if self._cache is not None and np.array_equal(self._cache[0], valid):
             return self._cache[1:]
         if valid.dtype == bool or self.image_sigma > 0:
@@ -756,6 +818,12 @@ class _OnFloor:
                   + 0.5 * delta[2] * self.up)
         return Cuboid(center, rotation, box.size_m + delta[0:3])
 
+    @staticmethod
+    def fd_steps(box: Cuboid, focal_px: float) -> np.ndarray:
+        """Forward-difference steps that move the box's edges by about half a pixel."""
+        h = 0.5 * max(float(box.center_m[2]), 0.1) / focal_px
+        return np.array([h, h, h, h / (0.5 * float(np.max(box.size_m[:2]))), h, h])
+
     def prior_residual(self, box: Cuboid, initial: Cuboid) -> np.ndarray:
         yaw = float(matrix_to_rotvec(box.rotation @ initial.rotation.T) @ self.up)
         dc = box.center_m - initial.center_m
@@ -773,37 +841,7 @@ class _OnFloor:
         return m
 
 
-class _HiddenFaces:
-    """Moves of single side faces of a standing cuboid along their outward normals (the
-    other faces, the height and the yaw stay): step parameter ``i`` moves face
-    ``faces[i] = (axis k, sign ±1)`` by ``δ_i`` (``size_k += δ_i``, the centre by ``δ_i / 2``
-    along ``±R e_k``). For the faces only the silhouette shows."""
-
-    def __init__(self, faces: list[tuple[int, int]]) -> None:
-        self.faces = list(faces)
-        self.sigma = np.full(len(self.faces), 0.01)
-
-    def step(self, box: Cuboid, delta: np.ndarray) -> Cuboid:
-        size = box.size_m.copy()
-        center = box.center_m.copy()
-        for (k, sg), d in zip(self.faces, np.asarray(delta, dtype=np.float64), strict=True):
-            size[k] += d
-            center += 0.5 * sg * d * box.rotation[:, k]
-        return Cuboid(center, box.rotation, size)
-
-    def prior_residual(self, box: Cuboid, initial: Cuboid) -> np.ndarray:
-        out = np.empty(len(self.faces))
-        for i, (k, sg) in enumerate(self.faces):
-            axis = initial.rotation[:, k]
-            moved = sg * (axis @ (box.center_m - initial.center_m))
-            out[i] = moved + 0.5 * (box.size_m[k] - initial.size_m[k])
-        return out / self.sigma
-
-    def fd_steps(self, box: Cuboid, focal_px: float) -> np.ndarray:
-        return np.full(len(self.faces), 0.5 * max(float(box.center_m[2]), 0.1) / focal_px)
-
-
-_Parametrisation = _Free | _OnFloor | _HiddenFaces | _FreeFocal
+_Parametrisation = _Free | _OnFloor | _FreeFocal
 
 
 class _Trace:
@@ -985,16 +1023,15 @@ ON_FLOOR_LEVELS: tuple[tuple[float, float, float, int], ...] = ((1.0, 1.0, 0.0, 
                                                                 (1.0, 1.0, 1.0, 12))
 """A cuboid standing on its ``background`` plane (the floor): ``(scale, pattern blur σ, image
 blur σ, iterations)`` of its two levels — the faces with the analytic Jacobian (the box's
-six on-floor parameters, each face normalised and eroded apart), then the silhouette for
-the side faces the camera barely sees (forward differences over the pixels they change)."""
+six on-floor parameters, each face normalised and eroded apart: pose and height from the
+dots on the faces), then the scene cost over the fixed region (the box, the floor and the
+box's projector shadow rendered and blurred together, forward differences): the edges,
+where the extent is measured, count on both sides."""
 ON_FLOOR_REL_TOL = 3e-3
-HIDDEN_FACE_FRACTION = 2000 / (640 * 480)
-"""A side face seen by fewer pixels than this fraction of the image (2000 px at VGA) is placed
-by the silhouette level."""
-HIDDEN_FACE_REACH_PX = 4.0
-"""The silhouette level of the hidden faces runs over the pixels a move of this much changes."""
 GAIN_WINDOW = 21
-"""Window (px) of the per-region brightness gains of the hidden faces' silhouette level."""
+"""Window (px) of the per-region brightness gains of a scene level's virtual view."""
+SHADOW_LABEL = 8
+"""A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
 _STANDS_ON_ANGLE = np.deg2rad(10.0)
 """A cuboid stands on its background plane when an axis is within this of the plane's normal…"""
 _STANDS_ON_GAP = 0.25
@@ -1096,56 +1133,6 @@ def _plane_levels(ir: np.ndarray, calibration: Calibration, plane: Plane | _With
     if not np.all(np.isfinite(_unwrap(current).to_params())):
         raise RefineError("the refinement of the plane diverged")
     return current
-
-
-def _hidden_faces(calibration: Calibration, box: Cuboid) -> list[tuple[int, int]]:
-    """The side faces ``(axis k, sign)`` of a standing ``box`` (axes 0 and 1) that fewer than
-    ``HIDDEN_FACE_FRACTION`` of the image's pixels see lit: only the silhouette places them."""
-    y0, y1, x0, x1 = _image_rect(calibration.camera, box, 2)
-    if y1 <= y0 or x1 <= x0:
-        return []
-    rays = camera_rays(calibration.camera)[y0:y1, x0:x1].reshape(-1, 3)
-    tr = trace_rays(calibration, box, rays, gradient=False)
-    face = tr.face[tr.valid]
-    k_hit = face // 2
-    positive = face % 2 == 1
-    least = HIDDEN_FACE_FRACTION * calibration.camera.width * calibration.camera.height
-    return [(k, sg) for k in (0, 1) for sg in (-1, 1)
-            if np.count_nonzero((k_hit == k) & (positive == (sg > 0))) < least]
-
-
-def _image_rect(cam: CameraModel, primitive: Sphere | Cuboid, margin_px: int):
-    """``(y0, y1, x0, x1)``: the image rectangle holding the primitive's projection (its
-    bounding corners'), grown by ``margin_px`` and clipped (the whole image when a corner is
-    not in front of the camera)."""
-    corners = _bounding_corners(primitive)
-    if not np.all(corners[:, 2] > 1e-6):
-        return 0, cam.height, 0, cam.width
-    uv = cam.project(corners)
-    x0 = min(max(0, int(np.floor(uv[:, 0].min())) - margin_px), cam.width)
-    y0 = min(max(0, int(np.floor(uv[:, 1].min())) - margin_px), cam.height)
-    x1 = max(min(cam.width, int(np.ceil(uv[:, 0].max())) + margin_px + 1), x0)
-    y1 = max(min(cam.height, int(np.ceil(uv[:, 1].max())) + margin_px + 1), y0)
-    return y0, y1, x0, x1
-
-
-def _change_band(calibration: Calibration, mover: _HiddenFaces, box: Cuboid, reach_px: float,
-                 window: int) -> np.ndarray:
-    """``(H, W)`` bool: the pixels whose view changes when ``mover`` moves its faces of ``box``
-    by up to ``±reach_px`` pixels (at the box's depth), grown by the normalisation window and
-    the blur."""
-    cam = calibration.camera
-    reach_m = reach_px * max(float(box.center_m[2]), 0.1) / cam.fx
-    moved = [mover.step(box, np.full(len(mover.faces), d)) for d in (-reach_m, reach_m)]
-    r = window // 2 + 6
-    y0, y1, x0, x1 = _image_rect(cam, moved[1], r + 1)
-    change = np.zeros(cam.shape, dtype=np.uint8)
-    if y1 <= y0 or x1 <= x0:
-        return change > 0
-    rays = camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3)
-    hits = [trace_rays(calibration, b, rays, gradient=False).hit for b in moved]
-    change[y0:y1, x0:x1] = (hits[0] != hits[1]).reshape(y1 - y0, x1 - x0)
-    return _dilate_disc(change, (y0, y1, x0, x1), r)
 
 
 def refine(
@@ -1285,42 +1272,37 @@ def refine(
             if isinstance(background, _WithFocal):
                 # the focal length found on the floor serves the box, and the final cost
                 projector_f, background = background.f, background.primitive
-                calibration = Calibration(calibration.camera,
-                                          replace(calibration.projector, f=projector_f),
-                                          calibration.camera_to_projector, calibration.pattern,
-                                          calibration.quality, calibration.extra)
+                calibration = replace(calibration,
+                                      projector=replace(calibration.projector, f=projector_f))
                 ref = _Level(calibration, ir, region, 1.0, 0.0, window, erode_px, MIN_PIXELS)
             param = _OnFloor(background)
             current = param.canonical(initial)
             levels = ON_FLOOR_LEVELS if levels_default else levels
         for scale, sigma, image_sigma, max_it in levels:
-            hidden: list[tuple[int, int]] = []
             try:
                 if (scale, sigma, image_sigma) == (1.0, 0.0, 0.0) and background is None:
                     lev = ref
                     ev = start if current is initial else ref.evaluate(current, True)
                 else:
-                    lev_region, lev_background = region, background
+                    lev_background = background
                     on_floor = isinstance(param, _OnFloor)
                     if on_floor and image_sigma == 0:
                         # faces only, each normalised and eroded apart: the floor (fixed, its
                         # own region) adds nothing
                         lev_background = None
-                    elif on_floor:
-                        hidden = _hidden_faces(calibration, current)
-                        if not hidden:
-                            continue
-                        lev_region = region & _change_band(calibration, _HiddenFaces(hidden),
-                                                           current, HIDDEN_FACE_REACH_PX, window)
-                    lev = _Level(calibration, ir, lev_region, scale, sigma, window, erode_px,
+                    # a box on its floor with an image blur: the scene cost over the fixed
+                    # region (edges and silhouette count, on both sides). Spheres and free
+                    # cuboids keep the silhouette cost of the valid pixels: on spheres the
+                    # scene cost was not yet better (README, refiner's known gaps)
+                    scene = on_floor and image_sigma > 0
+                    lev = _Level(calibration, ir, region, scale, sigma, window, erode_px,
                                  MIN_PIXELS, lev_background, image_sigma,
                                  per_face=on_floor,
-                                 gain_window=GAIN_WINDOW if on_floor else 0)
+                                 gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
+                                 psf_sigma_px=calibration.psf_sigma_px)
                     ev = None
                 refresh = complete = None
                 lparam = param
-                if hidden:
-                    lparam = _HiddenFaces(hidden)
                 if image_sigma > 0:
                     prm = _Free(current.kind) if lparam is None else lparam
                     refresh = partial(lev.evaluate_fd, steps=prm.fd_steps(current, lev.camera.fx),

@@ -91,8 +91,14 @@ class Calibration:
     pattern: np.ndarray
     quality: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    psf_sigma_px: float = 0.0
+    """The camera blur the pattern does not hold (Gaussian σ, camera pixels): what a virtual
+    view rendered from ``pattern`` must be blurred by in image space to look like the camera's
+    image (estimated by the calibration from its planes; 0: not modelled)."""
 
     def __post_init__(self) -> None:
+        if not (np.isfinite(self.psf_sigma_px) and 0.0 <= self.psf_sigma_px <= 10.0):
+            raise ValueError(f"psf_sigma_px must be in [0, 10] px, got {self.psf_sigma_px}")
         pattern = np.asarray(self.pattern, dtype=np.float32)
         if pattern.shape != (self.projector.height, self.projector.width):
             raise ValueError(
