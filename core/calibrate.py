@@ -359,10 +359,65 @@ def calibrate(
             for key in ("fd_least_squares", "fd_refined"):
                 for f in ("fd_mm", "fd_p99_mm"):
                     quality[f"{key}_mean_{f}"] = float(np.mean([w[key][f] for w in measured]))
+    psf = estimate_psf(cal, shots, opts.window, opts.erode_px)
+    quality["psf_sigma_px"] = psf
     quality["elapsed_s"] = time.monotonic() - t0
     return Calibration(
-        cal.camera, cal.projector, cal.camera_to_projector, cal.pattern, quality=quality
+        cal.camera, cal.projector, cal.camera_to_projector, cal.pattern, quality=quality,
+        psf_sigma_px=psf,
     )
+
+
+PSF_SIGMAS_PX = tuple(np.round(np.arange(0.0, 1.55, 0.1), 2))
+"""The Gaussian blurs (camera pixels) ``estimate_psf`` tries."""
+PSF_MAX_SHOTS = 6
+
+
+def estimate_psf(cal: Calibration, shots: Sequence[CalibrationShot], window: int = 11,
+                 erode_px: int = 3, sigmas_px: Sequence[float] = PSF_SIGMAS_PX) -> float:
+    """The camera blur the calibration's pattern does not hold: the Gaussian σ (camera
+    pixels) by which the planes' virtual views (``core.render.render_virtual_view`` at the
+    shots' planes) must be blurred in image space to match the shots' images best (the
+    summed normalised squared difference of eq. 4 over the lit masks, eroded by the blur's
+    reach; the grid's minimum refined by a parabola through its neighbours).
+
+    The pattern of eq. 5 is made from the images, so it already holds the blur the camera
+    adds on a surface at the calibration distances: the σ found here is what remains (about
+    0 for a pattern reconstructed from sharp shots; the PSF itself for a pattern that came
+    from elsewhere, such as a simulator's true one). The refiner's scene levels blur their
+    virtual views by it (``Calibration.psf_sigma_px``). Uses up to ``PSF_MAX_SHOTS`` shots,
+    spread over the sequence."""
+    from core.cost import normalize_local_mean
+    from core.render import render_virtual_view
+
+    picked = list(shots)[:: max(1, len(shots) // PSF_MAX_SHOTS)][:PSF_MAX_SHOTS]
+    sigmas = np.asarray(sigmas_px, dtype=np.float64)
+    costs = np.zeros(len(sigmas))
+    reach = int(np.ceil(3 * sigmas.max()))
+    for shot in picked:
+        virtual, valid = render_virtual_view(cal, shot.plane)
+        lit = valid if shot.mask is None else valid & (np.asarray(shot.mask) != 0)
+        m = erode_mask(lit, erode_px + reach)
+        if np.count_nonzero(m) < 1000:
+            continue
+        image = np.asarray(shot.image, dtype=np.float32)
+        obs = normalize_local_mean(image, window, m)[m]
+        v0 = np.where(valid, virtual, 0.0).astype(np.float32)
+        for i, s in enumerate(sigmas):
+            vb = cv2.GaussianBlur(v0, (0, 0), s) if s > 0 else v0
+            r = obs - normalize_local_mean(vb, window, m)[m]
+            costs[i] += float(r @ r) / len(r)
+    if not np.any(costs):
+        return 0.0
+    k = int(np.argmin(costs))
+    if 0 < k < len(sigmas) - 1:  # the parabola's vertex through the minimum and its neighbours
+        c0, c1, c2 = costs[k - 1:k + 2]
+        denom = c0 - 2 * c1 + c2
+        if denom > 0:
+            step = sigmas[k + 1] - sigmas[k]
+            return float(np.clip(sigmas[k] + 0.5 * step * (c0 - c2) / denom,
+                                 sigmas[k - 1], sigmas[k + 1]))
+    return float(sigmas[k])
 
 
 def _fd_dict(points: np.ndarray, plane: Plane) -> dict:

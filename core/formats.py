@@ -65,6 +65,7 @@ _RECORDING_KEYS = ("format", "device", "camera", "depth_unit_m", "frames")
 _FRAME_KEYS = ("index", "timestamp_s", "ir", "depth", "emitter", "reference_plane")
 _CALIBRATION_KEYS = (
     "format", "camera", "projector", "camera_to_projector", "pattern", "quality", "pattern_scale",
+    "camera_psf",
 )
 _CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "distortion")
 
@@ -386,8 +387,19 @@ def calibration_from_dict(d: Any, pattern: np.ndarray,
                     f"the pattern image is {got} but the projector is {pw}x{ph}")
     quality = _object(d.get("quality", {}), source, "quality")
     extra = {k: v for k, v in d.items() if k not in _CALIBRATION_KEYS}
+    psf = 0.0  # absent (files before it existed): no camera blur modelled
+    if "camera_psf" in d:
+        pd = _object(d["camera_psf"], source, "camera_psf")
+        model = _require(pd, "model", source, "camera_psf")
+        if model != "gaussian":
+            raise _fail(source, "camera_psf.model", f"expected \"gaussian\", got {model!r}")
+        psf = _number(_require(pd, "sigma_px", source, "camera_psf"), source,
+                      "camera_psf.sigma_px")
+        if not 0.0 <= psf <= 10.0:
+            raise _fail(source, "camera_psf.sigma_px",
+                        f"expected a blur of 0 to 10 camera pixels, got {psf}")
     return Calibration(camera, projector, transform, pattern.astype(np.float32),
-                       dict(quality), extra)
+                       dict(quality), extra, psf)
 
 
 def calibration_to_dict(cal: Calibration, pattern_name: str = "pattern.png",
@@ -403,6 +415,8 @@ def calibration_to_dict(cal: Calibration, pattern_name: str = "pattern.png",
     }
     if pattern_scale is not None:
         out["pattern_scale"] = float(pattern_scale)
+    if cal.psf_sigma_px > 0:
+        out["camera_psf"] = {"model": "gaussian", "sigma_px": float(cal.psf_sigma_px)}
     out["quality"] = jsonable(cal.quality)
     for k, v in cal.extra.items():
         if k not in _CALIBRATION_KEYS:

@@ -222,6 +222,19 @@ def test_calibration_round_trip():
     assert back.extra == {"note": "kept"}  # pattern_scale is consumed, not carried as extra
 
 
+def test_calibration_camera_psf_round_trip_and_old_files():
+    from dataclasses import replace
+
+    cal = calibration()
+    d = calibration_to_dict(cal)
+    assert "camera_psf" not in d  # 0: not modelled, written as before
+    assert calibration_from_dict(d, cal.pattern, "c.json").psf_sigma_px == 0.0
+    d = json.loads(json.dumps(calibration_to_dict(replace(cal, psf_sigma_px=0.62))))
+    assert d["camera_psf"] == {"model": "gaussian", "sigma_px": 0.62}
+    back = calibration_from_dict(d, cal.pattern, "c.json")
+    assert back.psf_sigma_px == 0.62 and "camera_psf" not in back.extra
+
+
 def test_calibration_default_scale():
     d = calibration_to_dict(calibration())
     assert "pattern_scale" not in d
@@ -250,6 +263,12 @@ def test_calibration_default_scale():
         (lambda d: d.update(pattern_scale=-1), "pattern_scale", "positive"),
         (lambda d: d.update(quality=[1]), "quality", "expected an object"),
         (lambda d: d.pop("camera"), "camera", "missing"),
+        (lambda d: d.update(camera_psf={"model": "disc", "sigma_px": 1}), "camera_psf.model",
+         "gaussian"),
+        (lambda d: d.update(camera_psf={"model": "gaussian"}), "camera_psf.sigma_px", "missing"),
+        (lambda d: d.update(camera_psf={"model": "gaussian", "sigma_px": 11}),
+         "camera_psf.sigma_px", "0 to 10"),
+        (lambda d: d.update(camera_psf=[0.6]), "camera_psf", "expected an object"),
     ],
 )
 def test_calibration_errors_name_file_and_field(mutate, field, what):

@@ -1,0 +1,93 @@
+"""The scene cost of a box on its floor, and the camera PSF a calibration estimates.
+
+A dimensioning station looks down at a box on the floor. The box's length and width are
+measured at its edges, so the cost must compare a fixed set of pixels (not the current
+estimate's eroded silhouette, which a shrinking box leaves behind) and model both sides of
+every edge. Checked on the simulator (an independent forward model): the truth stays where
+it is, and a box started 10 mm short in length and width is pulled out to the truth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from core.calib_refine import CalibrationShot
+from core.calibrate import estimate_psf
+from core.metrics import cuboid_errors
+from core.primitives import Cuboid
+from core.refine import refine
+from drivers.sim import Simulator, parse_scene
+
+
+def _station_scene(floor_m: float = 1.5, tilt_deg: float = 5.0, yaw_deg: float = 20.0,
+                   size=(0.324, 0.264, 0.1)) -> dict:
+    t = np.deg2rad(tilt_deg)
+    n = np.array([0.0, np.sin(t), np.cos(t)])  # the floor's normal, away from the camera
+    up = -n
+    e1 = np.array([1.0, 0.0, 0.0])
+    e2 = np.cross(up, e1)
+    a = np.deg2rad(yaw_deg)
+    a1 = np.cos(a) * e1 + np.sin(a) * e2
+    foot = np.array([0.0, 0.0, floor_m / n[2]]) + 0.02 * e1 - 0.03 * e2
+    return {"format": "slcapture.scene/1", "name": "station", "sensor": "astra",
+            "unit": {"seed": 7},
+            "objects": [
+                {"name": "floor", "type": "plane", "normal": n.tolist(), "distance_m": floor_m,
+                 "material": {"albedo": 0.55}},
+                {"name": "box", "type": "box", "center_m": (foot + up * size[2] / 2).tolist(),
+                 "rotation": np.stack([a1, np.cross(up, a1), up], axis=1).tolist(),
+                 "size_m": list(size), "material": {"albedo": 0.8}}]}
+
+
+@pytest.fixture(scope="module")
+def station():
+    sim = Simulator(parse_scene(_station_scene(), "station"), seed=0)
+    frame = sim.render(0)
+    truth = {t["kind"]: t["primitive"] for t in sim.truth(0)}
+    return sim, frame, truth["cuboid"], truth["plane"]
+
+
+def _worst_dimension_mm(box: Cuboid, truth: Cuboid) -> float:
+    return 1e3 * float(np.max(cuboid_errors(box, truth).dims_m))
+
+
+@pytest.mark.parametrize("psf_sigma_px", [0.0, 0.6])
+def test_the_true_box_is_a_fixed_point(station, psf_sigma_px):
+    sim, frame, truth, floor = station
+    cal = replace(sim.true_calibration(), psf_sigma_px=psf_sigma_px)
+    r = refine(frame.ir, cal, truth, background=floor)
+    # measured: 0.4 / 0.3 mm (the frame's noise and the models' differences)
+    assert _worst_dimension_mm(r.refined, truth) < 1.0
+    assert cuboid_errors(r.refined, truth).center_m < 1.0e-3
+
+
+def test_a_box_started_short_is_pulled_out_to_its_edges(station):
+    # the old cost (the estimate's own eroded faces) stopped such a start 6.6 and 3.0 mm
+    # short, at a cost below the truth's; the scene cost sees the edges
+    sim, frame, truth, floor = station
+    cal = replace(sim.true_calibration(), psf_sigma_px=0.6)
+    short = Cuboid(truth.center_m, truth.rotation, truth.size_m - np.array([0.010, 0.010, 0.0]))
+    r = refine(frame.ir, cal, short, background=floor)
+    assert _worst_dimension_mm(short, truth) == pytest.approx(10.0, abs=1e-6)
+    assert _worst_dimension_mm(r.refined, truth) < 1.5  # measured 0.5 mm
+    long = Cuboid(truth.center_m, truth.rotation, truth.size_m + np.array([0.008, 0.008, 0.0]))
+    assert _worst_dimension_mm(refine(frame.ir, cal, long, background=floor).refined,
+                               truth) < 1.5
+
+
+@pytest.mark.parametrize("psf", [0.6, 0.9])
+def test_the_psf_a_calibration_estimates_is_the_cameras(psf):
+    # the simulator's true pattern is sharp: what its views lack is the camera's blur (its
+    # Gaussian PSF, a little defocus at 1.5 m: none, the focus distance)
+    doc = {"format": "slcapture.scene/1", "name": "wall", "sensor": "astra",
+           "unit": {"seed": 7},
+           "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1],
+                        "distance_m": 1.5, "material": {"albedo": 0.8}}]}
+    sim = Simulator(parse_scene(doc, "wall"), seed=0)
+    sim.preset = replace(sim.preset, psf_sigma_px=psf)
+    cal, frame = sim.true_calibration(), sim.render(0)
+    shot = CalibrationShot(frame.ir, sim.truth(0)[0]["primitive"], None, "wall")
+    assert estimate_psf(cal, [shot]) == pytest.approx(psf, abs=0.1)  # measured 0.61, 0.96
