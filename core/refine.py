@@ -250,6 +250,48 @@ def _label_gains(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
     return gains
 
 
+def _label_gain_fields(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
+                       window: int, boxes: list) -> list:
+    """``_label_gains`` as fields that other label images can use: per region ``k`` of
+    ``labels`` ``(k, slices, field, fallback)``, the gain ``B(I m_k) / B(V m_k)`` on the
+    region's bounding box grown by the window's reach (0 where no pixel of the region is
+    near) and the region's median gain for pixels beyond."""
+    h, w = labels.shape
+    r = window // 2
+    out = []
+    for k, (ys, xs) in boxes:
+        y0, y1 = max(0, ys.start - r), min(h, ys.stop + r)
+        x0, x1 = max(0, xs.start - r), min(w, xs.stop + r)
+        box = (slice(y0, y1), slice(x0, x1))
+        region = labels[box] == k
+        m = region.astype(np.float32)
+        num = cv2.boxFilter(observed[box] * m, -1, (window, window), normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(virtual[box] * m, -1, (window, window), normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)
+        ok = den > 1e-6
+        field = np.zeros(den.shape, dtype=np.float32)
+        np.divide(num, den, out=field, where=ok)
+        inside = field[region & ok]
+        out.append((k, box, field, float(np.median(inside)) if inside.size else 1.0))
+    return out
+
+
+def _apply_gain_fields(labels: np.ndarray, fields: list) -> np.ndarray:
+    """``(H, W)`` float32 gains of ``labels`` from ``_label_gain_fields`` (1 for a label
+    that has no field)."""
+    gains = np.ones(labels.shape, dtype=np.float32)
+    for k, box, gain, fallback in fields:
+        sel = labels == k
+        if not sel.any():
+            continue
+        gains[sel] = fallback
+        sub = sel[box]
+        g = gain[sub]
+        gains[box][sub] = np.where(g > 0, g, fallback)
+    return gains
+
+
 def _bounding_corners(primitive: Sphere | Cuboid) -> np.ndarray:
     """``(8, 3)`` corners of a box holding the primitive (camera frame): a cuboid's own, a
     sphere's axis-aligned cube."""
@@ -366,6 +408,8 @@ class _Level:
         # the scene cost (``SCENE_COST``): a fixed support, one normalisation over it
         self.scene = scene
         self.support = None
+        self._frozen_gains = None  # per-region gain fields held during a Jacobian
+        self._scene_raw = None     # (primitive, labels, ungained view) of the last scene render
         if scene:
             if background is None or self.image_sigma <= 0:
                 raise ValueError("a scene level needs a background plane and an image blur")
@@ -464,10 +508,14 @@ class _Level:
         labels[dark] = SHADOW_LABEL
         value[dark] = 1.0  # a flat "pattern": its gain is the shadow's observed brightness
         labels = self._image(labels, np.int8)
-        vimg = self._image(value, np.float32)
-        vimg = vimg * _label_gains(self._observed_sharp, vimg, labels, self.gain_window,
-                                   self._boxes(labels))
-        vimg = cv2.GaussianBlur(vimg, (0, 0), self.virtual_sigma)
+        raw = self._image(value, np.float32)
+        if self._frozen_gains is not None:
+            gains = _apply_gain_fields(labels, self._frozen_gains)
+        else:
+            gains = _label_gains(self._observed_sharp, raw, labels, self.gain_window,
+                                 self._boxes(labels))
+            self._scene_raw = (primitive, labels, raw)
+        vimg = cv2.GaussianBlur(raw * gains, (0, 0), self.virtual_sigma)
         return tr, labels, vimg
 
     def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -515,15 +563,27 @@ class _Level:
         v_n = self._normalize(vimg, valid)
         res = ((obs_n - v_n) * w).reshape(-1)
         jac = np.zeros((len(steps), res.size), dtype=np.float32)
-        for k, h in enumerate(steps):
-            e = np.zeros(len(steps))
-            e[k] = h
-            try:
-                moved = step(primitive, e)
-            except ValueError:
-                continue
-            _, _, vk = self.render(moved, False)
-            jac[k] = ((self._normalize(vk, valid) - v_n) * w).reshape(-1) / h
+        if self.scene:
+            # the moved views take the brightness of each region at ``primitive`` (the
+            # gains are nuisance parameters, held while the Jacobian is taken)
+            if self._scene_raw is None or self._scene_raw[0] is not _unwrap(primitive):
+                self._last_view = None
+                valid, vimg = self._render_view(primitive)
+            _, labels, raw = self._scene_raw
+            self._frozen_gains = _label_gain_fields(self._observed_sharp, raw, labels,
+                                                    self.gain_window, self._boxes(labels))
+        try:
+            for k, h in enumerate(steps):
+                e = np.zeros(len(steps))
+                e[k] = h
+                try:
+                    moved = step(primitive, e)
+                except ValueError:
+                    continue
+                _, _, vk = self.render(moved, False)
+                jac[k] = ((self._normalize(vk, valid) - v_n) * w).reshape(-1) / h
+        finally:
+            self._frozen_gains = None
         return _Eval(primitive, _dot(res, res) / n, n, _gram(jac), _matvec(jac, res), jac)
 
     def evaluate_chord(self, primitive: Primitive, jac: np.ndarray) -> _Eval:
@@ -654,6 +714,47 @@ def _auto_region(calibration: Calibration, primitive: Primitive) -> np.ndarray:
                         gradient=False)
         seen[y0:y1, x0:x1] = tr.valid.reshape(y1 - y0, x1 - x0)
     return _dilate_disc(seen, (y0, y1, x0, x1), _SIZE_AUTO_MARGIN_PX)
+
+
+def _edge_band(calibration: Calibration, primitive: Sphere | Cuboid, width_px: int
+               ) -> np.ndarray:
+    """``(H, W)`` bool: the pixels within ``width_px`` of the border of ``primitive``'s
+    silhouette (its hit pixels), inside and outside."""
+    cam = calibration.camera
+    y0, y1, x0, x1 = _image_rect(cam, primitive, width_px + 2)
+    band = np.zeros(cam.shape, dtype=bool)
+    if y1 <= y0 or x1 <= x0:
+        return band
+    rays = camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3)
+    hit = trace_rays(calibration, primitive, rays, gradient=False).hit.reshape(y1 - y0, x1 - x0)
+    k = 2 * width_px + 1
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    sil = np.zeros((y1 - y0 + 2 * k, x1 - x0 + 2 * k), dtype=np.uint8)
+    sil[k:-k, k:-k] = hit
+    grown = cv2.dilate(sil, disc)
+    shrunk = cv2.erode(sil, disc, borderValue=0)
+    ring = (grown > 0) & ~(shrunk > 0)
+    # back into the image (the padding holds the part outside the rectangle: none is hit)
+    ys, xs = np.nonzero(ring)
+    ys, xs = ys - k + y0, xs - k + x0
+    keep = (ys >= 0) & (ys < cam.height) & (xs >= 0) & (xs < cam.width)
+    band[ys[keep], xs[keep]] = True
+    return band
+
+
+def _image_rect(cam: CameraModel, primitive: Sphere | Cuboid, margin_px: int):
+    """``(y0, y1, x0, x1)``: the image rectangle holding the primitive's projection (its
+    bounding corners'), grown by ``margin_px`` and clipped (the whole image when a corner is
+    not in front of the camera)."""
+    corners = _bounding_corners(primitive)
+    if not np.all(corners[:, 2] > 1e-6):
+        return 0, cam.height, 0, cam.width
+    uv = cam.project(corners)
+    x0 = min(max(0, int(np.floor(uv[:, 0].min())) - margin_px), cam.width)
+    y0 = min(max(0, int(np.floor(uv[:, 1].min())) - margin_px), cam.height)
+    x1 = max(min(cam.width, int(np.ceil(uv[:, 0].max())) + margin_px + 1), x0)
+    y1 = max(min(cam.height, int(np.ceil(uv[:, 1].max())) + margin_px + 1), y0)
+    return y0, y1, x0, x1
 
 
 def _dilate_disc(image: np.ndarray, rect: tuple[int, int, int, int], radius_px: int) -> np.ndarray:
@@ -841,7 +942,34 @@ class _OnFloor:
         return m
 
 
-_Parametrisation = _Free | _OnFloor | _FreeFocal
+class _Footprint:
+    """A standing box's footprint on its floor: ``_OnFloor``'s step parameters without the
+    height (``(δl, δw, δψ, δa, δb)``). A scene level moves the edges; the height stays where
+    the faces' dots put it (on an oblique box the scene cost traded it against the side
+    faces' shading: 0.1 → 2.1 mm on the fixture box)."""
+
+    _KEEP = np.array([0, 1, 3, 4, 5])
+
+    def __init__(self, on_floor: _OnFloor) -> None:
+        self.on_floor = on_floor
+        self.sigma = on_floor.sigma[self._KEEP]
+
+    def _full(self, delta: np.ndarray) -> np.ndarray:
+        full = np.zeros(6)
+        full[self._KEEP] = delta
+        return full
+
+    def step(self, box: Cuboid, delta: np.ndarray) -> Cuboid:
+        return self.on_floor.step(box, self._full(np.asarray(delta, dtype=np.float64)))
+
+    def prior_residual(self, box: Cuboid, initial: Cuboid) -> np.ndarray:
+        return self.on_floor.prior_residual(box, initial)[self._KEEP]
+
+    def fd_steps(self, box: Cuboid, focal_px: float) -> np.ndarray:
+        return self.on_floor.fd_steps(box, focal_px)[self._KEEP]
+
+
+_Parametrisation = _Free | _OnFloor | _FreeFocal | _Footprint
 
 
 class _Trace:
@@ -1020,17 +1148,33 @@ def reference_cost(ir: np.ndarray, calibration: Calibration, primitive: Primitiv
 
 
 ON_FLOOR_LEVELS: tuple[tuple[float, float, float, int], ...] = ((1.0, 1.0, 0.0, 8),
-                                                                (1.0, 1.0, 1.0, 12))
+                                                                (1.0, 1.0, 1.0, 8),
+                                                                (1.0, 0.5, 0.5, 12))
 """A cuboid standing on its ``background`` plane (the floor): ``(scale, pattern blur σ, image
-blur σ, iterations)`` of its two levels — the faces with the analytic Jacobian (the box's
-six on-floor parameters, each face normalised and eroded apart: pose and height from the
-dots on the faces), then the scene cost over the fixed region (the box, the floor and the
-box's projector shadow rendered and blurred together, forward differences): the edges,
-where the extent is measured, count on both sides."""
+blur σ, iterations)`` of its levels — the faces with the analytic Jacobian (the box's six
+on-floor parameters, each face normalised and eroded apart: pose and height from the dots on
+the faces), then the scene cost (the box, the floor and the box's projector shadow rendered
+and blurred together over a fixed band around the box's edges, forward differences): the
+edges, where the extent is measured, count on both sides. The scene cost runs wide (1 px on
+both images), then sharp (0.5 px; the PSF on top in the virtual view): with 1 px the dots
+near an edge are blurred away and the cost's minimum along a box's length lay 3 mm short of
+the truth, its depth a quarter of that at 0.5 px (an overhead 32.4 cm box, simulator); the
+sharp level alone has a narrow basin when the calibration carries no PSF (a self-rendered
+box stopped 7 mm long)."""
 ON_FLOOR_REL_TOL = 3e-3
+SCENE_REL_TOL = 3e-4
+"""A scene level stops when an accepted step lowers its cost by less than this (relative):
+its cost is mostly the frame's noise, so an edge still moving 0.3 mm a step lowers it by
+only a few 1e-3."""
 GAIN_WINDOW = 21
 """Window (px) of the per-region brightness gains of a scene level's virtual view."""
 SHADOW_LABEL = 8
+"""A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
+_SCENE_SPHERES = False
+SCENE_BAND_PX = 16
+"""A box's scene level compares the pixels within this of its starting silhouette's border
+(inside and out): the edges, where its extent is measured (the faces' insides gave the
+pose and height on the level before)."""
 """A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
 _STANDS_ON_ANGLE = np.deg2rad(10.0)
 """A cuboid stands on its background plane when an axis is within this of the plane's normal…"""
@@ -1279,6 +1423,7 @@ def refine(
             current = param.canonical(initial)
             levels = ON_FLOOR_LEVELS if levels_default else levels
         for scale, sigma, image_sigma, max_it in levels:
+            scene = on_floor = False
             try:
                 if (scale, sigma, image_sigma) == (1.0, 0.0, 0.0) and background is None:
                     lev = ref
@@ -1294,15 +1439,20 @@ def refine(
                     # region (edges and silhouette count, on both sides). Spheres and free
                     # cuboids keep the silhouette cost of the valid pixels: on spheres the
                     # scene cost was not yet better (README, refiner's known gaps)
-                    scene = on_floor and image_sigma > 0
-                    lev = _Level(calibration, ir, region, scale, sigma, window, erode_px,
+                    scene = image_sigma > 0 and (on_floor or (
+                        _SCENE_SPHERES and isinstance(initial, Sphere)
+                        and lev_background is not None))
+                    lev_region = region
+                    if scene and on_floor:  # the edges' band: where the extent is measured
+                        lev_region = region & _edge_band(calibration, current, SCENE_BAND_PX)
+                    lev = _Level(calibration, ir, lev_region, scale, sigma, window, erode_px,
                                  MIN_PIXELS, lev_background, image_sigma,
                                  per_face=on_floor,
                                  gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
                                  psf_sigma_px=calibration.psf_sigma_px)
                     ev = None
                 refresh = complete = None
-                lparam = param
+                lparam = _Footprint(param) if scene and on_floor else param
                 if image_sigma > 0:
                     prm = _Free(current.kind) if lparam is None else lparam
                     refresh = partial(lev.evaluate_fd, steps=prm.fd_steps(current, lev.camera.fx),
@@ -1325,7 +1475,8 @@ def refine(
                 continue  # too small at this scale: start finer
             ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh,
                                  param=lparam, complete=None if refresh else complete,
-                                 rel_tol=ON_FLOOR_REL_TOL if isinstance(param, _OnFloor)
+                                 rel_tol=SCENE_REL_TOL if lev.scene
+                                 else ON_FLOOR_REL_TOL if isinstance(param, _OnFloor)
                                  else 1e-4)
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})

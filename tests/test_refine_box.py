@@ -183,13 +183,17 @@ def test_box_on_floor_converges_on_self_rendered_frames():
                   truth.size_m + np.array([0.006, -0.005, 0.003]))
     wrong_floor = Plane(rotvec_to_matrix([0.003, 0.0, 0.0]) @ floor.normal,
                         floor.distance_m + 0.004)
-    r = refine(ir, cal, init, background=wrong_floor)
+    # the frame is blurred by 0.6 px: the calibration knows its camera (calibrate's PSF);
+    # without it the scene level's sharp basin stops 7 mm long (measured)
+    from dataclasses import replace
+
+    r = refine(ir, replace(cal, psf_sigma_px=0.6), init, background=wrong_floor)
     e0, e1 = cuboid_errors(init, truth), cuboid_errors(r.refined, truth)
-    # measured: dimensions 14.0 → 5.0 mm, centre 5.8 → 1.6 mm (errors of 2 px at this size)
+    # measured: dimensions 14.0 → 4.5 mm, centre 5.8 → 1.4 mm (errors of 2 px at this size)
     assert e1.dimension_m < 0.5 * e0.dimension_m
     assert e1.center_m < 0.35 * e0.center_m
     assert abs(e1.dims_m[2]) < 0.001  # the height: the top against the refined floor
-    assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [False, True]
+    assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [False, True, True]
     # the floor under it, refined on the ring
     f = R._refine_floor(ir.astype(np.float32), cal, init, wrong_floor, 11, 3)
     assert abs(plane_errors(f, floor).distance_m) < 0.2 * 0.004
