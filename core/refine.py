@@ -1422,6 +1422,7 @@ def refine(
             param = _OnFloor(background)
             current = param.canonical(initial)
             levels = ON_FLOOR_LEVELS if levels_default else levels
+        first, last_level = current, None  # the start as the levels see it; the last level
         for scale, sigma, image_sigma, max_it in levels:
             scene = on_floor = False
             try:
@@ -1483,6 +1484,17 @@ def refine(
             iterations += it
             current = ev.primitive
             final, final_is_reference = ev, lev is ref
+            last_level = lev
+        if last_level is not None and final is not start:
+            # the start on the last level's own cost: a refinement that cannot lower it
+            # returns the start (and says so) instead of a move the data does not support
+            try:
+                at_start = last_level.evaluate(first, jacobian=False).cost
+            except (ValueError, _TooFewPixels):
+                at_start = np.inf
+            if at_start <= level_log[-1]["cost"]:
+                final, final_is_reference, reason = start, True, "no_improvement"
+                projector_f = None
         if final is not start and not final_is_reference:
             final = ref.evaluate(final.primitive, jacobian=False)
     refined = _unwrap(final.primitive)

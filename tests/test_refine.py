@@ -329,3 +329,22 @@ def test_dilation_on_the_rectangle_equals_the_whole_image_dilation(seed):
     expected = cv2.dilate(image, disc) > 0
     np.testing.assert_array_equal(refine_mod._dilate_disc(image, (y0, y1, x0, x1), r), expected)
     assert not refine_mod._dilate_disc(image, (5, 5, 0, w), r).any()  # an empty rectangle
+
+
+def test_a_refinement_that_cannot_lower_its_cost_returns_the_start(fixtures_dir):
+    # IR of uniform noise instead of the wall's dots: the levels' steps fit the noise, which
+    # the last level's own cost does not reward -> the start comes back, and it says so
+    from core.detect import detect_plane
+    from drivers.storage import load_calibration, load_recording
+
+    frame = load_recording(fixtures_dir / "recordings" / "wall").load_frame(0)
+    cal = load_calibration(fixtures_dir / "recordings" / "true_calibration" / "calibration.json")
+    start = detect_plane(frame.depth_m(), cal.camera).primitive
+    noise = np.random.default_rng(0).uniform(0, 1000, frame.ir.shape)
+    r = refine(noise, cal, start)
+    assert r.stop_reason == "no_improvement"
+    np.testing.assert_array_equal(r.refined.to_params(), start.to_params())
+    assert r.cost_final == r.cost_initial
+    good = refine(frame.ir, cal, start)  # the wall's own IR: refined as usual
+    assert good.stop_reason != "no_improvement"
+    assert good.cost_final < good.cost_initial

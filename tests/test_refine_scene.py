@@ -91,3 +91,4 @@ def test_the_psf_a_calibration_estimates_is_the_cameras(psf):
     cal, frame = sim.true_calibration(), sim.render(0)
     shot = CalibrationShot(frame.ir, sim.truth(0)[0]["primitive"], None, "wall")
     assert estimate_psf(cal, [shot]) == pytest.approx(psf, abs=0.1)  # measured 0.61, 0.96
+
