@@ -74,6 +74,7 @@ __all__ = [
     "SILHOUETTE_LEVELS",
     "RefineError",
     "RefineResult",
+    "prepare",
     "reference_cost",
     "refine",
 ]
@@ -224,6 +225,42 @@ def _blurred_pattern(pattern: np.ndarray, sigma: float) -> tuple[np.ndarray, Pat
     lookup = PatternLookup(blurred)
     _remember(_PATTERNS, key, (pattern, blurred, lookup))
     return blurred, lookup
+
+
+def _pattern_sigma(calibration: Calibration, scale: float, sigma_px: float) -> float:
+    """The pattern blur (pattern pixels) of a level: its image blur plus the area resampling
+    (a box of ``1 / scale`` px) mapped into the pattern; 0 at full resolution without blur."""
+    var = sigma_px**2 + ((1.0 / scale) ** 2 / 12.0 if scale != 1.0 else 0.0)
+    return float(np.sqrt(var) * calibration.projector.f / calibration.camera.fx)
+
+
+def prepare(calibration: Calibration, kind: str = "plane", background: bool = False) -> None:
+    """Build what a first refinement of a ``kind`` (``plane``, ``sphere``, ``cuboid``; with
+    a ``background``: the levels that render one) with this calibration would build: the
+    camera's ray images at the levels' scales, the blurred patterns and their lookup tables,
+    and for planes the whole image's ray bundles. They are kept in this process's caches
+    (keyed by the calibration's camera and pattern object), so that the refinement itself
+    then runs as fast as a later one. Safe to run in a thread beside other work (e.g. while
+    the depth is searched for the initial estimate)."""
+    cam = calibration.camera
+    if kind == "plane":  # the whole image: its full-resolution level only when small
+        large = cam.width * cam.height > FULL_RES_MAX_PIXELS
+        levels = [(s, b) for s, b, _ in FAST_LEVELS if not (large and s == 1.0)]
+    elif kind == "cuboid" and background:
+        levels = [(s, b) for s, b, _, _ in ON_FLOOR_LEVELS] + [(s, b) for s, b, _ in
+                                                                FLOOR_LEVELS]
+    elif background:
+        levels = [(s, b) for s, b, _, _ in SILHOUETTE_LEVELS["sphere"]]
+    else:
+        levels = [(s, b) for s, b, _ in FAST_LEVELS]
+    levels.append((1.0, 0.0))  # the full-resolution reference cost
+    rotation = calibration.camera_to_projector.rotation
+    for scale, sigma in dict.fromkeys(levels):
+        cam = calibration.camera if scale == 1.0 else calibration.camera.scaled(scale)
+        camera_rays(cam)
+        _blurred_pattern(calibration.pattern, _pattern_sigma(calibration, scale, sigma))
+        if kind == "plane":
+            _dense_bundle(cam, rotation, (0, cam.height, 0, cam.width))
 
 
 def _odd(x: float) -> int:
@@ -390,9 +427,8 @@ class _Level:
             self.bundle = RayBundle.make(rays, rotation)
         # the same blur in the pattern: the image blur plus the area resampling (a box of
         # 1/scale px); at full resolution without blur the paper's raw bilinear lookup
-        var = sigma_px**2 + ((1.0 / scale) ** 2 / 12.0 if scale != 1.0 else 0.0)
-        sigma_pattern = float(np.sqrt(var) * calibration.projector.f / calibration.camera.fx)
-        pattern, self.lookup = _blurred_pattern(calibration.pattern, sigma_pattern)
+        pattern, self.lookup = _blurred_pattern(calibration.pattern,
+                                                _pattern_sigma(calibration, scale, sigma_px))
         self.calibration = Calibration(cam, calibration.projector,
                                        calibration.camera_to_projector, pattern)
         # (valid, n, cost weights, normalised observation) of the last evaluation
@@ -1170,7 +1206,6 @@ GAIN_WINDOW = 21
 """Window (px) of the per-region brightness gains of a scene level's virtual view."""
 SHADOW_LABEL = 8
 """A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
-_SCENE_SPHERES = False
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
@@ -1440,9 +1475,7 @@ def refine(
                     # region (edges and silhouette count, on both sides). Spheres and free
                     # cuboids keep the silhouette cost of the valid pixels: on spheres the
                     # scene cost was not yet better (README, refiner's known gaps)
-                    scene = image_sigma > 0 and (on_floor or (
-                        _SCENE_SPHERES and isinstance(initial, Sphere)
-                        and lev_background is not None))
+                    scene = on_floor and image_sigma > 0
                     lev_region = region
                     if scene and on_floor:  # the edges' band: where the extent is measured
                         lev_region = region & _edge_band(calibration, current, SCENE_BAND_PX)

@@ -348,3 +348,18 @@ def test_a_refinement_that_cannot_lower_its_cost_returns_the_start(fixtures_dir)
     good = refine(frame.ir, cal, start)  # the wall's own IR: refined as usual
     assert good.stop_reason != "no_improvement"
     assert good.cost_final < good.cost_initial
+
+
+def test_prepare_builds_what_a_first_refinement_builds(synthetic_plane):
+    # a refinement after prepare() finds every ray bundle and blurred pattern it needs in the
+    # caches (a cold call then runs as a warm one: benchmarks/refine.py --cold)
+    import core.refine as R
+
+    cal, truth, ir = synthetic_plane
+    R._BUNDLES.clear()
+    R._PATTERNS.clear()
+    R.prepare(cal, "plane")
+    bundles, patterns = set(R._BUNDLES), set(R._PATTERNS)
+    assert len(bundles) == 3 and len(patterns) == 4  # three levels and the reference cost
+    refine(ir, cal, _tilted(truth, 0.5, 4.0))
+    assert set(R._BUNDLES) == bundles and set(R._PATTERNS) == patterns

@@ -29,6 +29,7 @@ import json
 import logging
 import math
 import sys
+import threading
 from pathlib import Path
 
 import cv2
@@ -38,7 +39,7 @@ from tqdm import tqdm
 from core.detect import DetectionError, detect_background_plane, detect_primitive
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
-from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, refine
+from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, prepare, refine
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
 from slcapture.cli.cmd_detect import read_mask_png
@@ -133,6 +134,12 @@ def run(args) -> int:
             f"frame {args.frame} is {frame.ir.shape[1]}x{frame.ir.shape[0]} but the calibration's "
             f"camera is {cam.width}x{cam.height}"
         )
+    # what a first refinement builds (rays, blurred patterns, their lookup tables) is built
+    # beside the detection: the refinement then runs as fast as in a warm process
+    warm = threading.Thread(target=prepare, name="prepare",
+                            args=(cal, args.primitive, args.primitive != "plane"), daemon=True)
+    if args.method == "fast":
+        warm.start()
     mask = read_mask_png(args.mask, cam.shape) if args.mask else None
     if mask is not None and not mask.any():
         raise CliError(f"mask {args.mask}: no pixel is non-zero")
@@ -169,6 +176,8 @@ def run(args) -> int:
         bar.update(1)
         bar.set_postfix(cost=f"{cost:.5g}", refresh=False)
 
+    if warm.is_alive():
+        warm.join()
     try:
         result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method,
                                       background=background, on_iterate=step,
