@@ -1,6 +1,6 @@
 """Benchmark of the refiner on simulated frames: ``fast`` vs ``paper`` side by side.
 
-    .venv/bin/python benchmarks/refine.py [--quick] [--seed S]
+    .venv/bin/python benchmarks/refine.py [--quick] [--seed S] [--cold]
 
 Generates its set with the simulator (``drivers.sim``) — white walls at
 several distances and tilts, noise-textured boards before a wall, spheres of
@@ -29,6 +29,12 @@ frame (``refine(on_iterate=...)`` records every step; ``fast``'s whole time wher
 never gets there), with how many frames each reached the other's final accuracy.
 Prints two tables (errors; times and speed-ups); the full run takes about five
 minutes, ``--quick`` about a minute and a half.
+
+``--cold`` prints instead, per fixture recording (wall, sphere, box; true calibration), the
+first refinement in a fresh process (cold) beside the mean of the next three (warm), each
+without and with ``core.refine.prepare`` run first, as ``slcapture refine`` does in a
+thread beside its detection: wall and CPU times and page faults (the fresh memory a first
+call touches, which no cache keeps), side by side in the same child processes.
 """
 
 from __future__ import annotations
@@ -315,11 +321,67 @@ def speed_table(cases: list[Case], methods: tuple[str, ...]) -> str:
     return "\n".join(lines)
 
 
+_COLD_CHILD = """
+import json, resource, sys, time
+sys.path.insert(0, {root!r})
+from core.detect import detect_primitive
+from core.refine import prepare, refine
+from drivers.storage import load_calibration, load_recording
+frame = load_recording({rec!r}).load_frame(0)
+cal = load_calibration({cal!r})
+det = detect_primitive({kind!r}, frame.depth_m(), cal.camera, None)
+bg = None if {kind!r} == "plane" else det.extra.get("background_plane", det.extra.get("floor_plane"))
+prep = 0.0
+if {prepare}:
+    c0 = time.process_time(); prepare(cal, {kind!r}, bg is not None); prep = time.process_time() - c0
+rows = []
+for _ in range(4):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    t0, c0 = time.perf_counter(), time.process_time()
+    refine(frame.ir, cal, det.primitive, background=bg)
+    rows.append((time.perf_counter() - t0, time.process_time() - c0,
+                 resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0))
+print(json.dumps({{"rows": rows, "prepare_cpu_s": prep}}))
+"""
+
+
+def cold_table() -> str:
+    """Cold (first in a fresh process) vs warm refinements of the fixture recordings."""
+    import json
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    fx = root / "fixtures" / "recordings"
+    cal = str(fx / "true_calibration" / "calibration.json")
+    lines = ["| recording | prepare | cold wall / CPU ms | warm wall / CPU ms | cold/warm CPU "
+             "| page faults cold / warm | prepare CPU ms |", "|---|---|---|---|---|---|---|"]
+    for name, kind in (("wall", "plane"), ("sphere", "sphere"), ("box", "cuboid")):
+        for prep in (False, True):
+            code = _COLD_CHILD.format(root=str(root), rec=str(fx / name), cal=cal, kind=kind,
+                                      prepare=prep)
+            out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True,
+                                 text=True).stdout
+            res = json.loads(out.strip().splitlines()[-1])
+            rows = np.array(res["rows"])
+            cold, warm = rows[0], rows[1:].mean(axis=0)
+            lines.append(f"| {name} | {'yes' if prep else 'no'} | {cold[0] * 1e3:.0f} / "
+                         f"{cold[1] * 1e3:.0f} | {warm[0] * 1e3:.0f} / {warm[1] * 1e3:.0f} | "
+                         f"{cold[1] / warm[1]:.2f}x | {cold[2]:.0f} / {warm[2]:.0f} | "
+                         f"{res['prepare_cpu_s'] * 1e3:.0f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a small set (about a minute)")
     ap.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
+    ap.add_argument("--cold", action="store_true",
+                    help="cold vs warm refinements of the fixture recordings, with and without "
+                    "core.refine.prepare (fresh processes)")
     args = ap.parse_args(argv)
+    if args.cold:
+        print(cold_table())
+        return 0
     methods = tuple(METHODS)
     t0 = time.perf_counter()
     cases = build_cases(args.quick, args.seed)

@@ -240,8 +240,10 @@ def prepare(calibration: Calibration, kind: str = "plane", background: bool = Fa
     camera's ray images at the levels' scales, the blurred patterns and their lookup tables,
     and for planes the whole image's ray bundles. They are kept in this process's caches
     (keyed by the calibration's camera and pattern object), so that the refinement itself
-    then runs as fast as a later one. Safe to run in a thread beside other work (e.g. while
-    the depth is searched for the initial estimate)."""
+    then runs as fast as a later one. For planes it also evaluates a plane's cost once at
+    full resolution, so that the memory a first evaluation touches is this thread's already:
+    run it in the thread that will refine (``slcapture refine`` searches the depth for the
+    initial estimate in another thread meanwhile)."""
     cam = calibration.camera
     if kind == "plane":  # the whole image: its full-resolution level only when small
         large = cam.width * cam.height > FULL_RES_MAX_PIXELS
@@ -261,6 +263,18 @@ def prepare(calibration: Calibration, kind: str = "plane", background: bool = Fa
         _blurred_pattern(calibration.pattern, _pattern_sigma(calibration, scale, sigma))
         if kind == "plane":
             _dense_bundle(cam, rotation, (0, cam.height, 0, cam.width))
+    if kind == "plane":
+        # one full-resolution evaluation with its Jacobian of a plane in view: the memory it
+        # touches stays with this thread's allocator (``core._memory``), and a refinement in
+        # the same thread then reuses it instead of faulting fresh pages in
+        keep_freed_memory()
+        d = max(0.5, 1.2 * calibration.baseline_m / 0.075)
+        try:
+            lev = _Level(calibration, np.ones(cam.shape, np.float32),
+                         np.ones(cam.shape, dtype=bool), 1.0, 0.0, 11, 3, MIN_PIXELS)
+            lev.evaluate(Plane([0.0, 0.0, 1.0], d), jacobian=True)
+        except _TooFewPixels:
+            pass  # a plane the projector does not light here: nothing to warm
 
 
 def _odd(x: float) -> int:

@@ -119,6 +119,29 @@ def _background_plane(frame, cam, cal, initial) -> Plane | None:
     return plane
 
 
+def _detect_while_preparing(args, depth_m: np.ndarray, cal, mask):
+    """``detect_primitive`` in a thread while this one runs ``core.refine.prepare``: what a
+    first refinement builds (rays, blurred patterns, lookup tables, for planes the memory of
+    a full-resolution evaluation) is then ready in the thread that refines, and a cold call
+    runs about as fast as a warm one (``benchmarks/refine.py --cold``)."""
+    found: dict = {}
+
+    def detect() -> None:
+        try:
+            found["det"] = detect_primitive(args.primitive, depth_m, cal.camera, mask)
+        except BaseException as exc:  # re-raised in the caller's thread below
+            found["error"] = exc
+
+    worker = threading.Thread(target=detect, name="detect", daemon=True)
+    worker.start()
+    if args.method == "fast":
+        prepare(cal, args.primitive, args.primitive != "plane")
+    worker.join()
+    if "error" in found:
+        raise found["error"]
+    return found["det"]
+
+
 def run(args) -> int:
     rec = load_recording(args.recording)
     n = len(rec)
@@ -134,12 +157,6 @@ def run(args) -> int:
             f"frame {args.frame} is {frame.ir.shape[1]}x{frame.ir.shape[0]} but the calibration's "
             f"camera is {cam.width}x{cam.height}"
         )
-    # what a first refinement builds (rays, blurred patterns, their lookup tables) is built
-    # beside the detection: the refinement then runs as fast as in a warm process
-    warm = threading.Thread(target=prepare, name="prepare",
-                            args=(cal, args.primitive, args.primitive != "plane"), daemon=True)
-    if args.method == "fast":
-        warm.start()
     mask = read_mask_png(args.mask, cam.shape) if args.mask else None
     if mask is not None and not mask.any():
         raise CliError(f"mask {args.mask}: no pixel is non-zero")
@@ -154,7 +171,7 @@ def run(args) -> int:
             )
         depth_m = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
         try:
-            det = detect_primitive(args.primitive, depth_m, cam, mask)
+            det = _detect_while_preparing(args, depth_m, cal, mask)
         except DetectionError as exc:
             raise CliError(f"could not detect the {args.primitive} in the depth of frame "
                            f"{args.frame} ({exc}); give --init") from exc
@@ -176,8 +193,8 @@ def run(args) -> int:
         bar.update(1)
         bar.set_postfix(cost=f"{cost:.5g}", refresh=False)
 
-    if warm.is_alive():
-        warm.join()
+    if args.init and args.method == "fast":
+        prepare(cal, args.primitive, background is not None)
     try:
         result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method,
                                       background=background, on_iterate=step,
