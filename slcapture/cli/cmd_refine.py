@@ -5,7 +5,7 @@
     slcapture refine REC --frame N --calibration CAL.json --primitive plane|sphere|cuboid
                      [--mask MASK.png] [--init INIT.json] [--method fast|paper]
                      [--json] [--overlay OUT.png] [--progress|--no-progress]
-                     [--refine-projector-f]
+                     [--refine-projector-f] [--mesh OUT.ply|OUT.obj]
 
 Without ``--init`` the initial estimate comes from the frame's depth image
 (``core.detect``, inside ``--mask`` where given): plane segmentation and a
@@ -20,6 +20,8 @@ cost on stderr (``paper`` on a full VGA wall runs its 60 iterations for several
 seconds); ``--no-progress`` turns it off. ``--refine-projector-f`` (``fast``; planes, and boxes on
 their floor) refines the projector's focal length too — a laser wavelength drift since the
 calibration scales the pattern — and adds the refined ``projector_f`` to the JSON.
+``--mesh`` writes the refined primitive as a triangle mesh (as ``slcapture export
+--primitive-mesh`` does; a plane clipped to ``--mask`` or to the depth near it).
 """
 
 from __future__ import annotations
@@ -42,8 +44,9 @@ from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, refine
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
 from slcapture.cli.cmd_detect import read_mask_png
+from slcapture.cli.cmd_export import add_mesh_arguments, mesh_path, write_frame_mesh
 
-__all__ = ["register", "run"]
+__all__ = ["read_init", "register", "run"]
 
 log = logging.getLogger(__name__)
 
@@ -69,6 +72,9 @@ def register(subparsers) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
     p.add_argument("--overlay", metavar="OUT.png",
                    help="write the IR image with the initial (blue) and refined (green) outline")
+    p.add_argument("--mesh", metavar="OUT.ply|OUT.obj",
+                   help="write the refined primitive as a triangle mesh (camera frame, metres)")
+    add_mesh_arguments(p)
     p.add_argument("--refine-projector-f", action="store_true",
                    help="also refine the projector focal length (a pattern scaled by a laser "
                         "wavelength drift since the calibration; --method fast, planes and "
@@ -78,7 +84,8 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run)
 
 
-def _read_init(path: str, kind: str):
+def read_init(path: str, kind: str | None):
+    """A primitive JSON file (or detect/refine ``--json`` output); ``kind`` checked if given."""
     p = Path(path)
     if not p.is_file():
         raise CliError(f"init {p}: no such file")
@@ -123,6 +130,7 @@ def run(args) -> int:
     n = len(rec)
     if not 0 <= args.frame < n:
         raise CliError(f"--frame {args.frame} is out of range: {args.recording} has {n} frames")
+    mesh_out = mesh_path(args.mesh, "--mesh") if args.mesh else None
     frame = rec.load_frame(args.frame)
     if frame.ir is None:
         raise CliError(f"frame {args.frame} of {args.recording} has no IR image")
@@ -137,7 +145,7 @@ def run(args) -> int:
     if mask is not None and not mask.any():
         raise CliError(f"mask {args.mask}: no pixel is non-zero")
     if args.init:
-        initial = _read_init(args.init, args.primitive)
+        initial = read_init(args.init, args.primitive)
         source = args.init
     else:
         if frame.depth is None:
@@ -186,6 +194,8 @@ def run(args) -> int:
         atomic_write_bytes(args.overlay, buf.tobytes())
         log.info("overlay written to %s", args.overlay)
     out = _finite_json(result.to_json())
+    if mesh_out is not None:
+        write_frame_mesh(mesh_out, result.refined, frame, mask, args, camera=cam)
     if args.json:
         print(json.dumps(out))
     else:
