@@ -3,8 +3,9 @@
 Options: ``--frames SPEC`` (recording positions, e.g. ``1,3,5-11``; default
 all), ``--checkerboard COLSxROWS --square-m S`` (take each shot's plane from
 a checkerboard in the emitter-off frame just before its emitter-on frame,
-instead of the frames' ``reference_plane``), ``--camera CAMERA.json`` (the
-intrinsics of ``slcapture calibrate-camera`` instead of the recording's),
+instead of the frames' ``reference_plane``), ``--camera CAMERA.json|yaml`` (the
+intrinsics of ``slcapture calibrate-camera``, or an OpenCV / ROS camera file, instead
+of the recording's),
 ``--pattern-scale X``, ``--alternation N`` (eq. 5–6 iterations),
 ``--free center,rotation,focal``, ``--json`` (print the quality block to
 stdout), ``--progress/--no-progress`` (a tqdm bar on stderr per stage and
@@ -30,7 +31,6 @@ from tqdm import tqdm
 from core.calib_refine import FREE_PARAMETERS, CalibrationShot
 from core.calibrate import CalibrationError, CalibrationOptions, calibrate, shot_mask
 from core.camera import CameraModel
-from core.formats import FormatError, camera_from_dict
 from core.intrinsics import (
     Checkerboard,
     board_plane,
@@ -39,7 +39,9 @@ from core.intrinsics import (
     parse_checkerboard,
 )
 from core.primitives import Plane
-from drivers.storage import Recording, load_recording, read_json, save_calibration
+from drivers.camera_files import CAMERA_FORMAT
+from drivers.camera_files import load_camera_file as read_camera_file
+from drivers.storage import Recording, load_recording, save_calibration
 from slcapture.cli import CliError
 
 __all__ = [
@@ -54,7 +56,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-CAMERA_FORMAT = "slcapture.camera/1"
 
 
 def parse_frame_spec(spec: str | None, n_frames: int) -> list[int]:
@@ -83,15 +84,9 @@ def parse_frame_spec(spec: str | None, n_frames: int) -> list[int]:
 
 
 def load_camera_file(path: str | Path) -> CameraModel:
-    """The camera model of a ``calibrate-camera`` output (``slcapture.camera/1``)."""
-    path = Path(path)
-    data = read_json(path)
-    if not isinstance(data, dict) or data.get("format") != CAMERA_FORMAT:
-        got = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise FormatError(f"{path}: field 'format': expected {CAMERA_FORMAT!r}, got {got!r}")
-    if "camera" not in data:
-        raise FormatError(f"{path}: field 'camera': missing")
-    return camera_from_dict(data["camera"], str(path))
+    """The camera model of a ``calibrate-camera`` output (``slcapture.camera/1``), an
+    OpenCV FileStorage or a ROS camera_info file (``drivers.camera_files``, told by content)."""
+    return read_camera_file(path)
 
 
 @dataclass(frozen=True)
@@ -257,7 +252,9 @@ def register(subparsers) -> None:
     p.add_argument("--frames", metavar="SPEC", help="recording positions to use, e.g. 1,3,5-11")
     add_board_arguments(p, required=False)
     p.add_argument(
-        "--camera", metavar="CAMERA.json", help="camera intrinsics from slcapture calibrate-camera"
+        "--camera", metavar="CAMERA.json|yaml",
+        help="camera intrinsics: slcapture calibrate-camera's JSON, or an OpenCV FileStorage or "
+             "ROS camera_info YAML (told by the content)",
     )
     p.add_argument(
         "--pattern-scale",

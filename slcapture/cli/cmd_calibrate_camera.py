@@ -11,7 +11,9 @@ atomically::
      "frames": [0, 2, ...], "checkerboard": {"cols": 8, "rows": 6, "square_m": 0.05},
      "recording": "REC"}
 
-``slcapture calibrate --camera CAMERA.json`` takes it instead of the
+``--format opencv`` writes an OpenCV FileStorage YAML instead, ``--format ros``
+a ROS camera_info YAML (``drivers.camera_files``; the calibration's figures are then
+only printed). ``slcapture calibrate --camera`` takes any of the three instead of the
 recording's intrinsics.
 """
 
@@ -23,6 +25,7 @@ import logging
 from pathlib import Path
 
 from core.intrinsics import INTRINSICS_MODELS, calibrate_intrinsics, find_checkerboard
+from drivers.camera_files import write_opencv, write_ros
 from drivers.storage import atomic_write_text, load_recording
 from slcapture.cli import CliError
 from slcapture.cli.cmd_calibrate import (
@@ -49,13 +52,21 @@ def register(subparsers) -> None:
     p.add_argument(
         "--model", choices=INTRINSICS_MODELS, default="brown", help="lens model (default brown)"
     )
-    p.add_argument("--out", required=True, metavar="CAMERA.json", help="file to write")
+    p.add_argument("--out", required=True, metavar="CAMERA.json|yaml", help="file to write")
+    p.add_argument("--format", choices=("slcapture", "opencv", "ros"), default="slcapture",
+                   help="slcapture.camera/1 JSON (default), OpenCV FileStorage YAML or ROS "
+                        "camera_info YAML")
+    p.add_argument("--camera-name", default="ir", metavar="NAME",
+                   help="ROS camera_name (--format ros; default ir)")
     p.add_argument("--frames", metavar="SPEC", help="recording positions to use, e.g. 0,2,4-20")
     p.add_argument("--json", action="store_true", help="print the result to stdout")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.format != "slcapture" and Path(args.out).suffix.lower() not in (".yaml", ".yml"):
+        raise CliError(f"--out {args.out}: --format {args.format} writes YAML; expected a file "
+                       "name ending in .yaml or .yml")
     board = board_from_args(args)
     rec = load_recording(args.recording)
     positions = parse_frame_spec(args.frames, len(rec))
@@ -96,7 +107,12 @@ def run(args: argparse.Namespace) -> int:
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
+    if args.format == "opencv":
+        write_opencv(out, result.camera)
+    elif args.format == "ros":
+        write_ros(out, result.camera, camera_name=args.camera_name)
+    else:
+        atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
     if args.json:
         print(json.dumps(doc))
     else:

@@ -32,11 +32,11 @@ def check_id(value: str, what: str) -> str:
 
 
 class DataDir:
-    """``root/{recordings,calibrations,sessions,overlays,tmp}`` — created on first use."""
+    """``root/{recordings,calibrations,sessions,overlays,meshes,tmp}`` — created on first use."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root).resolve()
-        for sub in ("recordings", "calibrations", "sessions", "overlays", "tmp"):
+        for sub in ("recordings", "calibrations", "sessions", "overlays", "meshes", "tmp"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
 
     def recording(self, rec_id: str) -> Path:
@@ -50,6 +50,9 @@ class DataDir:
 
     def overlay(self, overlay_id: str) -> Path:
         return self.root / "overlays" / f"{check_id(overlay_id, 'overlay')}.png"
+
+    def mesh(self, mesh_id: str) -> Path:
+        return self.root / "meshes" / f"{check_id(mesh_id, 'mesh')}.ply"
 
     def tmpdir(self) -> Path:
         return Path(tempfile.mkdtemp(dir=self.root / "tmp"))

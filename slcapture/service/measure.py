@@ -28,10 +28,12 @@ from sqlalchemy.exc import IntegrityError
 from core.detect import DetectionError, detect_background_plane, detect_plane, detect_primitive
 from core.feedback import floor_change, plane_figures
 from core.formats import jsonable
+from core.mesh import frame_primitive_mesh
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
+from drivers.export import write_mesh
 from drivers.storage import atomic_write_bytes
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
@@ -236,16 +238,30 @@ def decode_mask(b64: str, shape: tuple[int, int]) -> np.ndarray:
 
 def refinement(services: Services, *, frame: Frame, calibration: Calibration, kind: str,
                init: dict | None, mask: np.ndarray | None, roi, method: str,
-               refine_projector_f: bool = False) -> dict:
-    """Refine one primitive in a frame; the ``slcapture refine --json`` object plus ids."""
+               refine_projector_f: bool = False, mesh: bool = False) -> dict:
+    """Refine one primitive in a frame; the ``slcapture refine --json`` object plus ids
+    (and with ``mesh`` the URL of the refined primitive's PLY mesh)."""
     _check_camera(frame, calibration)
     with services.compute.slot():
         return _refinement(services, frame, calibration, kind, init, mask, roi, method,
-                           refine_projector_f)
+                           refine_projector_f, mesh)
+
+
+def _write_mesh(services: Services, mesh_id: str, frame: Frame, calibration: Calibration,
+                primitive, mask) -> str:
+    """The refined primitive as a PLY mesh, as ``slcapture refine --mesh`` writes it."""
+    depth_m = None if frame.depth is None else frame.depth_m()
+    try:
+        mesh = frame_primitive_mesh(primitive, calibration.camera, depth_m=depth_m, mask=mask)
+    except ValueError as exc:
+        raise ApiError(422, "mesh_failed", f"the refined {primitive.kind} cannot be meshed: "
+                                           f"{exc}") from None
+    write_mesh(services.data.mesh(mesh_id), mesh)
+    return f"/v1/meshes/{mesh_id}.ply"
 
 
 def _refinement(services, frame, calibration, kind, init, mask, roi, method,
-                refine_projector_f=False) -> dict:
+                refine_projector_f=False, mesh=False) -> dict:
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR")
     background = None
@@ -274,8 +290,10 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
     except RefineError as exc:
         raise ApiError(422, "refinement_failed", str(exc)) from None
     r_id = new_id("ref")
-    out = _finite(jsonable({**result.to_json(), "id": r_id,
-                            "overlay_url": f"/v1/overlays/{r_id}.png"}))
+    urls = {"overlay_url": f"/v1/overlays/{r_id}.png"}
+    if mesh:
+        urls["mesh_url"] = _write_mesh(services, r_id, frame, calibration, result.refined, mask)
+    out = _finite(jsonable({**result.to_json(), "id": r_id, **urls}))
     _write_overlay(services, r_id, frame, result.initial, result.refined, mask)
     with services.db.session() as s:
         s.add(RefinementRow(id=r_id, result=out))

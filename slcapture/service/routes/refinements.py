@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter
+from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
 
 from slcapture.service import measure
@@ -28,11 +29,15 @@ class RefineBody(BaseModel):
     refine_projector_f: bool = Field(
         False, description="also refine the projector focal length (a laser wavelength drift "
                            "since the calibration; fast, planes and boxes on their floor)")
+    mesh: bool = Field(
+        False, description="also write the refined primitive as a PLY mesh (camera frame, "
+                           "metres); the answer then has 'mesh_url'")
 
 
 @router.post("/v1/refinements")
 def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) -> dict:
-    """The same JSON as ``slcapture refine --json``, plus ``id`` and ``overlay_url``."""
+    """The same JSON as ``slcapture refine --json``, plus ``id`` and ``overlay_url`` (and
+    ``mesh_url`` with ``"mesh": true``)."""
     frame = services.caches.frame(body.recording_id, body.frame)
     calibration = services.caches.calibration(body.calibration_id)
     mask = (None if body.mask_png_base64 is None
@@ -40,7 +45,17 @@ def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) ->
     return measure.refinement(services, frame=frame, calibration=calibration,
                               kind=body.primitive, init=body.init, mask=mask, roi=body.roi,
                               method=body.method,
-                              refine_projector_f=body.refine_projector_f)
+                              refine_projector_f=body.refine_projector_f, mesh=body.mesh)
+
+
+@router.get("/v1/meshes/{mesh_id}.ply",
+            responses={200: {"content": {"application/ply": {}}}})
+def mesh(mesh_id: str, services: ServicesDep, _: StationKey) -> FileResponse:
+    """The PLY mesh of a refined primitive (a refinement posted with ``"mesh": true``)."""
+    path = services.data.mesh(mesh_id)
+    if not path.is_file():
+        raise ApiError(404, "not_found", f"no mesh {mesh_id!r}")
+    return FileResponse(path, media_type="application/ply")
 
 
 @router.get("/v1/refinements/{refinement_id}")
