@@ -228,3 +228,25 @@ def test_calibrate_with_camera_file(dot_recording, tmp_path):
     assert cal.quality["camera_file"] == str(cam_file)
     assert cal.quality["frames"] == [0, 2, 5] and "walls" not in cal.quality
     assert cal.camera == truth.camera
+
+
+@pytest.mark.parametrize("fmt", ["opencv", "ros"])
+def test_calibrate_camera_writes_opencv_and_ros(board_recording, tmp_path, capsys, fmt):
+    from drivers.camera_files import load_camera_file
+
+    _, rec = board_recording
+    args = ["calibrate-camera", str(rec), "--checkerboard", "8x6", "--square-m", "0.04",
+            "--model", "brown"]
+    assert main([*args, "--out", str(tmp_path / "c.json"), "--json"]) == 0
+    want = json.loads(capsys.readouterr().out)["camera"]
+    out = tmp_path / "c.yaml"
+    assert main([*args, "--out", str(out), "--format", fmt]) == 0
+    capsys.readouterr()
+    head = out.read_text()
+    assert head.startswith("%YAML") if fmt == "opencv" else head.startswith("image_width: 320")
+    cam = load_camera_file(out)
+    assert cam.to_dict()["distortion"]["model"] == "brown"
+    assert cam.fx == want["fx"] and cam.cy == want["cy"]
+    assert cam.distortion.coeffs[:4] == tuple(want["distortion"]["coeffs"][:4])
+    assert main([*args, "--out", str(tmp_path / "c.json"), "--format", fmt]) == 2
+    assert "ending in .yaml or .yml" in capsys.readouterr().err

@@ -121,7 +121,7 @@ def test_plane_support_mask_picks_the_plane_near_the_depth():
     assert split.sum() < mask.sum() and (split[:, :70].any() != split[:, 74:].any())
     mesh = frame_primitive_mesh(floor, CAM, depth_m=depth)
     assert np.abs(mesh.vertices_m @ floor.normal - floor.distance_m).max() < 1e-9
-    with pytest.raises(ValueError, match="no valid depth pixel lies within 0.01 m"):
+    with pytest.raises(ValueError, match=r"no valid depth pixel lies within 0\.01 m"):
         plane_support_mask(Plane([0, 0, 1], 5.0), depth, CAM, tolerance_m=0.01)
     with pytest.raises(ValueError, match="tolerance_m"):
         plane_support_mask(floor, depth, CAM, tolerance_m=0)
