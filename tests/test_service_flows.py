@@ -155,6 +155,57 @@ def test_refinement_matches_core(tmp_path, box_data):
         assert c.get("/v1/refinements/ref_0000000000000000").status_code == 404
 
 
+def test_refinement_mesh_url(tmp_path, box_data, monkeypatch):
+    """``"mesh": true``: the refined primitive as a PLY mesh behind ``mesh_url``; a plane is
+    clipped to the request's mask, a box is its 12 triangles."""
+    import io
+
+    import trimesh
+
+    with _client(tmp_path) as c:
+        rec_id, cal_id = _upload(c, box_data)
+        frame = box_data["frame"]
+        mask = np.zeros(frame.camera.shape, np.uint8)
+        x, y, w, h = FLOOR_ROI
+        mask[y:y + h, x:x + w] = 255
+        _, png = cv2.imencode(".png", mask)
+        body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id,
+                "primitive": "plane", "mask_png_base64": base64.b64encode(png).decode(),
+                "mesh": True}
+        r = c.post("/v1/refinements", json=body)
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["mesh_url"] == f"/v1/meshes/{out['id']}.ply"
+        assert c.get(f"/v1/refinements/{out['id']}").json()["mesh_url"] == out["mesh_url"]
+        got = c.get(out["mesh_url"])
+        assert got.status_code == 200 and got.headers["content-type"] == "application/ply"
+        m = trimesh.load(io.BytesIO(got.content), file_type="ply", process=False)
+        floor = Plane(**out["refined"])
+        assert np.abs(m.vertices @ floor.normal - floor.distance_m).max() < 1e-9
+        u, v = np.round(frame.camera.project(m.vertices)).astype(int).T
+        assert (mask[v, u] > 0).all() and len(m.vertices) > 0.9 * w * h / 16
+        box = c.post("/v1/refinements", json={**body, "primitive": "cuboid",
+                                               "mask_png_base64": None}).json()
+        m = trimesh.load(io.BytesIO(c.get(box["mesh_url"]).content), file_type="ply",
+                         process=False)
+        assert len(m.faces) == 12 and m.is_watertight
+        assert np.prod(box["refined"]["size_m"]) == pytest.approx(m.volume, rel=1e-9)
+        assert "mesh_url" not in c.post("/v1/refinements",
+                                        json={**body, "mesh": False}).json()
+        assert c.get("/v1/meshes/ref_0000000000000000.ply").status_code == 404
+        assert c.get("/v1/meshes/nothing.ply").status_code == 404
+        from slcapture.service import measure
+
+        def unmeshable(*args, **kwargs):
+            raise ValueError("no grid cell")
+
+        monkeypatch.setattr(measure, "frame_primitive_mesh", unmeshable)
+        bad = c.post("/v1/refinements", json=body)
+        assert bad.status_code == 422 and bad.json()["error"]["code"] == "mesh_failed"
+        assert "the refined plane cannot be meshed: no grid cell" in \
+            bad.json()["error"]["message"]
+
+
 def test_projector_focal_length_on_request(tmp_path, box_data):
     # refine_projector_f: the same as core.refine with it, for a box and for a plane
     with _client(tmp_path) as c:
