@@ -218,3 +218,19 @@ def test_calibrate_camera_option_reads_opencv_and_ros(fixtures_dir, tmp_path, ca
     assert main(["calibrate", str(rec), "--out", str(tmp_path / "x"), "--camera",
                  str(garbage), "--no-progress"]) == 2
     assert "not a camera file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("ext", ["xml", "json"])
+def test_opencv_xml_and_json_and_slcapture_calibration(tmp_path, ext, saved_calibration):
+    cam = CAMERAS["kannala_brandt"]
+    path = str(tmp_path / f"c.{ext}")
+    fs = cv2.FileStorage(path, cv2.FILE_STORAGE_WRITE)
+    fs.write("image_width", cam.width)
+    fs.write("image_height", cam.height)
+    fs.write("camera_matrix", cam.K)
+    fs.write("distortion_model", "equidistant")
+    fs.write("distortion_coefficients", np.array([cam.distortion.coeffs]))
+    fs.release()
+    assert load_camera_file(path) == cam
+    # a calibration.json's camera block
+    assert load_camera_file(saved_calibration) == CAMERAS["brown"]
