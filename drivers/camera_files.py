@@ -118,7 +118,10 @@ def _fs_mat(fs, key: str, source: str, required: bool = True) -> np.ndarray | No
         if not required:
             return None
         raise FormatError(f"{source}: {key}: missing", source=source, field=key)
-    mat = node.mat()
+    try:
+        mat = node.mat() if node.isMap() else None
+    except cv2.error:
+        mat = None
     if mat is None:
         raise FormatError(f"{source}: {key}: expected an opencv-matrix", source=source,
                           field=key)
@@ -173,6 +176,9 @@ def read_opencv_file(path: str | os.PathLike, text: str | None = None
         except ValueError as exc:
             raise FormatError(f"{source}: projector: {exc}", source=source) from None
         return camera, projector, transform
+    except cv2.error as exc:  # a node of another type than the key needs
+        msg = str(exc).strip().splitlines()[-1]
+        raise FormatError(f"{source}: not an OpenCV camera file ({msg})", source=source) from None
     finally:
         fs.release()
 
