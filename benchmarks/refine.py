@@ -330,10 +330,13 @@ from drivers.storage import load_calibration, load_recording
 frame = load_recording({rec!r}).load_frame(0)
 cal = load_calibration({cal!r})
 det = detect_primitive({kind!r}, frame.depth_m(), cal.camera, None)
-bg = None if {kind!r} == "plane" else det.extra.get("background_plane", det.extra.get("floor_plane"))
+extra = det.extra
+bg = None if {kind!r} == "plane" else extra.get("background_plane", extra.get("floor_plane"))
 prep = 0.0
 if {prepare}:
-    c0 = time.process_time(); prepare(cal, {kind!r}, bg is not None); prep = time.process_time() - c0
+    c0 = time.process_time()
+    prepare(cal, {kind!r}, bg is not None)
+    prep = time.process_time() - c0
 rows = []
 for _ in range(4):
     f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
