@@ -25,13 +25,16 @@ Formats (DESIGN.md):
 
 from __future__ import annotations
 
+import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 from typing import Any
 
 import numpy as np
 
+from core import plausible
 from core.camera import CameraModel, Distortion
 from core.primitives import Plane, primitive_from_json
 from core.sensor import Calibration, Projector
@@ -47,11 +50,13 @@ __all__ = [
     "calibration_from_dict",
     "calibration_pattern_name",
     "calibration_pattern_scale",
+    "calibration_projector_shape",
     "calibration_to_dict",
     "camera_from_dict",
     "frame_entry_from_dict",
     "frame_entry_to_dict",
     "jsonable",
+    "parse_json_text",
     "recording_from_dict",
     "recording_to_dict",
 ]
@@ -87,6 +92,76 @@ def _join(prefix: str, key: str) -> str:
     return f"{prefix}.{key}" if prefix else key
 
 
+# -- JSON text ----------------------------------------------------------------------------
+
+
+class _Oversized:
+    """A JSON number with more digits than ``plausible.JSON_MAX_DIGITS`` (never a value)."""
+
+    def __init__(self, text: str) -> None:
+        self.digits = sum(ch.isdigit() for ch in text)
+
+
+def _parse_number(text: str, convert):
+    mantissa = re.split(r"[eE]", text, maxsplit=1)[0]
+    if sum(ch.isdigit() for ch in mantissa) > plausible.JSON_MAX_DIGITS:
+        return _Oversized(text)
+    return convert(text)
+
+
+_JSON_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
+
+
+def _check_nesting(text: str, source: str) -> None:
+    """Refuse nesting deeper than ``plausible.JSON_MAX_DEPTH`` before the parser recurses."""
+    if text.count("[") + text.count("{") <= plausible.JSON_MAX_DEPTH:
+        return
+    raw = np.frombuffer(_JSON_STRING.sub('""', text).encode("utf-8", "replace"), np.uint8)
+    step = (np.isin(raw, (ord("["), ord("{"))).astype(np.int64)
+            - np.isin(raw, (ord("]"), ord("}"))).astype(np.int64))
+    depth = np.cumsum(step)
+    if depth.size and int(depth.max()) > plausible.JSON_MAX_DEPTH:
+        at = int(np.argmax(depth > plausible.JSON_MAX_DEPTH))
+        line = int(np.count_nonzero(raw[:at] == ord("\n"))) + 1
+        raise FormatError(
+            f"{source}: JSON nested deeper than {plausible.JSON_MAX_DEPTH} levels (line {line}); "
+            "expected a file of this format", source=source,
+        )
+
+
+def _find_oversized(value: Any, source: str) -> None:
+    stack: list[tuple[Any, str]] = [(value, "")]
+    while stack:
+        v, where = stack.pop()
+        if isinstance(v, _Oversized):
+            raise _fail(source, where or "(top level)",
+                        f"a {v.digits}-digit number; expected at most "
+                        f"{plausible.JSON_MAX_DIGITS} digits")
+        if isinstance(v, dict):
+            stack.extend((x, _join(where, str(k))) for k, x in v.items())
+        elif isinstance(v, list):
+            stack.extend((x, f"{where}[{i}]") for i, x in enumerate(v))
+
+
+def parse_json_text(text: str, source: str) -> Any:
+    """Parse the JSON of a file (``source`` names it in errors), bounded: nesting deeper than
+    ``plausible.JSON_MAX_DEPTH`` and numbers longer than ``plausible.JSON_MAX_DIGITS`` digits
+    are ``FormatError``s naming the file (and the field of the number)."""
+    _check_nesting(text, source)
+    try:
+        data = json.loads(text, parse_int=lambda t: _parse_number(t, int),
+                          parse_float=lambda t: _parse_number(t, float))
+    except json.JSONDecodeError as exc:
+        raise FormatError(
+            f"{source}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})",
+            source=source,
+        ) from None
+    except RecursionError:
+        raise FormatError(f"{source}: JSON nested too deeply", source=source) from None
+    _find_oversized(data, source)
+    return data
+
+
 # -- typed getters ------------------------------------------------------------------------
 
 
@@ -107,18 +182,26 @@ def _typename(value: Any) -> str:
             type(None): "null"}.get(type(value), type(value).__name__)
 
 
-def _number(value: Any, source: str, path: str, *, positive: bool = False) -> float:
+def _number(value: Any, source: str, path: str, *, positive: bool = False,
+            bounds: tuple[float, float] | None = None, unit: str = "") -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail(source, path, f"expected a number, got {_typename(value)}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise _fail(source, path, f"expected a finite number, got a {len(str(abs(value)))}-digit "
+                                  "integer") from None
     if not math.isfinite(v):
         raise _fail(source, path, f"expected a finite number, got {value}")
     if positive and v <= 0:
         raise _fail(source, path, f"expected a positive number, got {value}")
+    if bounds is not None and (problem := plausible.check_range(v, bounds, unit)) is not None:
+        raise _fail(source, path, problem)
     return v
 
 
-def _integer(value: Any, source: str, path: str, *, minimum: int | None = None) -> int:
+def _integer(value: Any, source: str, path: str, *, minimum: int | None = None,
+             maximum: int | None = None) -> int:
     if isinstance(value, bool) or not (
         isinstance(value, int) or (isinstance(value, float) and value.is_integer())
     ):
@@ -126,6 +209,9 @@ def _integer(value: Any, source: str, path: str, *, minimum: int | None = None) 
     v = int(value)
     if minimum is not None and v < minimum:
         raise _fail(source, path, f"expected an integer >= {minimum}, got {v}")
+    if maximum is not None and v > maximum:
+        shown = v if v < 10**20 else f"a {len(str(v))}-digit integer"
+        raise _fail(source, path, f"expected an integer <= {maximum}, got {shown}")
     return v
 
 
@@ -151,6 +237,9 @@ def _relative_path(value: Any, source: str, path: str) -> str:
     """A file name relative to the directory of ``source``; may not leave that directory."""
     if not isinstance(value, str) or not value:
         raise _fail(source, path, f"expected a relative file path, got {value!r}")
+    if any(ord(ch) < 32 or ord(ch) == 127 for ch in value):
+        raise _fail(source, path, f"expected a file path without control characters (such as "
+                                  f"NUL), got {value!r}")
     p = PurePosixPath(value)
     if p.is_absolute() or ".." in p.parts or "\\" in value:
         raise _fail(source, path, f"expected a path inside the directory, got {value!r}")
@@ -187,17 +276,30 @@ def jsonable(value: Any) -> Any:
 # -- camera -------------------------------------------------------------------------------
 
 
+def _check_intrinsics(fx: float, fy: float | None, cx: float, cy: float, w: int, h: int,
+                      source: str, field_path: str, f_key: str = "fx") -> None:
+    """Plausible focal lengths and principal point (``core.plausible``)."""
+    for key, f in ((f_key, fx), ("fy", fy)):
+        if f is not None and (problem := plausible.check_focal(f, w, h)) is not None:
+            raise _fail(source, _join(field_path, key), problem)
+    for key, c, side in (("cx", cx, w), ("cy", cy, h)):
+        if (problem := plausible.check_principal_point(c, side)) is not None:
+            raise _fail(source, _join(field_path, key), problem)
+
+
 def camera_from_dict(d: Any, source: str, field_path: str = "camera") -> CameraModel:
     """The ``camera`` block → ``CameraModel``; ``distortion`` may be omitted (= none)."""
     d = _object(d, source, field_path)
+    lo, hi = plausible.IMAGE_SIDE_PX
     w = _integer(_require(d, "width", source, field_path), source, _join(field_path, "width"),
-                 minimum=1)
+                 minimum=lo, maximum=hi)
     h = _integer(_require(d, "height", source, field_path), source,
-                 _join(field_path, "height"), minimum=1)
+                 _join(field_path, "height"), minimum=lo, maximum=hi)
     vals = {}
     for key in ("fx", "fy", "cx", "cy"):
         vals[key] = _number(_require(d, key, source, field_path), source, _join(field_path, key),
                             positive=key in ("fx", "fy"))
+    _check_intrinsics(vals["fx"], vals["fy"], vals["cx"], vals["cy"], w, h, source, field_path)
     dist = Distortion()
     if "distortion" in d:
         dpath = _join(field_path, "distortion")
@@ -277,6 +379,8 @@ def frame_entry_from_dict(d: Any, source: str, field_path: str) -> FrameEntry:
             plane = primitive_from_json(d["reference_plane"], kind="plane")
         except ValueError as exc:
             raise _fail(source, ppath, str(exc)) from None
+        _number(plane.distance_m, source, _join(ppath, "distance_m"), bounds=plausible.DISTANCE_M,
+                unit="m")
     extra = {k: v for k, v in d.items() if k not in _FRAME_KEYS}
     return FrameEntry(index, ts, paths["ir"], paths["depth"], emitter, plane, extra)
 
@@ -302,7 +406,8 @@ def recording_from_dict(d: Any, source: str = "recording.json") -> RecordingMeta
     fmt = _format(d, RECORDING_FORMAT, source)
     device = _object(_require(d, "device", source, ""), source, "device")
     camera = camera_from_dict(_require(d, "camera", source, ""), source, "camera")
-    unit = _number(_require(d, "depth_unit_m", source, ""), source, "depth_unit_m", positive=True)
+    unit = _number(_require(d, "depth_unit_m", source, ""), source, "depth_unit_m", positive=True,
+                   bounds=plausible.DEPTH_UNIT_M, unit="m")
     frames_raw = _require(d, "frames", source, "")
     if not isinstance(frames_raw, list):
         raise _fail(source, "frames", f"expected a list, got {_typename(frames_raw)}")
@@ -347,7 +452,21 @@ def calibration_pattern_scale(d: Any, source: str = "calibration.json") -> float
     d = _object(d, source, "")
     if "pattern_scale" not in d:
         return DEFAULT_PATTERN_SCALE
-    return _number(d["pattern_scale"], source, "pattern_scale", positive=True)
+    return _number(d["pattern_scale"], source, "pattern_scale", positive=True,
+                   bounds=plausible.PATTERN_SCALE)
+
+
+def calibration_projector_shape(d: Any, source: str = "calibration.json") -> tuple[int, int]:
+    """``(height, width)`` of the projector of a calibration dict (validated): the size its
+    pattern image must have, checked before the image is decoded."""
+    d = _object(d, source, "")
+    pd = _object(_require(d, "projector", source, ""), source, "projector")
+    lo, hi = plausible.IMAGE_SIDE_PX
+    pw = _integer(_require(pd, "width", source, "projector"), source, "projector.width",
+                  minimum=lo, maximum=hi)
+    ph = _integer(_require(pd, "height", source, "projector"), source, "projector.height",
+                  minimum=lo, maximum=hi)
+    return ph, pw
 
 
 def calibration_from_dict(d: Any, pattern: np.ndarray,
@@ -361,12 +480,11 @@ def calibration_from_dict(d: Any, pattern: np.ndarray,
     _format(d, CALIBRATION_FORMAT, source)
     camera = camera_from_dict(_require(d, "camera", source, ""), source, "camera")
     pd = _object(_require(d, "projector", source, ""), source, "projector")
-    pw = _integer(_require(pd, "width", source, "projector"), source, "projector.width", minimum=1)
-    ph = _integer(_require(pd, "height", source, "projector"), source, "projector.height",
-                  minimum=1)
+    ph, pw = calibration_projector_shape(d, source)
     pf = _number(_require(pd, "f", source, "projector"), source, "projector.f", positive=True)
     pcx = _number(_require(pd, "cx", source, "projector"), source, "projector.cx")
     pcy = _number(_require(pd, "cy", source, "projector"), source, "projector.cy")
+    _check_intrinsics(pf, None, pcx, pcy, pw, ph, source, "projector", f_key="f")
     projector = Projector(pw, ph, pf, pcx, pcy)
     td = _object(_require(d, "camera_to_projector", source, ""), source, "camera_to_projector")
     rot = _array(_require(td, "rotation", source, "camera_to_projector"), (3, 3), source,
@@ -377,6 +495,10 @@ def calibration_from_dict(d: Any, pattern: np.ndarray,
         transform = RigidTransform(rot, trans)
     except ValueError as exc:
         raise _fail(source, "camera_to_projector.rotation", str(exc)) from None
+    baseline = float(np.linalg.norm(trans))
+    if (problem := plausible.check_range(baseline, plausible.BASELINE_M, "m")) is not None:
+        raise _fail(source, "camera_to_projector.translation_m",
+                    f"the baseline (its length) is implausible: {problem}")
     calibration_pattern_name(d, source)
     calibration_pattern_scale(d, source)
     pattern = np.asarray(pattern)
@@ -384,6 +506,12 @@ def calibration_from_dict(d: Any, pattern: np.ndarray,
         got = "x".join(str(n) for n in pattern.shape[::-1])
         raise _fail(source, "pattern",
                     f"the pattern image is {got} but the projector is {pw}x{ph}")
+    if not np.all(np.isfinite(pattern)):
+        raise _fail(source, "pattern_scale", "the pattern image times pattern_scale overflows")
+    if pattern.size and float(np.max(pattern)) == float(np.min(pattern)):
+        raise _fail(source, "pattern",
+                    f"the pattern image has no dots (every pixel is {float(np.max(pattern)):g}); "
+                    "expected a dot pattern")
     quality = _object(d.get("quality", {}), source, "quality")
     extra = {k: v for k, v in d.items() if k not in _CALIBRATION_KEYS}
     return Calibration(camera, projector, transform, pattern.astype(np.float32),

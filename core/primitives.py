@@ -18,6 +18,7 @@ the box axes in the camera frame) and ``size`` (full extents along them,
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -272,6 +273,33 @@ def primitive_kind(primitive: Primitive) -> str:
     return primitive.kind
 
 
+def _check_json_numbers(value, key: str, n: int, kind: str) -> None:
+    """``value`` is a number (``n == 1``), a list of ``n`` numbers, or 3 lists of 3 (``n == 9``);
+    ``ValueError`` naming ``key`` otherwise."""
+    def finite(x) -> bool:
+        if isinstance(x, bool) or not isinstance(x, int | float):
+            return False
+        try:
+            return math.isfinite(float(x))
+        except OverflowError:
+            return False
+
+    if n == 1:
+        ok = finite(value)
+        want = "a finite number"
+    elif n == 9:
+        ok = (isinstance(value, list) and len(value) == 3
+              and all(isinstance(r, list) and len(r) == 3 and all(map(finite, r)) for r in value))
+        want = "3 lists of 3 finite numbers"
+    else:
+        ok = isinstance(value, list) and len(value) == n and all(map(finite, value))
+        want = f"a list of {n} finite numbers"
+    if not ok:
+        shown = repr(value)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+        raise ValueError(f"invalid {kind}: field '{key}': expected {want}, got {shown}")
+
+
 def primitive_from_json(data: dict, kind: str | None = None) -> Primitive:
     """Parse DESIGN.md's primitive JSON; the kind is told by the keys (or checked against ``kind``).
 
@@ -297,6 +325,8 @@ def primitive_from_json(data: dict, kind: str | None = None) -> Primitive:
     for key in required:
         if key not in data:
             raise ValueError(f"{found} JSON is missing the field '{key}'")
+        _check_json_numbers(data[key], key, {"normal": 3, "center_m": 3, "size_m": 3,
+                                             "rotation": 9}.get(key, 1), found)
     try:
         if found == "plane":
             return Plane(data["normal"], data["distance_m"])

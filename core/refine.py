@@ -52,6 +52,7 @@ from core.cost import (
     normalize_local_mean_labels,
     normalize_local_mean_labels_jacobian,
 )
+from core.plausible import DISTANCE_M
 from core.primitives import Cuboid, Plane, Sphere
 from core.render import (
     PatternLookup,
@@ -541,6 +542,13 @@ def _check_inputs(ir, calibration: Calibration, initial, mask, method: str):
         )
     if not np.all(np.isfinite(initial.to_params())):
         raise RefineError(f"the initial {initial.kind} has non-finite parameters")
+    far_m = float(initial.distance_m if isinstance(initial, Plane) else np.linalg.norm(initial.center_m))
+    if far_m > DISTANCE_M[1]:
+        what = "distance_m" if isinstance(initial, Plane) else "center_m"
+        raise RefineError(
+            f"the initial {initial.kind} is not in view: its {what} is {far_m:g} m from the "
+            f"camera, beyond the {DISTANCE_M[1]:g} m a structured-light camera can see"
+        )
     ir = np.asarray(ir)
     if ir.ndim != 2:
         raise RefineError(f"the IR image must be 2-D (H, W), got shape {ir.shape}")

@@ -21,6 +21,8 @@ import contextlib
 import json
 import os
 import shutil
+import stat
+import struct
 import tempfile
 import time
 from pathlib import Path
@@ -39,10 +41,13 @@ from core.formats import (
     calibration_pattern_name,
     calibration_pattern_scale,
     calibration_to_dict,
+    calibration_projector_shape,
     jsonable,
+    parse_json_text,
     recording_from_dict,
     recording_to_dict,
 )
+from core.plausible import IMAGE_SIDE_PX
 from core.sensor import Calibration
 from drivers.base import Frame
 
@@ -53,10 +58,14 @@ __all__ = [
     "RecordingWriter",
     "atomic_write_bytes",
     "atomic_write_text",
+    "check_regular_file",
+    "is_recording_dir",
     "load_calibration",
     "load_recording",
+    "png_header",
     "read_json",
     "read_png16",
+    "read_png_file_header",
     "save_calibration",
     "write_png16",
     "write_recording_meta",
@@ -67,6 +76,7 @@ CALIBRATION_JSON = "calibration.json"
 PATTERN_PNG = "pattern.png"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
 
 
 def _current_umask() -> int:
@@ -125,43 +135,123 @@ def _write_json(path: Path, data: Any) -> Path:
     return atomic_write_text(path, json.dumps(data, indent=1, allow_nan=False) + "\n")
 
 
-def read_json(path: str | os.PathLike) -> Any:
-    """Parse a JSON file; ``FormatError`` naming the file when it is missing or not JSON."""
+#: a JSON file larger than this is refused before it is read (the formats' files are kB)
+MAX_JSON_BYTES = 64 * 1024 * 1024
+
+
+def check_regular_file(path: str | os.PathLike) -> os.stat_result:
+    """``os.stat`` of an input file, refused unless it is a regular file (after symlinks).
+
+    A FIFO or a device would block or never end a read, so they are refused
+    before anything opens them. ``FormatError`` naming the file (missing, a
+    directory, not a regular file, a symlink loop, a path through a file,
+    no permission).
+    """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        st = os.stat(path)
     except FileNotFoundError:
         raise FormatError(f"{path}: missing", source=str(path)) from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise FormatError(f"{path}: cannot be read ({exc})", source=str(path)) from None
+    except OSError as exc:  # ELOOP, ENOTDIR, EACCES, ENAMETOOLONG, a NUL byte (ValueError below)
+        raise FormatError(f"{path}: cannot be read ({exc.strerror or exc})",
+                          source=str(path)) from None
+    except ValueError as exc:  # an embedded NUL byte
+        raise FormatError(f"{path!r}: cannot be read ({exc})", source=str(path)) from None
+    if stat.S_ISDIR(st.st_mode):
+        raise FormatError(f"{path}: cannot be read (is a directory; expected a file)",
+                          source=str(path))
+    if not stat.S_ISREG(st.st_mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(st.st_mode) else "a socket" if stat.S_ISSOCK(st.st_mode)
+                else "a device")
+        raise FormatError(f"{path}: cannot be read (is {kind}; expected a regular file)",
+                          source=str(path))
+    return st
+
+
+def _read_bytes(path: Path) -> bytes:
+    check_regular_file(path)
     try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise FormatError(
-            f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})",
-            source=str(path),
-        ) from None
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise FormatError(f"{path}: missing", source=str(path)) from None
+    except OSError as exc:
+        raise FormatError(f"{path}: cannot be read ({exc.strerror or exc})",
+                          source=str(path)) from None
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Parse a JSON file; ``FormatError`` naming the file when it is missing, not a regular file,
+    larger than ``MAX_JSON_BYTES``, not UTF-8 or not JSON, nested too deeply or holding a number
+    of absurd length (``core.formats.parse_json_text``)."""
+    path = Path(path)
+    st = check_regular_file(path)
+    if st.st_size > MAX_JSON_BYTES:
+        raise FormatError(f"{path}: {st.st_size} bytes; a JSON file of this format is at most "
+                          f"{MAX_JSON_BYTES // (1024 * 1024)} MB", source=str(path))
+    try:
+        text = _read_bytes(path).decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise FormatError(f"{path}: cannot be read ({exc})", source=str(path)) from None
+    return parse_json_text(text, str(path))
 
 
 # -- 16-bit PNG -----------------------------------------------------------------------------
 
 
-def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None) -> np.ndarray:
+def png_header(data: bytes, path: str | os.PathLike = "") -> tuple[int, int, int, int]:
+    """``(width, height, bit depth, colour type)`` from a PNG's IHDR chunk, before decoding;
+    ``FormatError`` naming ``path`` unless ``data`` starts like a PNG."""
+    if not data.startswith(_PNG_SIGNATURE):
+        raise FormatError(f"{path}: not a PNG file", source=str(path))
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise FormatError(f"{path}: corrupt PNG (no IHDR header)", source=str(path))
+    width, height = struct.unpack(">II", data[16:24])
+    return width, height, data[24], data[25]
+
+
+def read_png_file_header(path: str | os.PathLike) -> tuple[int, int, int, int]:
+    """``png_header`` of a file, reading its first 33 bytes only (a regular file: checked)."""
+    path = Path(path)
+    check_regular_file(path)
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(33)
+    except OSError as exc:
+        raise FormatError(f"{path}: cannot be read ({exc.strerror or exc})",
+                          source=str(path)) from None
+    return png_header(head, path)
+
+
+def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None,
+               what: str = "camera") -> np.ndarray:
     """A single-channel uint16 PNG → ``(H, W)`` uint16 array.
 
-    ``shape`` (``(height, width)``), when given, is checked. Raises
+    Refused before it is opened unless a regular file; the header (IHDR) is
+    checked before decoding: 16-bit greyscale, and ``shape``
+    (``(height, width)`` of the ``what``) when given, else at most
+    ``core.plausible.IMAGE_SIDE_PX`` a side. Raises
     ``FormatError`` naming the file when it is missing, not a PNG, truncated
     or corrupt, not 16-bit single-channel, or of another size.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise FormatError(f"{path}: missing", source=str(path)) from None
-    except (IsADirectoryError, PermissionError) as exc:
-        raise FormatError(f"{path}: cannot be read ({exc})", source=str(path)) from None
-    if not data.startswith(_PNG_SIGNATURE):
-        raise FormatError(f"{path}: not a PNG file", source=str(path))
+    data = _read_bytes(path)
+    width, height, bit_depth, colour = png_header(data, path)
+    if bit_depth != 16 or colour != 0:
+        dtype = {16: "uint16"}.get(bit_depth, "uint8") if colour != 3 else "uint8"
+        raise FormatError(
+            f"{path}: expected a 16-bit single-channel PNG, got {dtype} with "
+            f"{_PNG_CHANNELS.get(colour, '?')} channel(s) ({bit_depth}-bit, colour type "
+            f"{colour})", source=str(path),
+        )
+    if shape is not None and (height, width) != tuple(shape):
+        raise FormatError(
+            f"{path}: image is {width}x{height} but the {what} is {shape[1]}x{shape[0]}",
+            source=str(path),
+        )
+    side = IMAGE_SIDE_PX[1]
+    if width > side or height > side:
+        raise FormatError(f"{path}: image is {width}x{height}; expected at most {side} pixels "
+                          "a side", source=str(path))
     if _PNG_IEND not in data[-1024:]:
         raise FormatError(f"{path}: truncated PNG (no IEND chunk; {len(data)} bytes)",
                           source=str(path))
@@ -241,17 +331,34 @@ class Recording:
             raise IndexError(f"{self.path}: frame {i} out of range (the recording has {n})")
         return self.meta.frames[int(i)]
 
+    def frame_path(self, i: int, stream: str) -> Path | None:
+        """The file of frame ``i``'s ``stream`` (``"ir"`` or ``"depth"``), or None; a
+        ``FormatError`` when it resolves (through symlinks) outside the recording."""
+        entry = self._entry(i)
+        name = getattr(entry, stream)
+        if name is None:
+            return None
+        path = self.path / name
+        real = Path(os.path.realpath(path))
+        root = Path(os.path.realpath(self.path))
+        if not real.is_relative_to(root):
+            pos = int(i) % len(self.meta.frames)
+            raise FormatError(
+                f"{self.path / RECORDING_JSON}: frames[{pos}].{stream}: {name!r} resolves to "
+                f"{real}, outside the recording; expected a file inside {self.path}",
+                source=str(self.path / RECORDING_JSON), field=f"frames[{pos}].{stream}",
+            )
+        return path
+
     def load_ir(self, i: int) -> np.ndarray | None:
         """IR of frame ``i`` as uint16 ``(H, W)``, or None when the frame has none."""
-        entry = self._entry(i)
-        return None if entry.ir is None else read_png16(self.path / entry.ir, self.camera.shape)
+        path = self.frame_path(i, "ir")
+        return None if path is None else read_png16(path, self.camera.shape)
 
     def load_depth(self, i: int) -> np.ndarray | None:
         """Depth of frame ``i`` as uint16 ``(H, W)`` in ``depth_unit_m``, or None."""
-        entry = self._entry(i)
-        if entry.depth is None:
-            return None
-        return read_png16(self.path / entry.depth, self.camera.shape)
+        path = self.frame_path(i, "depth")
+        return None if path is None else read_png16(path, self.camera.shape)
 
     def load_frame(self, i: int, sequence: int | None = None) -> Frame:
         """Frame ``i`` as a ``drivers.base.Frame`` (``sequence`` defaults to ``i``)."""
@@ -281,14 +388,33 @@ def _recording_dir(path: str | os.PathLike) -> Path:
     return path
 
 
+def is_recording_dir(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a directory holding a ``recording.json`` of this format (what
+    slcapture wrote; ``--overwrite`` replaces nothing else)."""
+    path = Path(path)
+    json_path = path / RECORDING_JSON
+    try:
+        if not path.is_dir() or not json_path.is_file():
+            return False
+        return recording_from_dict(read_json(json_path), str(json_path)) is not None
+    except (FormatError, OSError):
+        return False
+
+
 def load_recording(path: str | os.PathLike) -> Recording:
     """Open a recording directory (or its ``recording.json``); metadata validated now."""
     directory = _recording_dir(path)
-    if not directory.is_dir():
-        raise FormatError(f"{directory}: not a recording (no such directory)",
+    try:
+        st = os.stat(directory)
+    except (OSError, ValueError) as exc:
+        why = "no such directory" if isinstance(exc, FileNotFoundError) else (
+            getattr(exc, "strerror", None) or str(exc))
+        raise FormatError(f"{directory}: not a recording ({why})", source=str(directory)) from None
+    if not stat.S_ISDIR(st.st_mode):
+        raise FormatError(f"{directory}: not a recording (not a directory)",
                           source=str(directory))
     json_path = directory / RECORDING_JSON
-    if not json_path.exists():
+    if not os.path.lexists(json_path):
         raise FormatError(f"{json_path}: missing (is {directory} a recording?)",
                           source=str(json_path))
     meta = recording_from_dict(read_json(json_path), source=str(json_path))
@@ -442,7 +568,13 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     source = str(path)
     pattern_path = path.parent / calibration_pattern_name(data, source)
     scale = calibration_pattern_scale(data, source)
-    pattern = read_png16(pattern_path).astype(np.float64) * scale
+    ph, pw = calibration_projector_shape(data, source)
+    width, height, _, _ = read_png_file_header(pattern_path)
+    if (height, width) != (ph, pw):  # before decoding: the header tells the size
+        raise FormatError(f"{source}: pattern: the pattern image is {width}x{height} but the "
+                          f"projector is {pw}x{ph}", source=source, field="pattern")
+    with np.errstate(over="ignore"):  # an overflow is refused by calibration_from_dict
+        pattern = read_png16(pattern_path, (ph, pw), "projector").astype(np.float64) * scale
     return calibration_from_dict(data, pattern.astype(np.float32), source)
 
 

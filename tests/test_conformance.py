@@ -254,7 +254,10 @@ def _fake_openni2(kind: str):
 def _fake_freenect(kind: str):
     from test_drivers_freenect import FakeFreenect
 
-    from drivers.freenect import FreenectCamera
+    try:  # drivers.freenect refuses to import where libfreenect is not installed
+        from drivers.freenect import FreenectCamera
+    except ImportError:
+        return None
 
     raw = np.full((480, 640), 800, dtype=np.uint16)
     if kind == "silent":
@@ -288,7 +291,7 @@ FAKES = {"openni2": _fake_openni2, "freenect": _fake_freenect, "uvc": _fake_uvc}
 def test_read_timeout_with_fake_native_layer(driver, request):
     made = FAKES[driver]("silent")
     if made is None:
-        pytest.skip(f"{driver} bindings unavailable")
+        pytest.skip(f"{driver} backend unavailable on this machine (its module cannot be imported)")
     cam, release = made
     _record(request.config, f"{driver} (fake)", "exercised (time-out, unplug)")
     with cam:
@@ -305,7 +308,7 @@ def test_read_timeout_with_fake_native_layer(driver, request):
 def test_unplug_mid_stream_with_fake_native_layer(driver):
     made = FAKES[driver]("unplug")
     if made is None:
-        pytest.skip(f"{driver} bindings unavailable")
+        pytest.skip(f"{driver} backend unavailable on this machine (its module cannot be imported)")
     cam, unplug = made
     with cam:
         _check_frame(cam.read(2.0), cam.camera_model)

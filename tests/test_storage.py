@@ -394,15 +394,20 @@ def test_calibration_round_trip_within_quantisation(tmp_path_factory, peak, seed
     assert load_calibration(d).projector == cal.projector  # a directory works as well
 
 
-def test_calibration_zero_pattern_and_default_scale(tmp_path):
+def test_calibration_zero_pattern_refused_and_default_scale(tmp_path):
+    # an all-zero (or constant) pattern has no dots: refining against it measures nothing
     save_calibration(make_calibration(np.zeros((4, 5), np.float32)), tmp_path)
-    assert np.all(load_calibration(tmp_path).pattern == 0)
+    with pytest.raises(FormatError, match=r"calibration\.json: pattern: the pattern image has "
+                                          r"no dots \(every pixel is 0\)"):
+        load_calibration(tmp_path)
     # a hand-made calibration without pattern_scale reads the PNG as value / 65535
     d = json.loads((tmp_path / "calibration.json").read_text())
     del d["pattern_scale"]
     (tmp_path / "calibration.json").write_text(json.dumps(d))
-    write_png16(tmp_path / "pattern.png", np.full((4, 5), 65535, np.uint16))
-    np.testing.assert_allclose(load_calibration(tmp_path).pattern, 1.0)
+    png = np.full((4, 5), 65535, np.uint16)
+    png[0, 0] = 0
+    write_png16(tmp_path / "pattern.png", png)
+    np.testing.assert_allclose(load_calibration(tmp_path).pattern, png / 65535.0, rtol=1e-6)
 
 
 def test_save_calibration_refuses_negative_or_nan_pattern(tmp_path):
