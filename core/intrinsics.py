@@ -77,12 +77,20 @@ class Checkerboard:
         return pts.astype(np.float64) * self.square_m
 
 
+#: inner corners along a side of a checkerboard (OpenCV's detector needs at least 2)
+MAX_BOARD_CORNERS = 100
+
+
 def parse_checkerboard(spec: str, square_m: float) -> Checkerboard:
     """``"COLSxROWS"`` (inner corners) and the square size → a ``Checkerboard``."""
     parts = str(spec).lower().split("x")
     if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
         raise ValueError(f"checkerboard must be COLSxROWS inner corners (e.g. 9x6), got {spec!r}")
-    return Checkerboard(int(parts[0]), int(parts[1]), square_m)
+    cols, rows = (int(p) for p in parts)
+    if not (2 <= cols <= MAX_BOARD_CORNERS and 2 <= rows <= MAX_BOARD_CORNERS):
+        raise ValueError(f"checkerboard must have 2 to {MAX_BOARD_CORNERS} inner corners a side, "
+                         f"got {spec!r}")
+    return Checkerboard(cols, rows, square_m)
 
 
 def to_uint8(ir: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

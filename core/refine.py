@@ -542,7 +542,8 @@ def _check_inputs(ir, calibration: Calibration, initial, mask, method: str):
         )
     if not np.all(np.isfinite(initial.to_params())):
         raise RefineError(f"the initial {initial.kind} has non-finite parameters")
-    far_m = float(initial.distance_m if isinstance(initial, Plane) else np.linalg.norm(initial.center_m))
+    far_m = float(initial.distance_m if isinstance(initial, Plane)
+                  else np.linalg.norm(initial.center_m))
     if far_m > DISTANCE_M[1]:
         what = "distance_m" if isinstance(initial, Plane) else "center_m"
         raise RefineError(

@@ -40,8 +40,8 @@ from core.formats import (
     calibration_from_dict,
     calibration_pattern_name,
     calibration_pattern_scale,
-    calibration_to_dict,
     calibration_projector_shape,
+    calibration_to_dict,
     jsonable,
     parse_json_text,
     recording_from_dict,
@@ -431,9 +431,11 @@ class RecordingWriter:
 
     ``camera`` and ``depth_unit_m`` default to those of the first frame.
     A directory that exists and is not empty is refused unless
-    ``overwrite=True`` (which removes its ``recording.json`` and ``frames/``
-    first). Use as a context manager: the JSON is written on exit, also when
-    an exception ends the block, so a writer that fails midway leaves a
+    ``overwrite=True`` and it is a recording (``is_recording_dir``): then its
+    ``recording.json`` and ``frames/`` are removed first. (The CLI writes into a
+    fresh staged directory instead and renames it into place on success.)
+    Use as a context manager: the JSON is written on exit, also when an
+    exception ends the block, so a writer that fails midway leaves a
     readable recording of the frames completely written (each image file is
     itself written atomically) — or, if the process dies, no
     ``recording.json`` at all, never half of one.
@@ -451,6 +453,11 @@ class RecordingWriter:
                 raise FileExistsError(
                     f"{self.path}: directory exists and is not empty (pass overwrite=True, "
                     "or --overwrite on the command line, to replace the recording)"
+                )
+            if not is_recording_dir(self.path):
+                raise FileExistsError(
+                    f"{self.path}: is not a recording (no valid {RECORDING_JSON}); overwrite "
+                    "only replaces recordings"
                 )
             with contextlib.suppress(FileNotFoundError):
                 (self.path / RECORDING_JSON).unlink()

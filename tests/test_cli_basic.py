@@ -116,7 +116,7 @@ def test_record_into_unwritable_place(tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     code, _, err = run(capsys, "record", "--device", f"replay://{tmp_path / 'src'}",
                          "--out", str(tmp_path / "file" / "rec"), "--frames", "1")
-    assert code == 2 and "cannot write the recording" in err and "Traceback" not in err
+    assert code == 2 and "cannot be written" in err and "Traceback" not in err
 
 
 @pytest.mark.parametrize("bad", [["--frames", "0"], ["--frames", "x"], ["--timeout", "-1"],

@@ -63,13 +63,16 @@ def test_progress_counts_the_steps_on_stderr(wall_recording, capsys):
     _, rec, cal_json, _, _ = wall_recording
     args = ["refine", rec, "--frame", "0", "--calibration", cal_json, "--primitive", "plane",
             "--json"]
-    assert main(args) == 0
+    assert main([*args, "--progress"]) == 0
     out = capsys.readouterr()
     iterations = json.loads(out.out)["iterations"]
-    assert "refine (fast)" in out.err
+    assert "refine (fast)" in out.err and "nan" not in out.err
     steps = int(re.findall(r" (\d+)step \[", out.err)[-1])  # the counter's last value
     assert 1 <= steps <= iterations  # accepted steps; an iteration may end in no step
     assert main([*args, "--no-progress"]) == 0
+    out = capsys.readouterr()
+    assert "refine (" not in out.err and json.loads(out.out)["iterations"] == iterations
+    assert main(args) == 0  # by default only when stderr is a terminal (here it is not)
     out = capsys.readouterr()
     assert "refine (" not in out.err and json.loads(out.out)["iterations"] == iterations
 

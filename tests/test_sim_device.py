@@ -69,7 +69,7 @@ def test_sim_camera_default_scene_and_kinect_preset():
     ("sim://realsense", "unknown simulated sensor"),
     ("sim://astra?colour=red", "unknown parameter"),
     ("sim://astra?seed=abc", "seed must be an integer"),
-    ("sim://astra?fps=0", "fps must be positive"),
+    ("sim://astra?fps=0", "fps: expected a value between 0.01 and 1000 frames/s, got 0"),
 ])
 def test_bad_sim_uris(uri, words):
     with pytest.raises(DeviceNotFound, match=words):

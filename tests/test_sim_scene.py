@@ -140,7 +140,7 @@ def test_top_level_and_file_errors(tmp_path):
     broken.write_text("{\"format\": ")
     with pytest.raises(SceneError, match=r"broken\.json: not valid JSON \(line 1"):
         load_scene(broken)
-    with pytest.raises(SceneError, match="cannot read"):
+    with pytest.raises(SceneError, match="cannot be read"):
         load_scene(tmp_path)  # a directory
     both = _bad(["objects", 1, "rotvec_deg"], [0, 0, 1])
     both["objects"][1]["rotation"] = np.eye(3).tolist()

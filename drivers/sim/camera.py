@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 from core.camera import CameraModel
+from core.plausible import FPS, check_range
 from drivers.base import (
     Backend,
     Camera,
@@ -72,8 +73,8 @@ class SimCamera(Camera):
             self._fps = float(query.get("fps", "30"))
         except ValueError:
             raise DeviceNotFound(f"{uri}: seed must be an integer and fps a number") from None
-        if not self._fps > 0:
-            raise DeviceNotFound(f"{uri}: fps must be positive, got {self._fps}")
+        if (problem := check_range(self._fps, FPS, "frames/s")) is not None:
+            raise DeviceNotFound(f"{uri}: fps: {problem}")
         self._preset = preset
         self._scene_spec = query.get("scene")
         self._sim: Simulator | None = None

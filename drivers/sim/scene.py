@@ -57,12 +57,15 @@ Errors raise :class:`SceneError` naming the file and the field.
 
 from __future__ import annotations
 
-import json
+import math
+import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
+from core import plausible
+from core.formats import FormatError
 from core.transforms import is_rotation, rotvec_to_matrix
 
 __all__ = ["SCENE_FORMAT", "Material", "Scene", "SceneError", "SceneObject", "Shot", "Texture",
@@ -148,6 +151,20 @@ class Scene:
 # -- parsing ------------------------------------------------------------------------------
 
 
+def _finite_number(x) -> bool:
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
+
+
+def _shown(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 class _Ctx:
     def __init__(self, source: str) -> None:
         self.source = source
@@ -162,9 +179,15 @@ class _Ctx:
                 return float(default)
             raise self.fail(f"{where}.{key}", "missing (expected a number)")
         v = d[key]
-        if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.fail(f"{where}.{key}", f"expected a finite number, got {_shown(v)}")
+        try:
+            v = float(v)
+        except OverflowError:
+            raise self.fail(f"{where}.{key}", f"expected a finite number, got a "
+                                              f"{len(str(abs(d[key])))}-digit integer") from None
+        if not np.isfinite(v):
             raise self.fail(f"{where}.{key}", f"expected a finite number, got {v!r}")
-        v = float(v)
         if positive and v <= 0:
             raise self.fail(f"{where}.{key}", f"expected a positive number, got {v}")
         if (lo is not None and v < lo) or (hi is not None and v > hi):
@@ -175,10 +198,10 @@ class _Ctx:
         if key not in d:
             raise self.fail(f"{where}.{key}", f"missing (expected {n} numbers)")
         v = d[key]
-        ok = isinstance(v, list) and len(v) == n and all(
-            isinstance(x, int | float) and not isinstance(x, bool) and np.isfinite(x) for x in v)
+        ok = isinstance(v, list) and len(v) == n and all(map(_finite_number, v))
         if not ok:
-            raise self.fail(f"{where}.{key}", f"expected a list of {n} finite numbers, got {v!r}")
+            raise self.fail(f"{where}.{key}",
+                            f"expected a list of {n} finite numbers, got {_shown(v)}")
         return np.array(v, dtype=np.float64)
 
     def rotation(self, d: dict, where: str) -> np.ndarray:
@@ -322,7 +345,7 @@ def parse_scene(data, source: str = "<scene>") -> Scene:
         raise ctx.fail("unit.seed", f"expected a non-negative integer, got {seed!r}")
     realism = {key: _parse_realism(ctx, key, unit.pop(key)) for key in _REALISM_KEYS
                if key in unit}
-    _check_unit(ctx, unit)
+    _check_unit(ctx, unit, PRESETS[sensor].width, PRESETS[sensor].height)
     lighting = data.get("lighting", {})
     if not isinstance(lighting, dict):
         raise ctx.fail("lighting", f"expected an object, got {type(lighting).__name__}")
@@ -415,7 +438,15 @@ def _parse_realism(ctx: _Ctx, key: str, value) -> dict:
     return out
 
 
-def _check_unit(ctx: _Ctx, unit: dict) -> None:
+#: plausible ranges of the unit's explicit deviations (``core.plausible`` for the camera-wide
+#: ones): a finite but absurd value (``fx: 1e-6``) would hang the defocus blur or measure nothing
+_UNIT_RANGES = {"baseline_m": (*plausible.BASELINE_M, "m"),
+                "reference_distance_error_m": (-0.5, 0.5, "m"), "fb_error": (-0.5, 0.5, ""),
+                "projector_offset_m": (-0.1, 0.1, "m"), "projector_rotation_deg": (-30, 30, "deg"),
+                "reference_tilt_deg": (-30, 30, "deg"), "distortion": (-10.0, 10.0, "")}
+
+
+def _check_unit(ctx: _Ctx, unit: dict, width: int, height: int) -> None:
     for key, value in unit.items():
         if key not in _UNIT_SHAPES:
             raise ctx.fail(f"unit.{key}",
@@ -423,29 +454,41 @@ def _check_unit(ctx: _Ctx, unit: dict) -> None:
                            f"{', '.join(_UNIT_SHAPES)}")
         n = _UNIT_SHAPES[key]
         if n == 0:
-            ctx.number(unit, key, "unit")
+            v = ctx.number(unit, key, "unit")
+            values = [v]
         elif n > 0:
-            ctx.vector(unit, key, "unit", n)
+            values = ctx.vector(unit, key, "unit", n).tolist()
         else:
             ok = isinstance(value, list) and len(value) in (4, 5) and all(
-                isinstance(x, int | float) and not isinstance(x, bool) for x in value)
+                map(_finite_number, value))
             if not ok:
                 raise ctx.fail(f"unit.{key}",
-                               "expected 4 or 5 Brown coefficients (k1 k2 p1 p2 [k3])")
+                               "expected 4 or 5 finite Brown coefficients (k1 k2 p1 p2 [k3]), "
+                               f"got {_shown(value)}")
+            values = [float(x) for x in value]
+        if key in ("fx", "fy", "projector_f"):
+            problem = plausible.check_focal(values[0], width, height)
+        elif key in ("cx", "cy"):
+            problem = plausible.check_principal_point(values[0], width if key == "cx" else height)
+        else:
+            lo, hi, u = _UNIT_RANGES[key]
+            bad = [x for x in values if not lo <= x <= hi]
+            problem = None if not bad else (
+                f"expected {'numbers' if len(values) > 1 else 'a value'} "
+                f"{plausible.describe_range(lo, hi, u)}, got {_shown(value)}")
+        if problem is not None:
+            raise ctx.fail(f"unit.{key}", problem)
 
 
 def load_scene(path: str | Path) -> Scene:
     """Read and validate a scene file; :class:`SceneError` names the file and the field."""
+    from drivers.storage import read_json  # regular files only, bounded depth and digits
+
     path = Path(path)
+    if not os.path.lexists(path):
+        raise SceneError(f"{path}: scene file not found")
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(f"{path}: scene file not found") from None
-    except OSError as exc:
-        raise SceneError(f"{path}: cannot read the scene file ({exc.strerror})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SceneError(f"{path}: not valid JSON (line {exc.lineno}, column {exc.colno}: "
-                         f"{exc.msg})") from None
+        data = read_json(path)
+    except FormatError as exc:
+        raise SceneError(str(exc)) from None
     return parse_scene(data, str(path))

@@ -8,8 +8,10 @@ intrinsics of ``slcapture calibrate-camera`` instead of the recording's),
 ``--pattern-scale X``, ``--alternation N`` (eq. 5–6 iterations),
 ``--free center,rotation,focal``, ``--json`` (print the quality block to
 stdout), ``--progress/--no-progress`` (a tqdm bar on stderr per stage and
-iteration). Writes ``DIR/calibration.json`` and ``DIR/pattern.png``
-atomically (``drivers.storage.save_calibration``).
+iteration; default: when stderr is a terminal), ``--overwrite`` (replace a
+calibration already in ``DIR``). Writes ``DIR/calibration.json`` and
+``DIR/pattern.png`` staged and renamed into place on success
+(``slcapture.cli._outputs``, ``drivers.storage.save_calibration``).
 
 The helpers here (frame specs, camera files, gathering the shots of a
 recording) are shared by ``calibrate-camera`` and ``sensitivity``.
@@ -39,8 +41,16 @@ from core.intrinsics import (
     parse_checkerboard,
 )
 from core.primitives import Plane
-from drivers.storage import Recording, load_recording, read_json, save_calibration
+from drivers.storage import (
+    CALIBRATION_JSON,
+    Recording,
+    load_recording,
+    read_json,
+    save_calibration,
+)
 from slcapture.cli import CliError
+from slcapture.cli._args import finite_cost, progress_enabled
+from slcapture.cli._outputs import Outputs
 
 __all__ = [
     "CAMERA_FORMAT",
@@ -71,6 +81,9 @@ def parse_frame_spec(spec: str | None, n_frames: int) -> list[int]:
                 a, b = (int(x) for x in part.split("-", 1))
                 if b < a:
                     raise ValueError
+                if a < 0 or b >= n_frames:  # before the range is built: 0-99999999999
+                    raise CliError(f"--frames: positions {a}-{b} outside the recording's "
+                                   f"0-{n_frames - 1}")
                 out.update(range(a, b + 1))
             else:
                 out.add(int(part))
@@ -188,7 +201,7 @@ class StageBar:
             self.bar = tqdm(total=n, desc=self.prefix + stage, unit="it", file=sys.stderr,
                             leave=self.leave, disable=None if self.enabled is None else False)
         self.bar.n = min(i, n)
-        self.bar.set_postfix(cost=f"{cost:.4g}")
+        self.bar.set_postfix(cost=finite_cost(cost))
         self.bar.refresh()
 
     def close(self) -> None:
@@ -290,13 +303,26 @@ def register(subparsers) -> None:
     p.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="progress bars on stderr (default on)",
+        default=None,
+        help="progress bars on stderr (default: when stderr is a terminal)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace a calibration already in DIR"
     )
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_recording(args.recording, "REC")
+        outputs.input_file(args.camera, "--camera")
+        staged = outputs.calibration(args.out, "--out")
+        code = _run(args, staged)
+        outputs.commit()
+    return code
+
+
+def _run(args: argparse.Namespace, staged: Path) -> int:
     rec = load_recording(args.recording)
     camera = load_camera_file(args.camera) if args.camera else rec.camera
     if camera.shape != rec.camera.shape:
@@ -318,7 +344,7 @@ def run(args: argparse.Namespace) -> int:
     options = CalibrationOptions(
         pattern_scale=args.pattern_scale, alternation_iterations=args.alternation, free=args.free
     )
-    bar = StageBar(args.progress)
+    bar = StageBar(progress_enabled(args.progress))
     try:
         depths = [s.depth_m for s in sources] if args.wall_quality else None
         cal = calibrate(camera, shots, options, progress=bar, depths_m=depths)
@@ -335,9 +361,8 @@ def run(args: argparse.Namespace) -> int:
     cal = type(cal)(
         cal.camera, cal.projector, cal.camera_to_projector, cal.pattern, quality=quality
     )
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    path = save_calibration(cal, out)
+    save_calibration(cal, staged)
+    path = Path(args.out) / CALIBRATION_JSON
     if args.json:
         print(json.dumps({"path": str(path), "quality": quality}))
     else:

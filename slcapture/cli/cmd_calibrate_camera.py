@@ -12,7 +12,8 @@ atomically::
      "recording": "REC"}
 
 ``slcapture calibrate --camera CAMERA.json`` takes it instead of the
-recording's intrinsics.
+recording's intrinsics. An existing ``CAMERA.json`` needs ``--overwrite``; an input is
+never overwritten.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 from core.intrinsics import INTRINSICS_MODELS, calibrate_intrinsics, find_checkerboard
 from drivers.storage import atomic_write_text, load_recording
 from slcapture.cli import CliError
+from slcapture.cli._outputs import Outputs
 from slcapture.cli.cmd_calibrate import (
     CAMERA_FORMAT,
     add_board_arguments,
@@ -52,10 +54,20 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="CAMERA.json", help="file to write")
     p.add_argument("--frames", metavar="SPEC", help="recording positions to use, e.g. 0,2,4-20")
     p.add_argument("--json", action="store_true", help="print the result to stdout")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_recording(args.recording, "REC")
+        staged = outputs.file(args.out, "--out")
+        code = _run(args, staged)
+        outputs.commit()
+    return code
+
+
+def _run(args: argparse.Namespace, staged: Path) -> int:
     board = board_from_args(args)
     rec = load_recording(args.recording)
     positions = parse_frame_spec(args.frames, len(rec))
@@ -95,8 +107,7 @@ def run(args: argparse.Namespace) -> int:
         "recording": str(Path(args.recording)),
     }
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
+    atomic_write_text(staged, json.dumps(doc, indent=2) + "\n")
     if args.json:
         print(json.dumps(doc))
     else:

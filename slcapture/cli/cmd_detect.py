@@ -6,7 +6,8 @@ support (the number of depth pixels that carry it). ``--json`` prints one
 object ``{"primitive": kind, "detected": {...}, "support": n, "rms_m": r,
 "elapsed_s": t, "frame": N, "extra": {...}}`` to stdout. ``--mask-out``
 writes the supporting pixels as an 8-bit PNG (255 = supporting), usable as
-``slcapture refine --mask``.
+``slcapture refine --mask``; an existing one needs ``--overwrite``, and an input is never
+overwritten.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import time
 from pathlib import Path
 
@@ -21,9 +23,11 @@ import cv2
 import numpy as np
 
 from core.detect import Detection, detect_primitive
+from core.formats import FormatError
 from core.primitives import Plane
-from drivers.storage import atomic_write_bytes, load_recording
+from drivers.storage import atomic_write_bytes, load_recording, read_png_file_header
 from slcapture.cli import CliError
+from slcapture.cli._outputs import Outputs
 
 __all__ = ["parse_int_list", "read_mask_png", "register", "write_mask_png"]
 
@@ -49,6 +53,7 @@ def register(subparsers) -> None:
     p.add_argument("--mask-out", metavar="MASK.png",
                    help="write the supporting pixels as an 8-bit PNG (255 = supporting)")
     p.add_argument("--json", action="store_true", help="print one JSON object to stdout")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --mask-out file")
     p.set_defaults(handler=run)
 
 
@@ -69,8 +74,18 @@ def parse_int_list(text: str | None, n: int, option: str) -> tuple[int, ...] | N
 def read_mask_png(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
     """An 8-bit (or 16-bit) PNG mask → ``(H, W)`` bool (non-zero = True); checks its size."""
     path = Path(path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         raise CliError(f"mask {path}: no such file")
+    try:  # a regular file whose PNG header has the camera's size, before it is decoded
+        width, height, _, _ = read_png_file_header(path)
+    except FormatError as exc:
+        reason = str(exc).removeprefix(f"{path}: ")
+        raise CliError(f"mask {path}: not a readable image ({reason})") from None
+    if (height, width) != tuple(shape):
+        raise CliError(
+            f"mask {path}: is {width}x{height} but the recording's camera is "
+            f"{shape[1]}x{shape[0]}"
+        )
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise CliError(f"mask {path}: not a readable image")
@@ -103,6 +118,16 @@ def _extra_json(det: Detection) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_recording(args.recording, "REC")
+        outputs.input_file(args.mask, "--mask")
+        mask_out = outputs.file(args.mask_out, "--mask-out") if args.mask_out else None
+        code = _run(args, mask_out)
+        outputs.commit()
+    return code
+
+
+def _run(args: argparse.Namespace, mask_out: Path | None) -> int:
     rec = load_recording(args.recording)
     n = len(rec)
     if not 0 <= args.frame < n:
@@ -125,8 +150,8 @@ def run(args: argparse.Namespace) -> int:
                            seed_pixel=seed, roi=roi, method=args.method)
     elapsed = time.perf_counter() - t0
     log.debug("detected %s with support %d in %.3f s", args.primitive, det.support, elapsed)
-    if args.mask_out:
-        write_mask_png(args.mask_out, det.mask)
+    if mask_out is not None:
+        write_mask_png(mask_out, det.mask)
 
     result = {
         "primitive": det.kind,

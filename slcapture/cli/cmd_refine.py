@@ -15,11 +15,13 @@ depth outside the primitive) is rendered too, so that the silhouette counts
 (``fast`` only; ``paper`` renders the primitive alone). ``--json`` prints exactly
 ``RefineResult.to_json()`` on stdout; logs go to stderr. ``--overlay`` writes
 the IR image with the initial (blue) and refined (green) outline as a PNG.
-``--progress`` (the default) shows a tqdm counter of accepted steps and the current
-cost on stderr (``paper`` on a full VGA wall runs its 60 iterations for several
-seconds); ``--no-progress`` turns it off. ``--refine-projector-f`` (``fast``; planes, and boxes on
-their floor) refines the projector's focal length too — a laser wavelength drift since the
-calibration scales the pattern — and adds the refined ``projector_f`` to the JSON.
+``--progress`` (the default when stderr is a terminal) shows a tqdm counter of accepted
+steps and the current cost on stderr (``paper`` on a full VGA wall runs its 60 iterations
+for several seconds); ``--no-progress`` turns it off. ``--overwrite`` replaces an existing
+``--overlay`` (never an input of the command). ``--refine-projector-f`` (``fast``; planes,
+and boxes on their floor) refines the projector's focal length too — a laser wavelength
+drift since the calibration scales the pattern — and adds the refined ``projector_f`` to
+the JSON.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -36,11 +39,14 @@ import numpy as np
 from tqdm import tqdm
 
 from core.detect import DetectionError, detect_background_plane, detect_primitive
+from core.formats import FormatError
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, refine
-from drivers.storage import atomic_write_bytes, load_calibration, load_recording
+from drivers.storage import atomic_write_bytes, load_calibration, load_recording, read_json
 from slcapture.cli import CliError
+from slcapture.cli._args import finite_cost, progress_enabled
+from slcapture.cli._outputs import Outputs
 from slcapture.cli.cmd_detect import read_mask_png
 
 __all__ = ["register", "run"]
@@ -73,19 +79,21 @@ def register(subparsers) -> None:
                    help="also refine the projector focal length (a pattern scaled by a laser "
                         "wavelength drift since the calibration; --method fast, planes and "
                         "boxes on their floor)")
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
-                   help="a counter of accepted steps and the cost on stderr (default on)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="a counter of accepted steps and the cost on stderr (default: when "
+                        "stderr is a terminal)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --overlay file")
     p.set_defaults(handler=run)
 
 
 def _read_init(path: str, kind: str):
     p = Path(path)
-    if not p.is_file():
+    if not os.path.lexists(p):
         raise CliError(f"init {p}: no such file")
     try:
-        data = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise CliError(f"init {p}: not valid JSON ({exc})") from exc
+        data = read_json(p)
+    except FormatError as exc:
+        raise CliError(f"init {exc}") from None
     if isinstance(data, dict):
         # accept the --json output of `slcapture detect` and `slcapture refine` as well
         for key in ("detected", "refined"):
@@ -119,6 +127,20 @@ def _background_plane(frame, cam, cal, initial) -> Plane | None:
 
 
 def run(args) -> int:
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_recording(args.recording, "REC")
+        outputs.input_calibration(args.calibration, "--calibration")
+        outputs.input_file(args.mask, "--mask")
+        outputs.input_file(args.init, "--init")
+        overlay = outputs.file(args.overlay, "--overlay") if args.overlay else None
+        code = _run(args, overlay)
+        outputs.commit()
+    if overlay is not None:
+        log.info("overlay written to %s", args.overlay)
+    return code
+
+
+def _run(args, overlay: Path | None) -> int:
     rec = load_recording(args.recording)
     n = len(rec)
     if not 0 <= args.frame < n:
@@ -163,11 +185,11 @@ def run(args) -> int:
         log.info("background plane from depth: %s", json.dumps(background.to_json()))
     bar = tqdm(total=PAPER_MAX_ITERATIONS if args.method == "paper" else None,
                desc=f"refine ({args.method})", unit="step", file=sys.stderr,
-               disable=not args.progress)
+               disable=not progress_enabled(args.progress))
 
     def step(_primitive, cost: float) -> None:
         bar.update(1)
-        bar.set_postfix(cost=f"{cost:.5g}", refresh=False)
+        bar.set_postfix(cost=finite_cost(cost), refresh=False)
 
     try:
         result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method,
@@ -177,15 +199,14 @@ def run(args) -> int:
         bar.close()
     log.info("refined in %d iterations, %.3f s (%s); cost %.5f -> %.5f", result.iterations,
              result.elapsed_s, result.stop_reason, result.cost_initial, result.cost_final)
-    if args.overlay:
+    out = _finite_json(result.to_json())
+    if overlay is not None:
         canvas = draw_overlay(frame.ir, cam, [(result.initial, BLUE), (result.refined, GREEN)],
                               mask)
         ok, buf = cv2.imencode(".png", canvas)
         if not ok:
             raise CliError(f"could not encode the overlay for {args.overlay}")
-        atomic_write_bytes(args.overlay, buf.tobytes())
-        log.info("overlay written to %s", args.overlay)
-    out = _finite_json(result.to_json())
+        atomic_write_bytes(overlay, buf.tobytes())
     if args.json:
         print(json.dumps(out))
     else:

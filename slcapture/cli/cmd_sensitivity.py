@@ -9,7 +9,8 @@ the emitter-off frames; without it, the corners of a virtual 8×6 board of
 beside CAL), ``--seed S``, ``--json``. Prints a table per noise level —
 the spread of the projector centre (the second seed's Table 2) and the
 resulting plane errors and flatness deviation (its Figure 5) — and draws
-the plot with OpenCV (three panels: centre shift, plane errors, FD).
+the plot with OpenCV (three panels: centre shift, plane errors, FD). An
+existing plot needs ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from core.intrinsics import Checkerboard
 from core.quality import sensitivity_analysis, summarize_sensitivity
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
-from slcapture.cli._args import positive_int
+from slcapture.cli._args import positive_int, progress_enabled
+from slcapture.cli._outputs import Outputs
 from slcapture.cli.cmd_calibrate import (
     StageBar,
     add_board_arguments,
@@ -88,9 +90,10 @@ def register(subparsers) -> None:
     p.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
-        default=True,
-        help="progress bar on stderr (default on)",
+        default=None,
+        help="progress bar on stderr (default: when stderr is a terminal)",
     )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing plot")
     p.set_defaults(handler=run)
 
 
@@ -172,6 +175,22 @@ def plot_sensitivity(summary: list[dict]) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
+    cal_path = Path(args.calibration)
+    plot = (
+        Path(args.plot)
+        if args.plot
+        else (cal_path if cal_path.is_dir() else cal_path.parent) / "sensitivity.png"
+    )
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_calibration(args.calibration, "CAL")
+        outputs.input_recording(args.recording, "REC")
+        staged = outputs.file(plot, "--plot")
+        code = _run(args, plot, staged)
+        outputs.commit()
+    return code
+
+
+def _run(args: argparse.Namespace, plot: Path, staged: Path) -> int:
     cal = load_calibration(args.calibration)
     rec = load_recording(args.recording)
     if rec.camera.shape != cal.camera.shape:
@@ -186,7 +205,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(
             f"{args.recording}: {len(shots)} usable calibration shot(s); at least 2 are needed"
         )
-    bar = StageBar(args.progress)
+    bar = StageBar(progress_enabled(args.progress))
     try:
         rows = sensitivity_analysis(
             cal,
@@ -203,15 +222,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bar.close()
     summary = summarize_sensitivity(rows)
-    cal_path = Path(args.calibration)
-    plot = (
-        Path(args.plot)
-        if args.plot
-        else (cal_path if cal_path.is_dir() else cal_path.parent) / "sensitivity.png"
-    )
     png = cv2.imencode(".png", plot_sensitivity(summary))[1]
-    plot.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(plot, png.tobytes())
+    atomic_write_bytes(staged, png.tobytes())
     if args.json:
         print(
             json.dumps(
