@@ -36,7 +36,7 @@ import numpy as np
 
 from core import plausible
 from core.camera import CameraModel, Distortion
-from core.primitives import Plane, primitive_from_json
+from core.primitives import Plane, PrimitiveFieldError, primitive_from_json
 from core.sensor import Calibration, Projector
 from core.transforms import RigidTransform
 
@@ -377,6 +377,8 @@ def frame_entry_from_dict(d: Any, source: str, field_path: str) -> FrameEntry:
         _object(d["reference_plane"], source, ppath)
         try:
             plane = primitive_from_json(d["reference_plane"], kind="plane")
+        except PrimitiveFieldError as exc:
+            raise _fail(source, _join(ppath, exc.field), exc.what) from None
         except ValueError as exc:
             raise _fail(source, ppath, str(exc)) from None
         _number(plane.distance_m, source, _join(ppath, "distance_m"), bounds=plausible.DISTANCE_M,

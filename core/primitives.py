@@ -31,6 +31,7 @@ __all__ = [
     "Cuboid",
     "Plane",
     "Primitive",
+    "PrimitiveFieldError",
     "Sphere",
     "primitive_from_json",
     "primitive_kind",
@@ -273,6 +274,15 @@ def primitive_kind(primitive: Primitive) -> str:
     return primitive.kind
 
 
+class PrimitiveFieldError(ValueError):
+    """A field of a primitive's JSON is malformed: ``field`` its key, ``what`` was expected."""
+
+    def __init__(self, kind: str, field: str, what: str) -> None:
+        super().__init__(f"invalid {kind}: field '{field}': {what}")
+        self.field = field
+        self.what = what
+
+
 def _check_json_numbers(value, key: str, n: int, kind: str) -> None:
     """``value`` is a number (``n == 1``), a list of ``n`` numbers, or 3 lists of 3 (``n == 9``);
     ``ValueError`` naming ``key`` otherwise."""
@@ -297,7 +307,7 @@ def _check_json_numbers(value, key: str, n: int, kind: str) -> None:
     if not ok:
         shown = repr(value)
         shown = shown if len(shown) <= 60 else shown[:57] + "..."
-        raise ValueError(f"invalid {kind}: field '{key}': expected {want}, got {shown}")
+        raise PrimitiveFieldError(kind, key, f"expected {want}, got {shown}")
 
 
 def primitive_from_json(data: dict, kind: str | None = None) -> Primitive:

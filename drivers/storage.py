@@ -579,7 +579,8 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
     width, height, _, _ = read_png_file_header(pattern_path)
     if (height, width) != (ph, pw):  # before decoding: the header tells the size
         raise FormatError(f"{source}: pattern: the pattern image is {width}x{height} but the "
-                          f"projector is {pw}x{ph}", source=source, field="pattern")
+                          f"projector is {pw}x{ph} ({pattern_path.name})", source=source,
+                          field="pattern")
     with np.errstate(over="ignore"):  # an overflow is refused by calibration_from_dict
         pattern = read_png16(pattern_path, (ph, pw), "projector").astype(np.float64) * scale
     return calibration_from_dict(data, pattern.astype(np.float32), source)

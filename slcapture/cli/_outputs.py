@@ -126,9 +126,11 @@ class Outputs:
                 clash = _inside(claim.real, real)
             if clash:
                 kind = "input" if claim in self._inputs else "output"
+                resolved = "" if claim.label.endswith(str(claim.real)) else (
+                    f" (resolved to {claim.real})")
                 raise CliError(
-                    f"{label}: refused, it would overwrite the {kind} {claim.label} "
-                    f"(resolved to {claim.real}); expected an output path apart from the inputs"
+                    f"{label}: refused, it would overwrite the {kind} {claim.label}{resolved}; "
+                    "expected an output path apart from the inputs"
                 )
 
     def _stage_parent(self, final: Path, label: str) -> tuple[Path, list[Path]]:

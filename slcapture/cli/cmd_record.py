@@ -59,7 +59,7 @@ def _device_inputs(outputs: Outputs, uri: str) -> None:
 
     parts = urlsplit(uri)
     if parts.scheme == "replay":
-        outputs.input_recording(uri[len("replay://"):].split("?", 1)[0], "--device")
+        outputs.input_recording(uri[len("replay://"):].split("?", 1)[0], "--device replay")
     elif parts.scheme == "sim":
         scene = parse_qs(parts.query).get("scene")
         if scene:
