@@ -572,6 +572,10 @@ def _check_inputs(ir, calibration: Calibration, initial, mask, method: str):
         mask = mask != 0
         if not mask.any():
             raise RefineError("the mask is empty: mark the primitive's pixels non-zero")
+    if isinstance(initial, Sphere) and np.linalg.norm(initial.center_m) <= initial.radius_m:
+        raise RefineError("the initial sphere contains the camera (its centre is "
+                          f"{np.linalg.norm(initial.center_m):g} m away, its radius "
+                          f"{initial.radius_m:g} m): expected a sphere in front of the camera")
     return ir, mask
 
 
@@ -1218,6 +1222,9 @@ def refine(
     started = time.perf_counter()
     keep_freed_memory()
     ir, mask = _check_inputs(ir, calibration, initial, mask, method)
+    if mask is not None and (n := int(np.count_nonzero(mask))) < MIN_PIXELS:
+        raise RefineError(f"the mask leaves only {n} valid pixels of the {initial.kind} (it "
+                          f"has {n} pixels); at least {MIN_PIXELS} are needed")
     if window < 1 or window % 2 == 0:
         raise RefineError(f"window must be a positive odd number of pixels, got {window}")
     if erode_px < 0:

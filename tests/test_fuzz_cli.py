@@ -170,6 +170,14 @@ def png_header_size(path: Path, width: int, height: int) -> None:
     path.write_bytes(bytes(data) + b"\0" * (1 << 20))  # a 1 MB file declaring a huge image
 
 
+def cv2_write(path: Path, n_pixels: int) -> None:
+    import cv2
+
+    mask = np.zeros(CAM.shape, np.uint8)
+    mask.ravel()[:n_pixels] = 255
+    cv2.imwrite(str(path), mask)
+
+
 def fifo(path: Path) -> None:
     path.unlink()
     os.mkfifo(path)
@@ -289,6 +297,13 @@ CASES = [
     ("sim-fps-1e300", lambda w: None,
      lambda w: ["record", "--device", "sim://astra?fps=1e300", "--out", str(w / "r2"),
                 "--frames", "1"], 2, ["fps"]),
+    ("refine-9-pixel-mask", lambda w: cv2_write(w / "m.png", 9),
+     lambda w: [*refine_argv(w), "--mask", str(w / "m.png")], 2,
+     ["only 9 valid pixels", "at least 100"]),
+    ("refine-sphere-around-the-camera", lambda w: (w / "init.json").write_text(
+        json.dumps({"center_m": [0, 0, 0.5], "radius_m": 2.0})),
+     lambda w: [*refine_argv(w)[:-5], "sphere", *refine_argv(w)[-4:]], 2,
+     ["contains the camera"]),
     # -- outputs that would clobber inputs ----------------------------------------------------
     ("record-replay-onto-itself", lambda w: None,
      lambda w: ["record", "--device", f"replay://{w / REC}", "--out", str(w / REC),
