@@ -139,8 +139,8 @@ def test_sensitivity_cli_errors(dot_recording, tmp_path, capsys):  # noqa: F811
     small = Calibration(
         CameraModel(64, 48, 50, 50, 31.5, 23.5),
         Projector(10, 8, 10, 4.5, 3.5),
-        RigidTransform(),
-        np.ones((8, 10), np.float32),
+        RigidTransform(np.eye(3), [0.075, 0.0, 0.0]),  # a plausible baseline
+        np.random.default_rng(0).random((8, 10)).astype(np.float32),  # and a pattern of dots
     )
     save_calibration(small, tmp_path / "small")
     assert main(["sensitivity", str(tmp_path / "small"), str(rec)]) == 2

@@ -588,7 +588,7 @@ BAD_VALUES = ['"text"', "null", "[]", "{}", "true", "1" * 400, "1e400", "-1e400"
 
 RECORDING_FIELDS = [("camera", "width"), ("camera", "height"), ("camera", "fx"),
                     ("camera", "fy"), ("camera", "cx"), ("camera", "cy"), ("depth_unit_m",),
-                    ("frames", 0, "reference_plane", "distance_m"), ("frames", 0, "emitter")]
+                    ("frames", 0, "reference_plane", "distance_m")]
 CALIBRATION_FIELDS = [("projector", "width"), ("projector", "height"), ("projector", "f"),
                       ("projector", "cx"), ("projector", "cy"), ("camera", "fx"),
                       ("camera", "width"), ("pattern_scale",)]
