@@ -436,6 +436,29 @@ def test_read_only_output_directory(world, capsys):
         (world / "ro").chmod(0o755)
 
 
+def test_unwritable_output_directory_is_refused_before_the_work(world, capsys, monkeypatch):
+    """As a read-only directory does for a user who is not root: creating the staged file fails."""
+    import tempfile
+
+    import slcapture.cli._outputs as outputs_mod
+
+    def denied(*_a, dir=None, **_k):
+        raise PermissionError(13, "Permission denied", str(dir))
+
+    monkeypatch.setattr(outputs_mod.tempfile, "mkstemp", denied)
+    monkeypatch.setattr(outputs_mod.tempfile, "mkdtemp", denied)
+    before = snapshot(world)
+    for argv in (["detect", str(world / REC), "--primitive", "plane", "--mask-out",
+                  str(world / "new" / "m.png")],
+                 ["record", "--device", f"replay://{world / REC}", "--out",
+                  str(world / "new" / "r"), "--frames", "1"],
+                 ["calibrate", str(world / REC), "--out", str(world / "new" / "c")]):
+        code, _, err = run_cli(capsys, argv)
+        assert_refused(code, err, argv[0], ["cannot be written", "Permission denied"])
+        assert snapshot(world) == before  # and the parent "new" it created is gone again
+    assert tempfile.mkstemp is denied
+
+
 # -- the good world works (so that the refusals above are not the only outcome) ---------------
 
 
