@@ -88,8 +88,9 @@ def parse_checkerboard(spec: str, square_m: float) -> Checkerboard:
         raise ValueError(f"checkerboard must be COLSxROWS inner corners (e.g. 9x6), got {spec!r}")
     cols, rows = (int(p) for p in parts)
     if not (2 <= cols <= MAX_BOARD_CORNERS and 2 <= rows <= MAX_BOARD_CORNERS):
-        raise ValueError(f"checkerboard must have 2 to {MAX_BOARD_CORNERS} inner corners a side, "
-                         f"got {spec!r}")
+        raise ValueError(
+            f"checkerboard must have 2 to {MAX_BOARD_CORNERS} inner corners a side, got {spec!r}"
+        )
     return Checkerboard(cols, rows, square_m)
 
 

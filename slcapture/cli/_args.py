@@ -50,8 +50,12 @@ def positive_float(text: str) -> float:
 
 def add_progress_argument(p: argparse.ArgumentParser) -> None:
     """``--progress/--no-progress``; the default shows progress only when stderr is a terminal."""
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
-                   help="progress bars on stderr (default: only when stderr is a terminal)")
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="progress bars on stderr (default: only when stderr is a terminal)",
+    )
 
 
 def progress_enabled(flag: bool | None) -> bool:
