@@ -526,6 +526,34 @@ def test_simulate_writes_both_outputs_only_on_success(world, capsys, monkeypatch
     assert snapshot(world) == before  # the calibration (written first) is gone too
 
 
+def test_a_device_without_frames_leaves_no_empty_recording(world, capsys):
+    with RecordingWriter(world / "empty", camera=CAM, depth_unit_m=0.001):
+        pass
+    before = snapshot(world)
+    code, _, err = run_cli(capsys, ["record", "--device", f"replay://{world / 'empty'}",
+                                    "--out", str(world / "r"), "--frames", "2"])
+    assert_refused(code, err, "record", ["gave no frame"], expected_code=1)
+    assert snapshot(world) == before
+
+
+def test_a_failed_rename_keeps_the_finished_output(world, capsys, monkeypatch):
+    import slcapture.cli._outputs as outputs_mod
+
+    real_replace = os.replace
+
+    def no_rename(src, dst):  # the final rename into place fails (the staged writes do not)
+        if Path(dst).name == "m.png":
+            raise OSError(18, "Invalid cross-device link", str(src), None, str(dst))
+        real_replace(src, dst)
+
+    monkeypatch.setattr(outputs_mod.os, "replace", no_rename)
+    code, _, err = run_cli(capsys, ["detect", str(world / REC), "--primitive", "plane",
+                                    "--mask-out", str(world / "m.png")])
+    assert_refused(code, err, "detect", ["m.png", "cannot be put in place", "kept at"])
+    kept = [p for p in world.iterdir() if p.name.startswith(".slcapture-staged-m.png")]
+    assert len(kept) == 1 and kept[0].stat().st_size > 0 and not (world / "m.png").exists()
+
+
 # -- the error boundary -----------------------------------------------------------------------
 
 

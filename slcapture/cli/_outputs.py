@@ -271,12 +271,14 @@ class Outputs:
 
     def commit(self) -> None:
         """Rename every staged output into place (files, then directories)."""
-        for s in self._staged:
+        for s in list(self._staged):
             try:
                 self._commit_one(s)
             except OSError as exc:
+                self._staged.remove(s)  # kept: the work is done, only the rename failed
                 raise CliError(f"{s.final}: cannot be put in place ({exc.strerror or exc}); "
                                f"the finished output is kept at {s.staged}") from None
+            self._staged.remove(s)
         self._done = True
 
     def _commit_one(self, s: _Staged) -> None:

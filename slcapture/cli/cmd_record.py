@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
         finally:
             bar.close()
         n = len(load_recording(staged))
+        if n == 0:  # nothing to keep: leave no empty recording behind
+            raise CliError(f"{args.device} gave no frame; nothing was written", exit_code=1)
         outputs.commit()
     out = Path(args.out)
     rec = load_recording(out)
