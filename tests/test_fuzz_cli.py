@@ -715,6 +715,42 @@ def test_hypothesis_broken_pngs(template, tmp_path_factory, capsys, rel, how):
     assert snapshot(world) == before
 
 
+ARG_TEXT = st.text(alphabet="0123456789x,-.e+ abc\u0000", max_size=24)
+
+
+@settings(max_examples=40, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.sampled_from(["--roi", "--seed-pixel", "--checkerboard", "--frames", "--frame"]),
+       ARG_TEXT)
+def test_hypothesis_arguments(template, tmp_path_factory, capsys, option, text):
+    """Any text for an option: a result or one line with exit 2 (argparse's usage for a type
+    error), never a traceback, and nothing written."""
+    world = tmp_path_factory.mktemp("a") / "w"
+    shutil.copytree(template, world, symlinks=True)
+    if option in ("--roi", "--seed-pixel", "--frame"):
+        argv = ["detect", str(world / REC), "--primitive", "plane", option, text]
+    elif option == "--checkerboard":
+        argv = ["calibrate-camera", str(world / REC), "--checkerboard", text, "--square-m",
+                "0.03", "--out", str(world / "cam.json")]
+    else:
+        argv = ["calibrate", str(world / REC), "--out", str(world / "c"), "--frames", text]
+    before = snapshot(world)
+    capsys.readouterr()
+    try:
+        with deadline(20):
+            code = main(argv)
+    except SystemExit as exc:  # argparse: usage and one error line, exit 2
+        code, err = exc.code, capsys.readouterr().err
+        assert code == 2 and "Traceback" not in err and "error:" in err
+    else:
+        err = capsys.readouterr().err
+        assert code in (0, 2), err
+        assert "Traceback" not in err
+        if code == 2:
+            assert_refused(code, err, argv[0], [])
+    assert snapshot(world) == before
+
+
 # -- the freenect conformance cases skip without libfreenect ----------------------------------
 
 
