@@ -52,6 +52,7 @@ from core.cost import (
     normalize_local_mean_labels,
     normalize_local_mean_labels_jacobian,
 )
+from core.plausible import DISTANCE_M
 from core.primitives import Cuboid, Plane, Sphere
 from core.render import (
     PatternLookup,
@@ -713,6 +714,14 @@ def _check_inputs(ir, calibration: Calibration, initial, mask, method: str):
         )
     if not np.all(np.isfinite(initial.to_params())):
         raise RefineError(f"the initial {initial.kind} has non-finite parameters")
+    far_m = float(initial.distance_m if isinstance(initial, Plane)
+                  else np.linalg.norm(initial.center_m))
+    if far_m > DISTANCE_M[1]:
+        what = "distance_m" if isinstance(initial, Plane) else "center_m"
+        raise RefineError(
+            f"the initial {initial.kind} is not in view: its {what} is {far_m:g} m from the "
+            f"camera, beyond the {DISTANCE_M[1]:g} m a structured-light camera can see"
+        )
     ir = np.asarray(ir)
     if ir.ndim != 2:
         raise RefineError(f"the IR image must be 2-D (H, W), got shape {ir.shape}")
@@ -735,6 +744,10 @@ def _check_inputs(ir, calibration: Calibration, initial, mask, method: str):
         mask = mask != 0
         if not mask.any():
             raise RefineError("the mask is empty: mark the primitive's pixels non-zero")
+    if isinstance(initial, Sphere) and np.linalg.norm(initial.center_m) <= initial.radius_m:
+        raise RefineError("the initial sphere contains the camera (its centre is "
+                          f"{np.linalg.norm(initial.center_m):g} m away, its radius "
+                          f"{initial.radius_m:g} m): expected a sphere in front of the camera")
     return ir, mask
 
 
@@ -1389,6 +1402,9 @@ def refine(
     started = time.perf_counter()
     keep_freed_memory()
     ir, mask = _check_inputs(ir, calibration, initial, mask, method)
+    if mask is not None and (n := int(np.count_nonzero(mask))) < MIN_PIXELS:
+        raise RefineError(f"the mask leaves only {n} valid pixels of the {initial.kind} (it "
+                          f"has {n} pixels); at least {MIN_PIXELS} are needed")
     if window < 1 or window % 2 == 0:
         raise RefineError(f"window must be a positive odd number of pixels, got {window}")
     if erode_px < 0:

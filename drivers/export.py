@@ -69,12 +69,13 @@ def write_point_cloud_ply(path: str | os.PathLike, points_m: np.ndarray,
     return atomic_write_bytes(path, buf.getvalue())
 
 
-def write_mesh(path: str | os.PathLike, mesh: TriangleMesh) -> Path:
-    """Write a triangle mesh as ``.ply`` (binary) or ``.obj``, told by the name's suffix."""
+def write_mesh(path: str | os.PathLike, mesh: TriangleMesh, suffix: str | None = None) -> Path:
+    """Write a triangle mesh as ``.ply`` (binary) or ``.obj``, told by ``suffix`` (default the
+    name's suffix)."""
     path = Path(path)
-    suffix = path.suffix.lower()
+    suffix = (path.suffix if suffix is None else suffix).lower()
     if suffix not in MESH_SUFFIXES:
-        raise ValueError(f"{path}: a mesh file must end in .ply or .obj, got {path.suffix!r}")
+        raise ValueError(f"{path}: a mesh file must end in .ply or .obj, got {suffix!r}")
     if suffix == ".obj":
         tm = trimesh.Trimesh(vertices=mesh.vertices_m, faces=mesh.faces, process=False)
         # 17 digits keep float64 exactly (trimesh's default is 8 decimals)

@@ -14,7 +14,8 @@ atomically::
 ``--format opencv`` writes an OpenCV FileStorage YAML instead, ``--format ros``
 a ROS camera_info YAML (``drivers.camera_files``; the calibration's figures are then
 only printed). ``slcapture calibrate --camera`` takes any of the three instead of the
-recording's intrinsics.
+recording's intrinsics. An existing ``--out`` needs ``--overwrite``; an input is never
+overwritten.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from core.intrinsics import INTRINSICS_MODELS, calibrate_intrinsics, find_checke
 from drivers.camera_files import write_opencv, write_ros
 from drivers.storage import atomic_write_text, load_recording
 from slcapture.cli import CliError
+from slcapture.cli._outputs import Outputs
 from slcapture.cli.cmd_calibrate import (
     CAMERA_FORMAT,
     add_board_arguments,
@@ -60,6 +62,7 @@ def register(subparsers) -> None:
                    help="ROS camera_name (--format ros; default ir)")
     p.add_argument("--frames", metavar="SPEC", help="recording positions to use, e.g. 0,2,4-20")
     p.add_argument("--json", action="store_true", help="print the result to stdout")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
     p.set_defaults(handler=run)
 
 
@@ -67,6 +70,15 @@ def run(args: argparse.Namespace) -> int:
     if args.format != "slcapture" and Path(args.out).suffix.lower() not in (".yaml", ".yml"):
         raise CliError(f"--out {args.out}: --format {args.format} writes YAML; expected a file "
                        "name ending in .yaml or .yml")
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_recording(args.recording, "REC")
+        staged = outputs.file(args.out, "--out")
+        code = _run(args, staged)
+        outputs.commit()
+    return code
+
+
+def _run(args: argparse.Namespace, staged: Path) -> int:
     board = board_from_args(args)
     rec = load_recording(args.recording)
     positions = parse_frame_spec(args.frames, len(rec))
@@ -105,21 +117,19 @@ def run(args: argparse.Namespace) -> int:
         "checkerboard": {"cols": board.cols, "rows": board.rows, "square_m": board.square_m},
         "recording": str(Path(args.recording)),
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     if args.format == "opencv":
-        write_opencv(out, result.camera)
+        write_opencv(staged, result.camera)
     elif args.format == "ros":
-        write_ros(out, result.camera, camera_name=args.camera_name)
+        write_ros(staged, result.camera, camera_name=args.camera_name)
     else:
-        atomic_write_text(out, json.dumps(doc, indent=2) + "\n")
+        atomic_write_text(staged, json.dumps(doc, indent=2) + "\n")
     if args.json:
         print(json.dumps(doc))
     else:
         c = result.camera
         worst = max(range(len(used)), key=lambda i: result.per_image_rms_px[i])
         print(
-            f"camera: {out}\n"
+            f"camera: {args.out}\n"
             f"  {len(used)} views, model {args.model}\n"
             f"  fx {c.fx:.2f}  fy {c.fy:.2f}  cx {c.cx:.2f}  cy {c.cy:.2f} px\n"
             f"  distortion {list(c.distortion.coeffs)}\n"

@@ -84,9 +84,11 @@ def mesh_path(path: str, option: str) -> Path:
     return p
 
 
-def write_frame_mesh(path: Path, primitive, frame, mask, args, camera=None) -> TriangleMesh:
+def write_frame_mesh(path: Path, primitive, frame, mask, args, camera=None,
+                     suffix: str | None = None) -> TriangleMesh:
     """Mesh ``primitive`` as seen in ``frame`` (``add_mesh_arguments``' options) and write it;
-    ``camera`` (default the frame's) casts a plane patch's rays."""
+    ``camera`` (default the frame's) casts a plane patch's rays; ``suffix`` (``.ply`` or
+    ``.obj``) the format when ``path`` is a staged file of another name."""
     depth_m = None
     if frame.depth is not None:
         depth_m = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
@@ -96,7 +98,7 @@ def write_frame_mesh(path: Path, primitive, frame, mask, args, camera=None) -> T
                                     subdivisions=args.subdivisions)
     except ValueError as exc:
         raise CliError(f"cannot mesh the {primitive.kind} for {path}: {exc}") from exc
-    write_mesh(path, mesh)
+    write_mesh(path, mesh, suffix)
     log.info("%s mesh written to %s (%d vertices, %d faces)", primitive.kind, path,
              len(mesh.vertices_m), len(mesh.faces))
     return mesh
