@@ -45,8 +45,8 @@ CAMERAS = {
 
 def _calibration(camera: CameraModel) -> Calibration:
     pose = RigidTransform(rotvec_to_matrix([0.001, -0.002, 0.0005]), [-0.0749, 0.0003, -0.0002])
-    return Calibration(camera, Projector(602, 472, 533.37, 300.5, 236.0), pose,
-                       np.ones((472, 602), np.float32))
+    dots = (np.random.default_rng(1).random((472, 602)) < 0.1).astype(np.float32) + 0.05
+    return Calibration(camera, Projector(602, 472, 533.37, 300.5, 236.0), pose, dots)
 
 
 @pytest.mark.parametrize("name", sorted(CAMERAS))

@@ -33,6 +33,7 @@ from drivers.export import MESH_SUFFIXES, write_mesh, write_point_cloud_ply
 from drivers.storage import load_recording
 from slcapture.cli import CliError
 from slcapture.cli._args import positive_float, positive_int
+from slcapture.cli._outputs import Outputs
 from slcapture.cli.cmd_detect import read_mask_png
 
 __all__ = ["add_mesh_arguments", "mesh_path", "register", "run", "write_frame_mesh"]
@@ -73,6 +74,8 @@ def register(subparsers) -> None:
                    help="8-bit PNG, non-zero = the plane's pixels (clips a plane patch)")
     add_mesh_arguments(p)
     p.add_argument("--json", action="store_true", help="print what was written as JSON")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --ply or --primitive-mesh file")
     p.set_defaults(handler=run)
 
 
@@ -99,24 +102,37 @@ def write_frame_mesh(path: Path, primitive, frame, mask, args, camera=None,
     except ValueError as exc:
         raise CliError(f"cannot mesh the {primitive.kind} for {path}: {exc}") from exc
     write_mesh(path, mesh, suffix)
-    log.info("%s mesh written to %s (%d vertices, %d faces)", primitive.kind, path,
-             len(mesh.vertices_m), len(mesh.faces))
     return mesh
 
 
 def run(args) -> int:
-    from slcapture.cli.cmd_refine import read_init
 
     if not args.ply and not args.primitive_mesh:
         raise CliError("nothing to write: give --ply OUT.ply and/or --primitive-mesh OUT.ply")
     if args.primitive_mesh:
-        mesh_out = mesh_path(args.primitive_mesh, "--primitive-mesh")
+        mesh_path(args.primitive_mesh, "--primitive-mesh")
         if not args.init:
             raise CliError("--primitive-mesh needs the primitive: give --init PRIM.json")
     elif args.init or args.mask:
         raise CliError("--init and --mask go with --primitive-mesh OUT.ply|OUT.obj")
     if args.ply and Path(args.ply).suffix.lower() != ".ply":
         raise CliError(f"--ply {args.ply}: expected a file name ending in .ply")
+    # outputs are staged and renamed into place on success; none may be an input
+    with Outputs(args.overwrite) as outputs:
+        outputs.input_recording(args.recording, "REC")
+        outputs.input_file(args.mask, "--mask")
+        outputs.input_file(args.init, "--init")
+        ply = outputs.file(args.ply, "--ply") if args.ply else None
+        mesh = (outputs.file(args.primitive_mesh, "--primitive-mesh") if args.primitive_mesh
+                else None)
+        code = _run(args, ply, mesh)
+        outputs.commit()
+    return code
+
+
+def _run(args, ply: Path | None, mesh_staged: Path | None) -> int:
+    from slcapture.cli.cmd_refine import read_init
+
     rec = load_recording(args.recording)
     n = len(rec)
     if not 0 <= args.frame < n:
@@ -131,7 +147,7 @@ def run(args) -> int:
         points, index = cloud_from_depth(depth_m, cam, organized=args.organized)
         intensity = None if frame.ir is None else frame.ir.reshape(-1)[index]
         write_point_cloud_ply(
-            args.ply, points, intensity, ascii=args.ascii,
+            ply, points, intensity, ascii=args.ascii,
             organized_shape=cam.shape if args.organized else None,
             comments=(f"slcapture point cloud of {Path(args.recording).name} frame "
                       f"{args.frame}; camera frame, metres",),
@@ -146,8 +162,11 @@ def run(args) -> int:
         mask = read_mask_png(args.mask, cam.shape) if args.mask else None
         if mask is not None and not mask.any():
             raise CliError(f"mask {args.mask}: no pixel is non-zero")
-        mesh = write_frame_mesh(mesh_out, primitive, frame, mask, args)
-        out["mesh"] = {"path": str(mesh_out), "primitive": primitive.kind,
+        mesh = write_frame_mesh(mesh_staged, primitive, frame, mask, args,
+                                suffix=Path(args.primitive_mesh).suffix)
+        log.info("%s mesh for %s (%d vertices, %d faces)", primitive.kind, args.primitive_mesh,
+                 len(mesh.vertices_m), len(mesh.faces))
+        out["mesh"] = {"path": str(args.primitive_mesh), "primitive": primitive.kind,
                        "vertices": len(mesh.vertices_m), "faces": len(mesh.faces)}
     if args.json:
         print(json.dumps(out))
