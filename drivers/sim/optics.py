@@ -5,7 +5,8 @@
   two-octave value noise.
 - Blur: a Gaussian PSF of ``psf_sigma_px`` plus defocus growing with
   ``|1/z - 1/z_focus|``; implemented as a per-pixel blend between a few
-  Gaussian blur levels chosen by the pixel's depth.
+  Gaussian blur levels chosen by the pixel's depth. Opt-in PSF shapes of the same σ:
+  a pillbox (uniform disc) or a Gaussian with a wide halo.
 - Sensor: expected signal in DN → electrons (``electrons_per_dn``) → Poisson
   shot noise → + Gaussian read noise → rounding → clipping at 0 and the
   saturation level (10 bits, 1023).
@@ -18,8 +19,8 @@ import numpy as np
 
 from drivers.sim.scene import Material
 
-__all__ = ["albedo_at", "blur_sigma_px", "defocus", "masked_blur", "sensor_readout",
-           "speckle_intensity", "value_noise"]
+__all__ = ["albedo_at", "blur_sigma_px", "defocus", "masked_blur", "pillbox_kernel",
+           "sensor_readout", "speckle_intensity", "value_noise"]
 
 _SPECKLE_TABLE = 1 << 20  # complex Gaussian values hashed from the lattice cells
 
@@ -131,14 +132,28 @@ def blur_sigma_px(depth_m: np.ndarray, psf_sigma_px: float, defocus_px_m: float,
     return np.sqrt(psf_sigma_px**2 + defocus**2)
 
 
-def defocus(image: np.ndarray, sigma_px: np.ndarray, levels: int = 4) -> np.ndarray:
-    """Blur ``image (H, W)`` with a per-pixel Gaussian ``sigma_px (H, W)`` (blend of levels)."""
+def defocus(image: np.ndarray, sigma_px: np.ndarray, levels: int = 4, shape: str = "gaussian",
+            halo_fraction: float = 0.1, halo_sigma_px: float = 3.0) -> np.ndarray:
+    """Blur ``image (H, W)`` with a per-pixel PSF of standard deviation ``sigma_px (H, W)``
+    per axis (blend of levels). ``shape``: ``gaussian``; ``pillbox`` (a uniform disc of
+    radius 2σ: its per-axis σ is the radius / 2); ``halo`` (``1 − halo_fraction`` of the
+    Gaussian plus ``halo_fraction`` of a Gaussian of ``halo_sigma_px``: stray light)."""
     lo, hi = float(np.min(sigma_px)), float(np.max(sigma_px))
     img = np.asarray(image, dtype=np.float32)
+    if shape == "gaussian":
+        blur = _gauss
+    elif shape == "pillbox":
+        blur = _pillbox
+    elif shape == "halo":
+        def blur(im: np.ndarray, sigma: float) -> np.ndarray:
+            return ((1.0 - halo_fraction) * _gauss(im, sigma)
+                    + halo_fraction * _gauss(im, halo_sigma_px)).astype(np.float32)
+    else:
+        raise ValueError(f"unknown PSF shape {shape!r}; expected gaussian, pillbox or halo")
     if hi - lo < 0.05:
-        return _gauss(img, 0.5 * (lo + hi))
+        return blur(img, 0.5 * (lo + hi))
     sigmas = np.linspace(lo, hi, levels)
-    stack = [_gauss(img, s) for s in sigmas]
+    stack = [blur(img, s) for s in sigmas]
     pos = (sigma_px - lo) / (hi - lo) * (levels - 1)
     k = np.clip(np.floor(pos).astype(np.int64), 0, levels - 2)
     w = (pos - k).astype(np.float32)
@@ -147,6 +162,23 @@ def defocus(image: np.ndarray, sigma_px: np.ndarray, levels: int = 4) -> np.ndar
         sel = k == j
         out[sel] = (1.0 - w[sel]) * stack[j][sel] + w[sel] * stack[j + 1][sel]
     return out
+
+
+def pillbox_kernel(radius_px: float, oversample: int = 16) -> np.ndarray:
+    """A uniform disc of ``radius_px`` as a normalised float32 kernel (odd size), each tap the
+    disc's area inside that pixel (``oversample²`` sub-samples)."""
+    half = int(np.ceil(radius_px - 0.5)) if radius_px > 0.5 else 0
+    n = 2 * half + 1
+    sub = (np.arange(n * oversample) + 0.5) / oversample - 0.5 - half
+    inside = (sub[None, :] ** 2 + sub[:, None] ** 2) <= radius_px**2
+    k = inside.reshape(n, oversample, n, oversample).mean(axis=(1, 3))
+    if k.sum() == 0:  # a disc smaller than the sub-sample spacing: a delta
+        k[half, half] = 1.0
+    return (k / k.sum()).astype(np.float32)
+
+
+def _pillbox(img: np.ndarray, sigma: float) -> np.ndarray:
+    return cv2.filter2D(img, -1, pillbox_kernel(2.0 * sigma), borderType=cv2.BORDER_REFLECT)
 
 
 def _gauss(img: np.ndarray, sigma: float) -> np.ndarray:

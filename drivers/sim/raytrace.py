@@ -7,6 +7,9 @@ Shapes, all in the camera frame (metres, float64):
   normal), half sizes along x and y.
 - :class:`Ball` centre and radius.
 - :class:`Block` an oriented box: centre, rotation (columns = box axes), half extents.
+- :class:`RoundedBlock` a cardboard box: a :class:`Block` whose four vertical and four top
+  edges are rounded (radius ``edge_radius_m``) and whose top face bulges up by
+  ``top_bulge_m`` at its centre; traced by sphere tracing of its signed distance.
 
 Every shape has ``hit(origins, directions) -> t`` (``(N,)``, ``inf`` on a miss,
 only ``t > eps``), ``normal(points) -> (N, 3)`` unit outward normals and
@@ -21,7 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Ball", "Block", "Hits", "InfinitePlane", "Rectangle", "occluded", "rows_times", "trace"]
+__all__ = ["Ball", "Block", "Hits", "InfinitePlane", "Rectangle", "RoundedBlock", "occluded",
+           "rows_times", "trace"]
 
 _EPS_T = 1e-9
 
@@ -182,7 +186,113 @@ class Block:
         return rows_times(p - self.center_m, self.rotation)
 
 
-Shape = InfinitePlane | Rectangle | Ball | Block
+@dataclass(frozen=True)
+class RoundedBlock:
+    """A box standing on its bottom face (box axis 3 negative side), in box coordinates
+    ``q = R^T (p - c)`` with half extents ``h``:
+
+    - the four vertical and the four top edges rounded to ``edge_radius_m`` ``r``
+      (quarter cylinders; the top corners are spherical), the bottom edges sharp;
+    - the top face raised by ``top_bulge_m · cos(π q_x / 2 h_x) · cos(π q_y / 2 h_y)``
+      (``b`` at the centre, 0 at the edges); the rise fades linearly to 0 at the bottom.
+
+    ``hit`` sphere-traces the signed distance (:meth:`sdf`, a bound divided by its
+    Lipschitz constant where the bulge deforms it) inside the bounding slab interval.
+    """
+
+    center_m: np.ndarray
+    rotation: np.ndarray
+    half_extents_m: np.ndarray  # (3,)
+    edge_radius_m: float = 0.0
+    top_bulge_m: float = 0.0
+
+    _TOL_M = 1e-8
+    _MAX_STEPS = 400
+
+    def sdf(self, q: np.ndarray) -> np.ndarray:
+        """Signed distance bound ``(N,)`` at box coordinates ``q (N, 3)`` (< 0 inside)."""
+        h = np.asarray(self.half_extents_m, dtype=np.float64)
+        r = float(self.edge_radius_m)
+        z = q[:, 2]
+        if self.top_bulge_m > 0:
+            z = z - self.top_bulge_m * self._bulge(q) * np.clip((z + h[2]) / (2 * h[2]), 0, 1)
+        # a box rounded on all edges, reaching r below the real bottom, cut by the bottom plane
+        ext = np.array([h[0], h[1], h[2] + 0.5 * r])
+        rel = np.abs(np.stack([q[:, 0], q[:, 1], z + 0.5 * r], axis=-1)) - (ext - r)
+        d = (np.sqrt(np.einsum("ij,ij->i", np.maximum(rel, 0.0), np.maximum(rel, 0.0)))
+             + np.minimum(np.max(rel, axis=-1), 0.0) - r)
+        return np.maximum(d, -h[2] - q[:, 2])
+
+    def _bulge(self, q: np.ndarray) -> np.ndarray:
+        h = self.half_extents_m
+        return (np.cos(0.5 * np.pi * np.clip(q[:, 0] / h[0], -1, 1))
+                * np.cos(0.5 * np.pi * np.clip(q[:, 1] / h[1], -1, 1)))
+
+    def _lipschitz(self) -> float:
+        b, h = float(self.top_bulge_m), self.half_extents_m
+        return 1.0 + b / (2 * h[2]) + b * 0.5 * np.pi * (1 / h[0] + 1 / h[1])
+
+    def _outer(self) -> Block:
+        """The bounding block (the sharp box with the bulge's height on top)."""
+        up = np.array([0.0, 0.0, 0.5 * self.top_bulge_m])
+        return Block(self.center_m + self.rotation @ up, self.rotation,
+                     self.half_extents_m + up)
+
+    def hit(self, o: np.ndarray, d: np.ndarray) -> np.ndarray:
+        out = np.full(d.shape[0], np.inf)
+        outer = self._outer()
+        t_in = outer.hit(o, d)  # the entry into the bounding block (or the exit from inside)
+        cand = np.flatnonzero(np.isfinite(t_in))
+        if not len(cand):
+            return out
+        dc = d[cand]
+        oc = o if o.ndim == 1 else o[cand]
+        length = np.sqrt(np.einsum("ij,ij->i", dc, dc))
+        ql0 = (oc - self.center_m) @ self.rotation
+        qd = rows_times(dc / length[:, None], self.rotation)  # unit directions, box coordinates
+        inside0 = bool(o.ndim == 1 and self.sdf(ql0[None, :])[0] < 0)
+        # march from the bounding block's entry (from the origin when it starts inside it)
+        start_inside = np.all(np.abs((oc - outer.center_m) @ self.rotation)
+                              <= outer.half_extents_m, axis=-1)
+        t = np.where(start_inside, 0.0, t_in[cand] * length)
+        far = np.linalg.norm(2 * outer.half_extents_m) + t
+        lip = self._lipschitz()
+        active = np.ones(len(cand), dtype=bool)
+        found = np.zeros(len(cand), dtype=bool)
+        for _ in range(self._MAX_STEPS):
+            idx = np.flatnonzero(active)
+            if not len(idx):
+                break
+            q0 = ql0 if ql0.ndim == 1 else ql0[idx]
+            dist = self.sdf(q0 + t[idx, None] * qd[idx])
+            if inside0:
+                dist = -dist
+            done = dist < self._TOL_M
+            found[idx[done]] = True
+            active[idx[done]] = False
+            t[idx[~done]] += dist[~done] / lip
+            gone = idx[~done][t[idx[~done]] > far[idx[~done]]]
+            active[gone] = False
+        t_hit = np.where(found, t / length, np.inf)
+        out[cand] = np.where(t_hit > _EPS_T, t_hit, np.inf)
+        return out
+
+    def normal_at(self, p: np.ndarray) -> np.ndarray:
+        q = rows_times(p - self.center_m, self.rotation)
+        eps = 1e-6
+        g = np.zeros_like(q)
+        for k in range(3):
+            dq = np.zeros(3)
+            dq[k] = eps
+            g[:, k] = self.sdf(q + dq) - self.sdf(q - dq)
+        g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-300)
+        return rows_times(g, self.rotation.T)
+
+    def local(self, p: np.ndarray) -> np.ndarray:
+        return rows_times(p - self.center_m, self.rotation)
+
+
+Shape = InfinitePlane | Rectangle | Ball | Block | RoundedBlock
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,22 @@ the TRUE lens the frames are rendered with, absent from the camera model the rec
 the exported calibration carry. See
 docs/readme/simulator.md, "Realism effects (opt-in)".
 
+Cardboard (opt-in, absent = a sharp box): a ``box`` may have ``edge_radius_m`` (0–0.02 m,
+its four vertical and four top edges rounded to that radius; the bottom edges stay sharp,
+the box stands on them) and ``top_bulge_m`` (0–0.02 m, the top face raised by
+``b · cos(π x / l) · cos(π y / w)`` in box coordinates: ``b`` at its centre, 0 at its
+edges). The ground truth stays the nominal ``size_m``.
+
+Opt-in optics of the unit (a top-level ``optics`` block; absent = the preset's, output
+unchanged): ``psf_sigma_px``, ``defocus_px_m``, ``focus_distance_m``, ``supersample``,
+``dot_sigma_px``, ``pattern_density`` (procedural patterns), ``pattern`` (``procedural``
+or ``kinect``: the real Kinect capture), ``read_noise_dn``, ``electrons_per_dn`` replace
+the preset's values; ``psf_shape`` (``gaussian``, ``pillbox`` — a uniform disc of radius
+2σ, the same σ per axis — or ``halo``: ``(1 − halo_fraction)`` of the Gaussian plus
+``halo_fraction`` (0.1) of a wide Gaussian of ``halo_sigma_px`` (3 px)); ``exposure``
+(gain of the live frames' signal, ambient and projector alike; the factory reference
+keeps its exposure).
+
 A scene with ``shots`` is a calibration sequence: shot ``k`` moves the named
 object to the pose given (``normal``/``distance_m`` for a plane, ``center_m``
 and a rotation for a board) and becomes frames ``2k`` (emitter off) and
@@ -65,13 +81,13 @@ import numpy as np
 
 from core.transforms import is_rotation, rotvec_to_matrix
 
-__all__ = ["SCENE_FORMAT", "Material", "Scene", "SceneError", "SceneObject", "Shot", "Texture",
-           "load_scene", "parse_scene"]
+__all__ = ["OPTICS_PRESET_FIELDS", "SCENE_FORMAT", "Material", "Scene", "SceneError",
+           "SceneObject", "Shot", "Texture", "load_scene", "parse_scene"]
 
 SCENE_FORMAT = "slcapture.scene/1"
 OBJECT_TYPES = ("plane", "board", "sphere", "box")
-_TOP_KEYS = ("format", "name", "description", "sensor", "unit", "lighting", "frames", "reference",
-             "objects", "shots")
+_TOP_KEYS = ("format", "name", "description", "sensor", "unit", "lighting", "optics", "frames",
+             "reference", "objects", "shots")
 _LIGHTING_KEYS = ("ambient_dn", "emitter_off_gain", "projector_power_dn")
 
 
@@ -127,6 +143,7 @@ class Scene:
     frames: int = 1
     reference: str | None = None
     realism: dict = field(default_factory=dict)  # unit.speckle / thermal / ... (_REALISM_KEYS)
+    optics: dict = field(default_factory=dict)  # the scene's "optics" block (_OPTICS_KEYS)
 
     def object(self, name: str) -> SceneObject:
         for obj in self.objects:
@@ -252,8 +269,19 @@ def _parse_geometry(ctx: _Ctx, typ: str, o: dict, where: str) -> dict:
     size = ctx.vector(o, "size_m", where, 3)
     if np.any(size <= 0):
         raise ctx.fail(f"{where}.size_m", f"expected positive sizes, got {size.tolist()}")
-    return {"center_m": ctx.vector(o, "center_m", where, 3),
-            "rotation": ctx.rotation(o, where), "size_m": size}
+    geometry = {"center_m": ctx.vector(o, "center_m", where, 3),
+                "rotation": ctx.rotation(o, where), "size_m": size}
+    # cardboard: rounded vertical and top edges, a top bulged up at its centre (opt-in)
+    if "edge_radius_m" in o:
+        r = ctx.number(o, "edge_radius_m", where, lo=0.0, hi=0.02)
+        if r >= 0.5 * float(np.min(size)):
+            raise ctx.fail(f"{where}.edge_radius_m",
+                           f"expected less than half the smallest size ({np.min(size) / 2}), "
+                           f"got {r}")
+        geometry["edge_radius_m"] = r
+    if "top_bulge_m" in o:
+        geometry["top_bulge_m"] = ctx.number(o, "top_bulge_m", where, lo=0.0, hi=0.02)
+    return geometry
 
 
 def _parse_object(ctx: _Ctx, o, i: int) -> SceneObject:
@@ -332,6 +360,7 @@ def parse_scene(data, source: str = "<scene>") -> Scene:
                            f"unknown field; expected {', '.join(_LIGHTING_KEYS)}")
         ctx.number(lighting, key, "lighting", lo=0.0)
     lighting = {k: float(v) for k, v in lighting.items()}
+    optics = _parse_optics(ctx, data.get("optics", {}))
     objs = data.get("objects")
     if not isinstance(objs, list) or not objs:
         raise ctx.fail("objects", "expected a non-empty list of objects")
@@ -357,7 +386,7 @@ def parse_scene(data, source: str = "<scene>") -> Scene:
         raise ctx.fail("name", f"expected a string, got {name!r}")
     return Scene(source=source, name=name, sensor=sensor, unit_seed=seed, unit_overrides=unit,
                  lighting=lighting, objects=tuple(objects), shots=shots, frames=frames,
-                 reference=reference, realism=realism)
+                 reference=reference, realism=realism, optics=optics)
 
 
 _UNIT_SHAPES = {"fx": 0, "fy": 0, "cx": 0, "cy": 0, "baseline_m": 0, "projector_f": 0,
@@ -412,6 +441,47 @@ def _parse_realism(ctx: _Ctx, key: str, value) -> dict:
                 raise ctx.fail(f"{where}.{k}", f"expected numbers in [{lo}, {hi}], "
                                                f"got {v.tolist()}")
             out[k] = v
+    return out
+
+
+# the scene's "optics" block: field → (lo, hi) for numbers, a tuple of choices for strings,
+# (lo, hi, int) for integers. Preset fields replace the preset's; the others are the
+# simulator's own (psf_shape, halo_*, exposure).
+_OPTICS_KEYS: dict[str, tuple] = {
+    "psf_sigma_px": (0.05, 5.0), "defocus_px_m": (0.0, 20.0), "focus_distance_m": (0.2, 20.0),
+    "psf_shape": ("gaussian", "pillbox", "halo"), "halo_fraction": (0.0, 0.5),
+    "halo_sigma_px": (0.5, 20.0), "supersample": (1, 6, int), "dot_sigma_px": (0.05, 3.0),
+    "pattern_density": (0.02, 0.3), "pattern": ("procedural", "kinect"),
+    "exposure": (0.01, 4.0), "read_noise_dn": (0.0, 20.0), "electrons_per_dn": (0.1, 100.0),
+}
+OPTICS_PRESET_FIELDS = ("psf_sigma_px", "defocus_px_m", "focus_distance_m", "supersample",
+                        "dot_sigma_px", "pattern_density", "pattern", "read_noise_dn",
+                        "electrons_per_dn")
+
+
+def _parse_optics(ctx: _Ctx, optics) -> dict:
+    """The ``optics`` block → validated values (absent: ``{}``, the preset's optics)."""
+    if not isinstance(optics, dict):
+        raise ctx.fail("optics", f"expected an object, got {type(optics).__name__}")
+    out: dict = {}
+    for key, value in optics.items():
+        spec = _OPTICS_KEYS.get(key)
+        if spec is None:
+            raise ctx.fail(f"optics.{key}", f"unknown field; expected {', '.join(_OPTICS_KEYS)}")
+        if isinstance(spec[0], str):
+            if value not in spec:
+                raise ctx.fail(f"optics.{key}", f"expected one of {', '.join(spec)}, got {value!r}")
+            out[key] = value
+        elif len(spec) == 3:
+            if not isinstance(value, int) or isinstance(value, bool) or not (
+                    spec[0] <= value <= spec[1]):
+                raise ctx.fail(f"optics.{key}", f"expected an integer in [{spec[0]}, {spec[1]}], "
+                                                f"got {value!r}")
+            out[key] = int(value)
+        else:
+            out[key] = ctx.number(optics, key, "optics", lo=spec[0], hi=spec[1])
+    if ("halo_fraction" in out or "halo_sigma_px" in out) and out.get("psf_shape") != "halo":
+        raise ctx.fail("optics.psf_shape", "halo_fraction and halo_sigma_px need psf_shape 'halo'")
     return out
 
 

@@ -28,6 +28,12 @@ live pattern's angles by ``1 + s`` about the projector's principal point
 ``s = 0``); a residual lens distortion is added to the TRUE lens the frames are rendered
 with and left out of the reported camera model (:func:`residual_lens`).
 
+Opt-in cardboard and optics (scene ``edge_radius_m`` / ``top_bulge_m`` on a box, the
+``optics`` block; absent = unchanged, bit-identical): rounded edges and a bulged top are
+traced exactly (:class:`RoundedBlock`); the optics block replaces preset fields (PSF σ,
+defocus, supersampling, dot size, density, pattern family, noise), chooses the PSF shape
+(Gaussian, pillbox, Gaussian + halo) and an ``exposure`` gain of the live frames.
+
 Noise-free renders are cached per (shot, emitter); every frame draws its own
 noise (seeded by ``seed`` and the frame index) and runs its own block matching.
 """
@@ -62,12 +68,13 @@ from drivers.sim.raytrace import (
     Block,
     InfinitePlane,
     Rectangle,
+    RoundedBlock,
     Shape,
     occluded,
     rows_times,
     trace,
 )
-from drivers.sim.scene import Material, Scene, SceneObject
+from drivers.sim.scene import OPTICS_PRESET_FIELDS, Material, Scene, SceneObject
 
 __all__ = ["Render", "Simulator", "distortion_residual_px", "pattern_scale", "perturbed_intrinsics",
            "residual_lens", "shape_of", "thermal_pose", "truth_of"]
@@ -93,6 +100,10 @@ def shape_of(obj: SceneObject) -> Shape:
                          np.asarray(g["size_m"]) / 2.0)
     if obj.type == "sphere":
         return Ball(np.asarray(g["center_m"]), float(g["radius_m"]))
+    radius, bulge = float(g.get("edge_radius_m", 0.0)), float(g.get("top_bulge_m", 0.0))
+    if radius > 0 or bulge > 0:  # cardboard (opt-in): the sharp Block otherwise
+        return RoundedBlock(np.asarray(g["center_m"]), np.asarray(g["rotation"]),
+                            np.asarray(g["size_m"]) / 2.0, radius, bulge)
     return Block(np.asarray(g["center_m"]), np.asarray(g["rotation"]),
                  np.asarray(g["size_m"]) / 2.0)
 
@@ -117,6 +128,9 @@ def truth_of(obj: SceneObject) -> dict:
     else:
         prim = Cuboid(g["center_m"], g["rotation"], g["size_m"])
         kind = "cuboid"
+        for key in ("edge_radius_m", "top_bulge_m"):  # cardboard: the nominal size stays
+            if g.get(key, 0.0) > 0:
+                extra[key] = float(g[key])
     return {"name": obj.name, "kind": kind, "type": obj.type, "primitive": prim,
             "json": prim.to_json(), **extra}
 
@@ -217,6 +231,14 @@ class Simulator:
         if isinstance(seed, bool) or int(seed) != seed or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         base = PRESETS[name]
+        preset_optics = {k: v for k, v in scene.optics.items() if k in OPTICS_PRESET_FIELDS}
+        if preset_optics:  # the scene's optics block replaces the preset's values
+            base = replace(base, **preset_optics)
+        # the simulator's own optics (absent: a Gaussian PSF, exposure 1)
+        self.psf_shape: str = scene.optics.get("psf_shape", "gaussian")
+        self.halo: tuple[float, float] = (float(scene.optics.get("halo_fraction", 0.1)),
+                                          float(scene.optics.get("halo_sigma_px", 3.0)))
+        self.exposure: float = float(scene.optics.get("exposure", 1.0))
         self.scene = scene
         self.seed = int(seed)
         self.preset: SensorPreset = base
@@ -422,7 +444,10 @@ class Simulator:
         if key not in self._cache:
             objects = self.scene.objects_for_shot(shot)
             ambient = self.ambient_dn * (1.0 if emitter else self.emitter_off_gain)
-            self._cache[key] = self._render(objects, emitter, ambient, self.projector_power_dn)
+            power = self.projector_power_dn
+            if self.exposure != 1.0:  # live frames only: the factory reference keeps its own
+                ambient, power = ambient * self.exposure, power * self.exposure
+            self._cache[key] = self._render(objects, emitter, ambient, power)
         return self._cache[key]
 
     def _render(self, objects: tuple[SceneObject, ...], emitter: bool, ambient_dn: float,
@@ -488,7 +513,11 @@ class Simulator:
                 sigma_k = sigma_m * self.unit.camera.fx / np.where(inside_k, depth_px, 1.0)
                 signal = masked_blur(signal, inside_k, sigma_k)
         sigma = blur_sigma_px(depth_px, p.psf_sigma_px, p.defocus_px_m, p.focus_distance_m)
-        signal = defocus(signal, sigma)
+        if self.psf_shape == "gaussian":
+            signal = defocus(signal, sigma)
+        else:
+            signal = defocus(signal, sigma, shape=self.psf_shape, halo_fraction=self.halo[0],
+                             halo_sigma_px=self.halo[1])
         unlit = np.ones(len(rays), dtype=bool)
         if emitter:
             unlit[np.flatnonzero(hit)[lit]] = False
