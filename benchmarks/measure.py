@@ -1,0 +1,246 @@
+"""What the issue-11 benchmarks share: the one refine call, units and their calibrations,
+boxes on a floor, and the figures of a set of boxes.
+
+- :func:`refine_primitive` is the only place ``core.refine.refine`` is called from
+  ``benchmarks/stations.py``, ``robustness.py`` and ``basin.py``: swapping the refiner's
+  options (a new cost, a PSF, ``erode_px`` …) is one line here.
+- :func:`unit_calibration` calibrates a simulated unit the way ``slcapture calibrate``
+  does (``core.calibrate.calibrate`` on emitter-on frames of walls at known poses, masks
+  from ``core.calibrate.shot_mask``, the intrinsics the recording reports), from walls of
+  the same unit rendered with its realism effects except the temperature effects (a
+  calibration is made at calibration time), and caches it on disk keyed by everything the
+  walls depend on, so that reruns are quick.
+- :func:`box_scene` builds a box on a floor (any camera pose) as a scene document.
+- :func:`measure_box` detects a box in the device depth (``core.detect.detect_box``, the
+  floor from the detection) and refines it on that floor.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from core.calib_refine import CalibrationShot
+from core.calibrate import CalibrationOptions, calibrate, shot_mask
+from core.detect import DetectionError, detect_box
+from core.metrics import cuboid_errors
+from core.primitives import Cuboid, Plane
+from core.refine import refine
+from core.transforms import rotvec_to_matrix
+from drivers.sim import Simulator, parse_scene
+from drivers.storage import load_calibration, save_calibration
+
+__all__ = ["REALISTIC", "BoxResult", "box_scene", "cache_dir", "measure_box", "refine_primitive",
+           "summary", "unit_calibration"]
+
+# the realistic profile: the effects of fixtures/scenes/realistic_box_on_floor.json
+# (magnitudes justified in README, "Realism effects (opt-in)"); the box's cardboard
+# scatters light under its surface (subsurface_sigma_m), the floor does not
+REALISTIC = {"speckle": {"contrast": 0.5, "grain_m": 0.0015},
+             "thermal": {"delta_t_k": 15.0},
+             "intrinsics_error": {"fx_rel": 0.003, "cxy_px": 1.0}}
+SUBSURFACE_M = 0.001
+TEMPERATURE_EFFECTS = ("thermal", "wavelength_drift")
+CACHE_VERSION = 1  # bump when the calibration walls or the calibration itself change
+
+
+def refine_primitive(ir: np.ndarray, calibration, initial, background: Plane | None = None,
+                     mask: np.ndarray | None = None):
+    """THE refine call of the issue-11 benchmarks (``fast``, no mask: the refiner's default
+    region; a background plane — the floor under a box, the wall behind a sphere — when
+    given). Returns the ``RefineResult``."""
+    return refine(ir, calibration, initial, mask, "fast", background=background)
+
+
+def cache_dir() -> Path:
+    """``$SLCAPTURE_BENCH_CACHE`` or ``<tmp>/slcapture-bench-cache``."""
+    return Path(os.environ.get("SLCAPTURE_BENCH_CACHE",
+                               Path(tempfile.gettempdir()) / "slcapture-bench-cache"))
+
+
+def wall_shots(n: int, near_m: float = 0.8, far_m: float = 2.2, seed: int = 11) -> list[dict]:
+    """``n`` wall poses from ``near_m`` to ``far_m``, tilted up to ±15° about x and y."""
+    rng = np.random.default_rng(seed)
+    shots = []
+    for d in np.linspace(near_m, far_m, n):
+        tilt = np.deg2rad(rng.uniform(-15, 15, 2))
+        normal = rotvec_to_matrix([tilt[0], tilt[1], 0.0]) @ np.array([0.0, 0.0, 1.0])
+        shots.append({"object": "wall", "normal": normal.tolist(), "distance_m": float(d)})
+    return shots
+
+
+def _plain(x):
+    """JSON for numpy values inside a unit block."""
+    return np.asarray(x).tolist()
+
+
+def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astra",
+                     n_walls: int = 10, seed: int = 0, directory: Path | None = None,
+                     log=None):
+    """The calibration ``slcapture calibrate`` makes of the unit ``unit`` (a scene's
+    ``unit`` block: seed, deviations, realism effects) from ``n_walls`` white walls at
+    0.8–2.2 m (reference planes at checkerboard accuracy), rendered with the unit's
+    realism effects except thermal and wavelength drift, and the scene's ``optics``.
+    Cached under ``directory`` (default :func:`cache_dir`) by a hash of all of that."""
+    cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
+    key_doc = {"v": CACHE_VERSION, "sensor": sensor, "unit": cal_unit, "optics": optics or {},
+               "walls": n_walls, "seed": seed}
+    text = json.dumps(key_doc, sort_keys=True, default=_plain)
+    key = hashlib.sha1(text.encode()).hexdigest()[:16]
+    where = (directory or cache_dir()) / f"unit-{key}"
+    if (where / "calibration.json").exists():
+        return load_calibration(where)
+    t0 = time.perf_counter()
+    doc = {"format": "slcapture.scene/1", "name": "calibration walls", "sensor": sensor,
+           "unit": cal_unit,
+           "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": 1.0,
+                        "material": {"albedo": 0.9}}],
+           "shots": wall_shots(n_walls)}
+    if optics:
+        doc["optics"] = optics
+    sim = Simulator(parse_scene(doc, "calibration walls"), seed=seed)
+    shots = []
+    for k in range(n_walls):
+        f = sim.render(2 * k + 1)
+        depth = np.where(f.depth > 0, f.depth * f.depth_unit_m, np.nan)
+        mask = shot_mask(f.ir, f.camera, f.reference_plane, depth)
+        shots.append(CalibrationShot(f.ir, f.reference_plane, mask, name=f"wall {k}"))
+    cal = calibrate(sim.camera, shots, CalibrationOptions())
+    where.mkdir(parents=True, exist_ok=True)
+    tmp = where.with_name(where.name + f".tmp{os.getpid()}")
+    tmp.mkdir(parents=True, exist_ok=True)
+    save_calibration(cal, tmp)
+    for name in os.listdir(tmp):
+        os.replace(tmp / name, where / name)
+    tmp.rmdir()
+    (where / "key.json").write_text(json.dumps(key_doc, indent=1, default=_plain))
+    if log is not None:
+        log(f"  calibrated unit {unit.get('seed')} ({n_walls} walls, "
+            f"{time.perf_counter() - t0:.0f} s, baseline {cal.baseline_m * 1000:.2f} mm) → {where}")
+    return load_calibration(where)
+
+
+def floor_frame(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(e1, e2, up)``: two in-floor axes and the floor's up (towards the camera) for a
+    floor normal pointing away from the camera."""
+    up = -np.asarray(normal, dtype=np.float64)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - up * (ref @ up)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(up, e1), up
+
+
+def box_on_floor(normal: np.ndarray, distance_m: float, size_m, yaw_rad: float,
+                 foot_m: np.ndarray) -> Cuboid:
+    """A box standing on the floor ``normal · x = distance_m`` (normal away from the camera)
+    with its bottom centre at ``foot_m`` (a point of the floor) and its length axis at
+    ``yaw_rad`` from the floor's e1 axis (:func:`floor_frame`)."""
+    e1, e2, up = floor_frame(normal)
+    a1 = np.cos(yaw_rad) * e1 + np.sin(yaw_rad) * e2
+    a2 = np.cross(up, a1)
+    size = np.asarray(size_m, dtype=np.float64)
+    return Cuboid(np.asarray(foot_m) + up * size[2] / 2, np.stack([a1, a2, up], axis=1), size)
+
+
+def box_scene(floor: Plane, box: Cuboid, *, unit: dict, box_albedo: float = 0.8,
+              floor_albedo: float = 0.5, realistic: bool = True, optics: dict | None = None,
+              cardboard: dict | None = None, sensor: str = "astra", name: str = "station"
+              ) -> dict:
+    """A scene document: ``box`` on ``floor``; ``realistic`` adds :data:`REALISTIC` to the
+    unit and subsurface scattering to the box; ``cardboard`` (``edge_radius_m``,
+    ``top_bulge_m``) goes on the box, ``optics`` into the scene."""
+    material = {"albedo": float(box_albedo)}
+    if realistic:
+        material["subsurface_sigma_m"] = SUBSURFACE_M
+    doc = {"format": "slcapture.scene/1", "name": name, "sensor": sensor,
+           "unit": dict(unit) | (REALISTIC if realistic else {}),
+           "reference": "floor",
+           "objects": [
+               {"name": "floor", "type": "plane", "normal": floor.normal.tolist(),
+                "distance_m": float(floor.distance_m), "material": {"albedo": floor_albedo}},
+               {"name": "box", "type": "box", "center_m": box.center_m.tolist(),
+                "rotation": box.rotation.tolist(), "size_m": box.size_m.tolist(),
+                "material": material, **(cardboard or {})}]}
+    if optics:
+        doc["optics"] = optics
+    return doc
+
+
+@dataclass(frozen=True)
+class BoxResult:
+    """One box: ``detected`` / ``refined`` worst-dimension errors (mm, ``nan`` when not
+    found) and per-dimension errors ``(|Δl|, |Δw|, |Δh|)`` mm; ``detect_s`` / ``refine_s``
+    seconds; ``reason`` why it was not measured (empty when it was)."""
+
+    detected_mm: tuple[float, float, float]
+    refined_mm: tuple[float, float, float]
+    detect_s: float
+    refine_s: float
+    reason: str = ""
+    stop_reason: str = ""
+
+    @property
+    def found(self) -> bool:
+        return not self.reason
+
+    @property
+    def detected_worst_mm(self) -> float:
+        return max(self.detected_mm) if self.found else float("nan")
+
+    @property
+    def refined_worst_mm(self) -> float:
+        return max(self.refined_mm) if self.found else float("nan")
+
+
+def depth_m(frame) -> np.ndarray:
+    return np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
+
+
+def measure_box(doc: dict, calibration=None, seed: int = 0, frame_index: int = 0) -> BoxResult:
+    """Render ``doc`` (:func:`box_scene`), detect the box in its depth with the
+    calibration's camera, refine it on the detected floor (:func:`refine_primitive`);
+    errors against the simulator's ground truth (nominal size). ``calibration`` None:
+    the simulator's exported true calibration."""
+    sim = Simulator(parse_scene(doc, doc.get("name", "box")), seed=seed)
+    cal = sim.true_calibration() if calibration is None else calibration
+    frame = sim.render(frame_index)
+    truth = next(t for t in sim.truth(frame_index) if t["kind"] == "cuboid")["primitive"]
+    t0 = time.perf_counter()
+    try:
+        det = detect_box(depth_m(frame), cal.camera)
+    except DetectionError as exc:
+        return BoxResult((np.nan,) * 3, (np.nan,) * 3, time.perf_counter() - t0, 0.0,
+                         reason=f"not found: {exc}")
+    t1 = time.perf_counter()
+    res = refine_primitive(frame.ir, cal, det.primitive, background=det.extra.get("floor_plane"))
+    t2 = time.perf_counter()
+    e0 = cuboid_errors(det.primitive, truth)
+    e1 = cuboid_errors(res.refined, truth)
+    return BoxResult(tuple(1000 * np.asarray(e0.dims_m)), tuple(1000 * np.asarray(e1.dims_m)),
+                     t1 - t0, t2 - t1, stop_reason=res.stop_reason)
+
+
+def summary(results: list[BoxResult], which: str) -> dict:
+    """Figures of ``which`` (``detected`` or ``refined``) over boxes: ``n``, ``found``,
+    ``within5`` (share of ALL boxes with every dimension within 5 mm; a box not found
+    counts as a failure), ``median_mm`` and ``p95_mm`` of the worst-dimension error over
+    the boxes found, ``time_s`` the mean time per box (detection, or refinement)."""
+    worst = np.array([getattr(r, f"{which}_worst_mm") for r in results])
+    found = np.isfinite(worst)
+    t = [r.detect_s if which == "detected" else r.refine_s for r in results if r.found]
+    return {"n": len(results), "found": int(found.sum()),
+            "within5": float(np.mean(np.where(found, worst <= 5.0, False))) if len(results)
+            else float("nan"),
+            "median_mm": float(np.median(worst[found])) if found.any() else float("nan"),
+            "p95_mm": float(np.percentile(worst[found], 95)) if found.any() else float("nan"),
+            "time_s": float(np.mean(t)) if t else float("nan")}
