@@ -40,8 +40,9 @@ from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 from drivers.storage import load_calibration, save_calibration
 
-__all__ = ["REALISTIC", "BoxResult", "box_scene", "cache_dir", "measure_box", "refine_primitive",
-           "summary", "unit_calibration"]
+__all__ = ["REALISTIC", "BoxResult", "box_on_floor", "box_scene", "cache_dir", "calibration_key",
+           "depth_m", "floor_frame", "measure_box", "refine_primitive", "summary",
+           "unit_calibration"]
 
 # the realistic profile: the effects of fixtures/scenes/realistic_box_on_floor.json
 # (magnitudes justified in README, "Realism effects (opt-in)"); the box's cardboard
@@ -84,6 +85,21 @@ def _plain(x):
     return np.asarray(x).tolist()
 
 
+def _key_doc(unit: dict, optics: dict | None, sensor: str, n_walls: int, seed: int) -> dict:
+    cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
+    return {"v": CACHE_VERSION, "sensor": sensor, "unit": cal_unit, "optics": optics or {},
+            "walls": n_walls, "seed": seed}
+
+
+def calibration_key(unit: dict, optics: dict | None = None, sensor: str = "astra",
+                    n_walls: int = 10, seed: int = 0) -> str:
+    """The cache key of :func:`unit_calibration`: a hash of everything its walls depend on
+    (the unit without its temperature effects, the optics, the sensor, walls and seed)."""
+    text = json.dumps(_key_doc(unit, optics, sensor, n_walls, seed), sort_keys=True,
+                      default=_plain)
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
 def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astra",
                      n_walls: int = 10, seed: int = 0, directory: Path | None = None,
                      log=None):
@@ -93,10 +109,8 @@ def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astr
     realism effects except thermal and wavelength drift, and the scene's ``optics``.
     Cached under ``directory`` (default :func:`cache_dir`) by a hash of all of that."""
     cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
-    key_doc = {"v": CACHE_VERSION, "sensor": sensor, "unit": cal_unit, "optics": optics or {},
-               "walls": n_walls, "seed": seed}
-    text = json.dumps(key_doc, sort_keys=True, default=_plain)
-    key = hashlib.sha1(text.encode()).hexdigest()[:16]
+    key_doc = _key_doc(unit, optics, sensor, n_walls, seed)
+    key = calibration_key(unit, optics, sensor, n_walls, seed)
     where = (directory or cache_dir()) / f"unit-{key}"
     if (where / "calibration.json").exists():
         return load_calibration(where)

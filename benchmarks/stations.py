@@ -33,6 +33,7 @@ boxes found, the time per box — depth-only detection and refined side by side.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from dataclasses import dataclass
@@ -179,6 +180,52 @@ def station_doc(st: Station, realistic: bool) -> dict:
                      realistic=realistic, name=f"station_{st.kind}")
 
 
+# the committed fixture scenes (fixtures/scenes/<name>.json, realistic profile):
+# name → (kind, tilt off vertical / pitch [deg], tilt azimuth [deg], camera height [m],
+#         size [m], yaw [deg], the pixel the box's foot is seen at, box albedo, unit seed)
+FIXTURES = {
+    "station_overhead": ("overhead", 6.0, 30.0, 1.6, (0.45, 0.35, 0.25), 20.0, (330, 250), 0.6,
+                         41),
+    "station_oblique": ("oblique", 45.0, 90.0, 1.1, (0.324, 0.264, 0.10), 30.0, (320, 270), 0.7,
+                        42),
+}
+FIXTURE_DESCRIPTION = {
+    "station_overhead": "A dimensioning station (benchmarks/stations.py, overhead set): the "
+                        "camera 6° off vertical, 1.6 m above the floor, a 45 × 35 × 25 cm box; "
+                        "the realistic profile (speckle, 15 K thermal drift, intrinsics error, "
+                        "1 mm subsurface scattering in the box).",
+    "station_oblique": "An oblique station (benchmarks/stations.py, oblique set): the optical "
+                       "axis 45° from the floor normal, 1.1 m above the floor, a 32.4 × 26.4 × "
+                       "10 cm box; the realistic profile (speckle, 15 K thermal drift, "
+                       "intrinsics error, 1 mm subsurface scattering in the box).",
+}
+
+
+def fixture_station(name: str, camera: CameraModel | None = None) -> Station:
+    """The station of fixture scene ``name`` (:data:`FIXTURES`)."""
+    kind, tilt_deg, az_deg, height, size, yaw_deg, pixel, albedo, unit = FIXTURES[name]
+    camera = camera or nominal_camera()
+    tilt, az = np.deg2rad(tilt_deg), np.deg2rad(az_deg)
+    normal = rotvec_to_matrix(-tilt * np.array([np.cos(az), np.sin(az), 0.0])
+                              ) @ np.array([0.0, 0.0, 1.0])
+    if kind == "oblique":
+        normal = np.array([0.0, np.sin(tilt), np.cos(tilt)])
+    floor = Plane(normal, height)
+    ray = camera.unproject(np.asarray(pixel, dtype=np.float64))
+    foot = ray * height / (ray @ floor.normal)
+    box = box_on_floor(normal, height, size, np.deg2rad(yaw_deg), foot)
+    distance = height if kind == "overhead" else float(np.linalg.norm(box.center_m))
+    cls = next(c for c, (lr, _, _) in SIZE_CLASSES.items() if max(size) <= lr[1])
+    return Station(kind, floor, box, albedo, unit, cls, distance)
+
+
+def fixture_doc(name: str) -> dict:
+    """The scene document of fixture ``name`` (what fixtures/scenes/<name>.json holds)."""
+    doc = station_doc(fixture_station(name), realistic=True)
+    return {"format": doc["format"], "name": name, "description": FIXTURE_DESCRIPTION[name]} \
+        | {k: v for k, v in doc.items() if k not in ("format", "name")}
+
+
 def run(stations: list[Station], realistic: bool, seed: int, log) -> list[BoxResult]:
     results = []
     for k, st in enumerate(stations):
@@ -234,7 +281,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--boxes", type=int, default=None, help="overhead boxes (default 24)")
     ap.add_argument("--oblique", type=int, default=None, help="oblique boxes (default 8)")
     ap.add_argument("--no-ideal", action="store_true", help="only the realistic profile")
+    ap.add_argument("--write-fixtures", type=Path, default=None, metavar="DIR",
+                    help="write the fixture scenes (station_overhead, station_oblique) to DIR "
+                         "and exit")
     args = ap.parse_args(argv)
+    if args.write_fixtures is not None:
+        for name in FIXTURES:
+            path = args.write_fixtures / f"{name}.json"
+            path.write_text(json.dumps(fixture_doc(name), indent=2, ensure_ascii=False) + "\n")
+            print(path)
+        return 0
     n_over = args.boxes if args.boxes is not None else (6 if args.quick else 24)
     n_obl = args.oblique if args.oblique is not None else (2 if args.quick else 8)
     print("$ " + " ".join(["python", "benchmarks/stations.py", *(argv or sys.argv[1:])]))
