@@ -270,7 +270,7 @@ def draw_png(results: dict, path: Path, title: str) -> Path:
             cv2.circle(img, p, 4, COLOURS.get(k, (0, 0, 0)), -1, cv2.LINE_AA)
         cv2.putText(img, k, (w - right + 15, top + 20 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
                     COLOURS.get(k, (0, 0, 0)), 2, cv2.LINE_AA)
-    cv2.putText(img, title, (left, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
+    cv2.putText(img, title, (left + 90, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
                 cv2.LINE_AA)
     cv2.putText(img, "perturbation (fraction of the realistic initial error)",
                 (left + 40, h - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)

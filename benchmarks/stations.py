@@ -276,7 +276,8 @@ def table(stations: list[Station], results: list[BoxResult], bands) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true",
-                    help="a handful of boxes (6 overhead, 2 oblique; realistic and ideal)")
+                    help="a handful of boxes (3 overhead, one per size class, and 1 oblique; "
+                         "realistic and ideal)")
     ap.add_argument("--seed", type=int, default=0, help="scenario and noise seed (default 0)")
     ap.add_argument("--boxes", type=int, default=None, help="overhead boxes (default 24)")
     ap.add_argument("--oblique", type=int, default=None, help="oblique boxes (default 8)")
@@ -291,8 +292,8 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(json.dumps(fixture_doc(name), indent=2, ensure_ascii=False) + "\n")
             print(path)
         return 0
-    n_over = args.boxes if args.boxes is not None else (6 if args.quick else 24)
-    n_obl = args.oblique if args.oblique is not None else (2 if args.quick else 8)
+    n_over = args.boxes if args.boxes is not None else (3 if args.quick else 24)
+    n_obl = args.oblique if args.oblique is not None else (1 if args.quick else 8)
     print("$ " + " ".join(["python", "benchmarks/stations.py", *(argv or sys.argv[1:])]))
     t0 = time.perf_counter()
 
