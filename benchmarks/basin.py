@@ -18,7 +18,9 @@ truth perturbed at fractions 0.25, 0.5, 0.75 and 1 of realistic initial errors:
 
 A run succeeds when it ends within 1 mm (every centre coordinate, dimension, radius,
 distance) and 0.1° (yaw, normal) of the reference end. It ended worse than it started
-when its largest deviation from the reference, in units of those thresholds, grew.
+when its largest deviation from the reference, in units of those thresholds, grew by more
+than half a threshold (noise); "limited by" names the component that was largest in the
+failed runs at the full magnitude.
 Prints the success rate per primitive and magnitude (target ≥ 95 %) and the count of
 runs that ended worse, and draws success against the perturbation's size into a PNG
 (``docs/basin.png``; matplotlib when installed, else OpenCV drawing).
@@ -167,21 +169,32 @@ def _long_axis_angle(a: Cuboid, b: Cuboid) -> float:
     return float(np.arccos(min(c, 1.0)))
 
 
-def deviation(estimate, reference) -> float:
-    """The largest deviation of ``estimate`` from ``reference`` in units of the success
-    thresholds (1 mm for lengths, 0.1° for angles); success is ≤ 1."""
+def deviation_parts(estimate, reference) -> dict[str, float]:
+    """Deviations of ``estimate`` from ``reference`` per component, in units of the success
+    thresholds (1 mm for lengths, 0.1° for angles)."""
     if isinstance(reference, Cuboid):
         dims = np.abs(np.sort(estimate.size_m[:2]) - np.sort(reference.size_m[:2]))
-        parts = [*(np.abs(estimate.center_m - reference.center_m) / TOL_M), *(dims / TOL_M),
-                 abs(estimate.size_m[2] - reference.size_m[2]) / TOL_M,
-                 _long_axis_angle(estimate, reference) / TOL_RAD]
-    elif isinstance(reference, Sphere):
-        parts = [*(np.abs(estimate.center_m - reference.center_m) / TOL_M),
-                 abs(estimate.radius_m - reference.radius_m) / TOL_M]
-    else:
-        angle = float(np.arccos(np.clip(estimate.normal @ reference.normal, -1.0, 1.0)))
-        parts = [angle / TOL_RAD, abs(estimate.distance_m - reference.distance_m) / TOL_M]
-    return float(max(parts))
+        d = np.abs(estimate.center_m - reference.center_m) / TOL_M
+        return {"centre": float(d.max()), "length/width": float(dims.max() / TOL_M),
+                "height": abs(estimate.size_m[2] - reference.size_m[2]) / TOL_M,
+                "yaw": _long_axis_angle(estimate, reference) / TOL_RAD}
+    if isinstance(reference, Sphere):
+        return {"centre": float(np.abs(estimate.center_m - reference.center_m).max() / TOL_M),
+                "radius": abs(estimate.radius_m - reference.radius_m) / TOL_M}
+    angle = float(np.arccos(np.clip(estimate.normal @ reference.normal, -1.0, 1.0)))
+    return {"normal": angle / TOL_RAD,
+            "distance": abs(estimate.distance_m - reference.distance_m) / TOL_M}
+
+
+def deviation(estimate, reference) -> float:
+    """The largest of :func:`deviation_parts`; success is ≤ 1."""
+    return float(max(deviation_parts(estimate, reference).values()))
+
+
+def limiting(estimate, reference) -> str:
+    """The component with the largest deviation."""
+    parts = deviation_parts(estimate, reference)
+    return max(parts, key=parts.get)
 
 
 def run(frames: list[Frame], trials: int, seed: int, log) -> dict:
@@ -199,24 +212,29 @@ def run(frames: list[Frame], trials: int, seed: int, log) -> dict:
                 end = refine_primitive(fr.ir, fr.calibration, start, fr.background,
                                        fr.mask).refined
                 out.setdefault(fr.kind, {}).setdefault(f, []).append(
-                    (deviation(start, ref), deviation(end, ref)))
+                    (deviation(start, ref), deviation(end, ref), limiting(end, ref)))
         log(f"  {fr.name}: " + ", ".join(
-            f"{f:g}: {np.mean([e <= 1.0 for _, e in out[fr.kind][f][-trials:]]) * 100:.0f} %"
+            f"{f:g}: {np.mean([r[1] <= 1.0 for r in out[fr.kind][f][-trials:]]) * 100:.0f} %"
             for f in FRACTIONS))
     return out
 
 
+WORSE_MARGIN = 0.5  # thresholds: a run ended worse when it grew by more than this (noise)
+
+
 def table(results: dict) -> str:
     head = ("| primitive | runs per size | " + " | ".join(f"success at {f:g}" for f in FRACTIONS)
-            + " | ended worse than started | median end deviation at 1 |")
+            + " | ended worse than started | median end deviation at 1 | limited by (at 1) |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for kind, by_f in results.items():
-        cells = [f"{100 * np.mean([e <= 1.0 for _, e in by_f[f]]):.0f} %" for f in FRACTIONS]
+        cells = [f"{100 * np.mean([r[1] <= 1.0 for r in by_f[f]]):.0f} %" for f in FRACTIONS]
         runs = [r for f in FRACTIONS for r in by_f[f]]
-        worse = sum(e > s for s, e in runs)
-        med = np.median([e for _, e in by_f[1.0]])
+        worse = sum(r[1] > r[0] + WORSE_MARGIN for r in runs)
+        med = np.median([r[1] for r in by_f[1.0]])
+        names = [r[2] for r in by_f[1.0] if r[1] > 1.0]
+        limit = ", ".join(f"{n} {names.count(n)}" for n in dict.fromkeys(names)) or "—"
         lines.append(f"| {kind} | {len(by_f[FRACTIONS[0]])} | " + " | ".join(cells)
-                     + f" | {worse} of {len(runs)} | {med:.2f} thresholds |")
+                     + f" | {worse} of {len(runs)} | {med:.2f} thresholds | {limit} |")
     return "\n".join(lines)
 
 
@@ -226,7 +244,7 @@ COLOURS = {"box": (40, 40, 200), "sphere": (40, 160, 40), "plane": (200, 90, 20)
 def draw_png(results: dict, path: Path, title: str) -> Path:
     """Success rate against the perturbation (fraction of the realistic initial errors)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    rates = {k: [100 * np.mean([e <= 1.0 for _, e in by_f[f]]) for f in FRACTIONS]
+    rates = {k: [100 * np.mean([r[1] <= 1.0 for r in by_f[f]]) for f in FRACTIONS]
              for k, by_f in results.items()}
     try:
         import matplotlib

@@ -121,6 +121,15 @@ def test_basin_perturbations_have_the_stated_size(fraction):
     # the deviation is in units of the success thresholds (1 mm, 0.1°)
     assert basin.deviation(pl, Plane([0, 0, 1.0], 1.2)) == pytest.approx(fraction * 30.0)
     assert basin.deviation(box, box) == 0.0
+    assert basin.limiting(pl, Plane([0, 0, 1.0], 1.2)) == "distance"  # 30 f against 20 f
+
+
+def test_basin_table_counts_success_and_runs_that_ended_worse_beyond_noise():
+    runs = {f: [(10.0, 0.5, "yaw"), (10.0, 10.4, "yaw"), (3.0, 4.0, "centre")]
+            for f in basin.FRACTIONS}
+    row = basin.table({"box": runs}).splitlines()[2]
+    assert "| box | 3 | 33 % | 33 % | 33 % | 33 % | 4 of 12 |" in row  # 10.4 is within noise
+    assert "yaw 1, centre 1" in row
 
 
 def test_robustness_flags():
