@@ -45,6 +45,7 @@ from benchmarks.measure import box_on_floor, box_scene, depth_m, floor_frame, re
 from core.cost import erode_mask
 from core.detect import DetectionError, detect_box, detect_sphere
 from core.primitives import Cuboid, Plane, Sphere
+from core.refine import RefineError
 from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 
@@ -209,10 +210,13 @@ def run(frames: list[Frame], trials: int, seed: int, log) -> dict:
         for f in FRACTIONS:
             for _ in range(trials):
                 start = perturb(fr.truth, f, rng)
-                end = refine_primitive(fr.ir, fr.calibration, start, fr.background,
-                                       fr.mask).refined
-                out.setdefault(fr.kind, {}).setdefault(f, []).append(
-                    (deviation(start, ref), deviation(end, ref), limiting(end, ref)))
+                try:
+                    end = refine_primitive(fr.ir, fr.calibration, start, fr.background,
+                                           fr.mask).refined
+                    run_ = (deviation(start, ref), deviation(end, ref), limiting(end, ref))
+                except RefineError:  # refused: a failure, not worse than the start
+                    run_ = (deviation(start, ref), deviation(start, ref), "refused")
+                out.setdefault(fr.kind, {}).setdefault(f, []).append(run_)
         log(f"  {fr.name}: " + ", ".join(
             f"{f:g}: {np.mean([r[1] <= 1.0 for r in out[fr.kind][f][-trials:]]) * 100:.0f} %"
             for f in FRACTIONS))

@@ -35,7 +35,7 @@ from core.calibrate import CalibrationOptions, calibrate, shot_mask
 from core.detect import DetectionError, detect_box
 from core.metrics import cuboid_errors
 from core.primitives import Cuboid, Plane
-from core.refine import refine
+from core.refine import RefineError, refine
 from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 from drivers.storage import load_calibration, save_calibration
@@ -192,9 +192,10 @@ def box_scene(floor: Plane, box: Cuboid, *, unit: dict, box_albedo: float = 0.8,
 
 @dataclass(frozen=True)
 class BoxResult:
-    """One box: ``detected`` / ``refined`` worst-dimension errors (mm, ``nan`` when not
-    found) and per-dimension errors ``(|Δl|, |Δw|, |Δh|)`` mm; ``detect_s`` / ``refine_s``
-    seconds; ``reason`` why it was not measured (empty when it was)."""
+    """One box: ``detected`` / ``refined`` per-dimension errors ``(|Δl|, |Δw|, |Δh|)`` mm
+    (``nan`` when not found; refined ``nan`` when the refiner refused the detected box:
+    ``stop_reason`` then starts with "refused"); ``detect_s`` / ``refine_s`` seconds;
+    ``reason`` why it was not found (empty when it was)."""
 
     detected_mm: tuple[float, float, float]
     refined_mm: tuple[float, float, float]
@@ -213,6 +214,7 @@ class BoxResult:
 
     @property
     def refined_worst_mm(self) -> float:
+        """``nan`` when not found, or when the refiner refused the detected box."""
         return max(self.refined_mm) if self.found else float("nan")
 
 
@@ -236,9 +238,14 @@ def measure_box(doc: dict, calibration=None, seed: int = 0, frame_index: int = 0
         return BoxResult((np.nan,) * 3, (np.nan,) * 3, time.perf_counter() - t0, 0.0,
                          reason=f"not found: {exc}")
     t1 = time.perf_counter()
-    res = refine_primitive(frame.ir, cal, det.primitive, background=det.extra.get("floor_plane"))
-    t2 = time.perf_counter()
     e0 = cuboid_errors(det.primitive, truth)
+    try:
+        res = refine_primitive(frame.ir, cal, det.primitive,
+                               background=det.extra.get("floor_plane"))
+    except RefineError as exc:  # measured in depth, refused by the refiner: a failure
+        return BoxResult(tuple(1000 * np.asarray(e0.dims_m)), (np.nan,) * 3, t1 - t0,
+                         time.perf_counter() - t1, stop_reason=f"refused: {exc}")
+    t2 = time.perf_counter()
     e1 = cuboid_errors(res.refined, truth)
     return BoxResult(tuple(1000 * np.asarray(e0.dims_m)), tuple(1000 * np.asarray(e1.dims_m)),
                      t1 - t0, t2 - t1, stop_reason=res.stop_reason)
@@ -248,9 +255,10 @@ def summary(results: list[BoxResult], which: str) -> dict:
     """Figures of ``which`` (``detected`` or ``refined``) over boxes: ``n``, ``found``,
     ``within5`` (share of ALL boxes with every dimension within 5 mm; a box not found
     counts as a failure), ``median_mm`` and ``p95_mm`` of the worst-dimension error over
-    the boxes found, ``time_s`` the mean time per box (detection, or refinement)."""
+    the boxes found (and, refined, not refused), ``time_s`` the mean time per box
+    (detection, or refinement)."""
     worst = np.array([getattr(r, f"{which}_worst_mm") for r in results])
-    found = np.isfinite(worst)
+    found = np.isfinite(worst)  # refined: a refused refinement is a failure too
     t = [r.detect_s if which == "detected" else r.refine_s for r in results if r.found]
     return {"n": len(results), "found": int(found.sum()),
             "within5": float(np.mean(np.where(found, worst <= 5.0, False))) if len(results)

@@ -21,8 +21,9 @@ floor) and the sphere's radius error (depth alone: ``core.detect.detect_sphere``
 background plane removed, RANSAC 2.5 mm and a least-squares polish, as
 ``benchmarks/refine.py``; refined with the wall as background), means over the poses.
 Flags: ``WORSE`` where refined is worse than depth alone, ``>5`` where depth alone is
-within 10 mm on a box and refined is not within 5 mm. Box errors are against the nominal
-``size_m`` (a bulged top's highest point is ``top_bulge_m`` above it).
+within 10 mm on a box and refined is not within 5 mm (a refused refinement counts as
+not within 5 mm), and poses where nothing was found or the refiner refused. Box errors are
+against the nominal ``size_m`` (a bulged top's highest point is ``top_bulge_m`` above it).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from benchmarks.measure import (
 from core.detect import DetectionError, detect_sphere
 from core.metrics import sphere_errors
 from core.primitives import Plane
+from core.refine import RefineError
 from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 
@@ -183,10 +185,13 @@ def measure_sphere(doc: dict, calibration, seed: int) -> tuple[float, float]:
         det = detect_sphere(depth_m(frame), cal.camera)
     except DetectionError:
         return float("nan"), float("nan")
-    res = refine_primitive(frame.ir, cal, det.primitive,
-                           background=det.extra.get("background_plane"))
-    return (1000 * sphere_errors(det.primitive, truth).radius_m,
-            1000 * sphere_errors(res.refined, truth).radius_m)
+    e0 = 1000 * sphere_errors(det.primitive, truth).radius_m
+    try:
+        res = refine_primitive(frame.ir, cal, det.primitive,
+                               background=det.extra.get("background_plane"))
+    except RefineError:
+        return e0, float("nan")
+    return e0, 1000 * sphere_errors(res.refined, truth).radius_m
 
 
 def run_row(name: str, cond: Condition, n_poses: int, seed: int, log) -> dict:
@@ -209,6 +214,8 @@ def run_row(name: str, cond: Condition, n_poses: int, seed: int, log) -> dict:
 
 
 def _means(a: np.ndarray) -> tuple[float, float]:
+    """Means of depth alone and refined over the poses where both exist (a refused
+    refinement or a miss leaves the pose out; ``flags`` reports it)."""
     if not len(a):
         return float("nan"), float("nan")
     ok = np.all(np.isfinite(a), axis=1)
@@ -230,6 +237,11 @@ def flags(row: dict) -> list[str]:
     missing = int(np.sum(~np.isfinite(a[:, 0]))) if len(a) else 0
     if missing:
         out.append(f"{missing} box(es) not found")
+    for what, arr in (("box", a), ("sphere", row["sphere"])):
+        refused = int(np.sum(np.isfinite(arr[:, 0]) & ~np.isfinite(arr[:, 1]))) if len(arr) \
+            else 0
+        if refused:
+            out.append(f"{refused} {what} refinement(s) refused")
     return out
 
 

@@ -85,6 +85,11 @@ def test_summary_counts_a_box_not_found_as_a_failure():
     assert d["within5"] == pytest.approx(1 / 3) and r["within5"] == pytest.approx(2 / 3)
     assert d["median_mm"] == pytest.approx(4.0) and r["median_mm"] == pytest.approx(2.5)
     assert r["time_s"] == pytest.approx(0.3)
+    # a detected box whose refinement was refused fails the refined share only
+    rs.append(BoxResult((1.0, 1.0, 1.0), (np.nan,) * 3, 0.1, 0.1, stop_reason="refused: x"))
+    d, r = summary(rs, "detected"), summary(rs, "refined")
+    assert d["within5"] == pytest.approx(2 / 4) and r["within5"] == pytest.approx(2 / 4)
+    assert r["found"] == 2
 
 
 def test_calibration_key_leaves_out_the_temperature_effects_only():
@@ -139,6 +144,10 @@ def test_robustness_flags():
     assert robustness.flags(row) == ["1 box(es) not found"]
     row = {"box": np.array([[4.0, 4.5]]), "sphere": np.zeros((0, 2))}
     assert robustness.flags(row) == ["WORSE box"]
+    # a refinement the refiner refused: not within 5 mm, and said so
+    row = {"box": np.array([[4.0, np.nan], [3.0, 2.0]]), "sphere": np.array([[0.5, np.nan]])}
+    assert robustness.flags(row) == ["box >5", "1 box refinement(s) refused",
+                                     "1 sphere refinement(s) refused"]
 
 
 @pytest.mark.slow
