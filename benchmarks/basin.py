@@ -20,7 +20,8 @@ A run succeeds when it ends within 1 mm (every centre coordinate, dimension, rad
 distance) and 0.1° (yaw, normal) of the reference end. It ended worse than it started
 when its largest deviation from the reference, in units of those thresholds, grew by more
 than half a threshold (noise); "limited by" names the component that was largest in the
-failed runs at the full magnitude.
+failed runs at the full magnitude. The boxes' runs are judged a second time with the yaw
+left out ("box, yaw aside").
 Prints the success rate per primitive and magnitude (target ≥ 95 %) and the count of
 runs that ended worse, and draws success against the perturbation's size into a PNG
 (``docs/basin.png``; matplotlib when installed, else OpenCV drawing).
@@ -214,9 +215,18 @@ def run(frames: list[Frame], trials: int, seed: int, log) -> dict:
                     end = refine_primitive(fr.ir, fr.calibration, start, fr.background,
                                            fr.mask).refined
                     run_ = (deviation(start, ref), deviation(end, ref), limiting(end, ref))
+                    ends = deviation_parts(end, ref)
                 except RefineError:  # refused: a failure, not worse than the start
                     run_ = (deviation(start, ref), deviation(start, ref), "refused")
+                    ends = deviation_parts(start, ref)
                 out.setdefault(fr.kind, {}).setdefault(f, []).append(run_)
+                if fr.kind == "box":  # the same runs judged without the yaw
+                    starts = deviation_parts(start, ref)
+                    aside = [k for k in ends if k != "yaw"]
+                    end_wo = max(ends[k] for k in aside)
+                    out.setdefault("box, yaw aside", {}).setdefault(f, []).append(
+                        (max(starts[k] for k in aside), end_wo,
+                         max(aside, key=ends.get) if run_[2] != "refused" else "refused"))
         log(f"  {fr.name}: " + ", ".join(
             f"{f:g}: {np.mean([r[1] <= 1.0 for r in out[fr.kind][f][-trials:]]) * 100:.0f} %"
             for f in FRACTIONS))
@@ -242,7 +252,8 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
-COLOURS = {"box": (40, 40, 200), "sphere": (40, 160, 40), "plane": (200, 90, 20)}  # BGR
+COLOURS = {"box": (40, 40, 200), "box, yaw aside": (160, 40, 160), "sphere": (40, 160, 40),
+           "plane": (200, 90, 20)}  # BGR
 
 
 def draw_png(results: dict, path: Path, title: str) -> Path:
@@ -267,7 +278,7 @@ def draw_png(results: dict, path: Path, title: str) -> Path:
         fig.savefig(path, dpi=100)
         plt.close(fig)
         return path
-    w, h, left, right, top, bottom = 640, 420, 70, 130, 40, 60
+    w, h, left, right, top, bottom = 680, 420, 70, 170, 40, 60
     img = np.full((h, w, 3), 255, np.uint8)
 
     def xy(f: float, r: float) -> tuple[int, int]:
@@ -290,7 +301,7 @@ def draw_png(results: dict, path: Path, title: str) -> Path:
             cv2.line(img, p, q, COLOURS.get(k, (0, 0, 0)), 2, cv2.LINE_AA)
         for p in pts:
             cv2.circle(img, p, 4, COLOURS.get(k, (0, 0, 0)), -1, cv2.LINE_AA)
-        cv2.putText(img, k, (w - right + 15, top + 20 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.55,
+        cv2.putText(img, k, (w - right + 12, top + 20 + 22 * i), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
                     COLOURS.get(k, (0, 0, 0)), 2, cv2.LINE_AA)
     cv2.putText(img, title, (left + 90, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
                 cv2.LINE_AA)
