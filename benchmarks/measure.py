@@ -52,7 +52,7 @@ REALISTIC = {"speckle": {"contrast": 0.5, "grain_m": 0.0015},
              "intrinsics_error": {"fx_rel": 0.003, "cxy_px": 1.0}}
 SUBSURFACE_M = 0.001
 TEMPERATURE_EFFECTS = ("thermal", "wavelength_drift")
-CACHE_VERSION = 1  # bump when the calibration walls or the calibration itself change
+CACHE_VERSION = 2  # bump when the calibration walls or the calibration itself change
 
 
 def refine_primitive(ir: np.ndarray, calibration, initial, background: Plane | None = None,
