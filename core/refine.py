@@ -1211,6 +1211,7 @@ def reference_cost(ir: np.ndarray, calibration: Calibration, primitive: Primitiv
 
 
 ON_FLOOR_LEVELS: tuple[tuple[float, float, float, int], ...] = ((1.0, 1.0, 0.0, 8),
+                                                                (0.5, 1.0, 2.0, 8),
                                                                 (1.0, 1.0, 1.0, 8),
                                                                 (1.0, 0.5, 0.5, 12))
 """A cuboid standing on its ``background`` plane (the floor): ``(scale, pattern blur σ, image
@@ -1218,8 +1219,9 @@ blur σ, iterations)`` of its levels — the faces with the analytic Jacobian (t
 on-floor parameters, each face normalised and eroded apart: pose and height from the dots on
 the faces), then the scene cost (the box, the floor and the box's projector shadow rendered
 and blurred together over a fixed band around the box's edges, forward differences): the
-edges, where the extent is measured, count on both sides. The scene cost runs wide (1 px on
-both images), then sharp (0.5 px; the PSF on top in the virtual view): with 1 px the dots
+edges, where the extent is measured, count on both sides. The scene cost runs coarse (half
+size, 2 px: a detection 2 cm off is still in its basin), wide (1 px on both images), then
+sharp (0.5 px; the PSF on top in the virtual view): with 1 px the dots
 near an edge are blurred away and the cost's minimum along a box's length lay 3 mm short of
 the truth, its depth a quarter of that at 0.5 px (an overhead 32.4 cm box, simulator); the
 sharp level alone has a narrow basin when the calibration carries no PSF (a self-rendered
