@@ -92,3 +92,40 @@ def test_the_psf_a_calibration_estimates_is_the_cameras(psf):
     shot = CalibrationShot(frame.ir, sim.truth(0)[0]["primitive"], None, "wall")
     assert estimate_psf(cal, [shot]) == pytest.approx(psf, abs=0.1)  # measured 0.61, 0.96
 
+
+
+@pytest.fixture(scope="module")
+def scenes(fixtures_dir):
+    from drivers.sim import load_scene
+
+    out = {}
+    for name in ("white_wall_1.2m", "sphere_on_wall"):
+        out[name] = Simulator(load_scene(fixtures_dir / "scenes" / f"{name}.json"), seed=0)
+    out["station"] = Simulator(parse_scene(_station_scene(), "station"), seed=0)
+    return out
+
+
+@pytest.mark.parametrize("noisy", [True, False])
+@pytest.mark.parametrize("name", ["white_wall_1.2m", "sphere_on_wall", "station"])
+def test_the_truth_is_a_fixed_point_of_every_primitive(scenes, name, noisy):
+    # refined from the simulator's truth on its frame (noisy) and on its noise-free render
+    # (clean), with the true calibration and the unit's PSF: the result stays within the
+    # models' differences (measured: wall 0.025° / 0.07 mm; the sphere's start returned,
+    # no_improvement; box dimensions 0.45 mm, centre 0.47 mm)
+    from core.metrics import plane_errors, sphere_errors
+
+    sim = scenes[name]
+    cal = replace(sim.true_calibration(), psf_sigma_px=0.6)
+    truth = {t["kind"]: t["primitive"] for t in sim.truth(0)}
+    ir = sim.render(0).ir if noisy else sim.noise_free(None, True).signal_dn
+    if name.startswith("white"):
+        e = plane_errors(refine(ir, cal, truth["plane"]).refined, truth["plane"])
+        assert e.angle_deg < 0.05 and abs(e.distance_m) < 2e-4
+    elif name == "sphere_on_wall":
+        r = refine(ir, cal, truth["sphere"], background=truth["plane"])
+        e = sphere_errors(r.refined, truth["sphere"])
+        assert abs(e.radius_m) < 5e-4 and e.center_m < 1e-3
+    else:
+        r = refine(ir, cal, truth["cuboid"], background=truth["plane"])
+        assert _worst_dimension_mm(r.refined, truth["cuboid"]) < 1.0
+        assert cuboid_errors(r.refined, truth["cuboid"]).center_m < 1e-3
