@@ -62,21 +62,50 @@ def register(subparsers) -> None:
     p.set_defaults(handler=run)
 
 
+def _bind(host: str, port: int):
+    """The listening socket, bound now (before the app starts jobs or opens cameras)."""
+    import socket
+
+    family = socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host.strip("[]"), port))
+    except OSError as exc:
+        sock.close()
+        raise CliError(f"cannot listen on {host}:{port}: {exc.strerror or exc}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
 def run(args: argparse.Namespace) -> int:
+    """Start-up order: the data dir's lock (one server per data dir), the key check, the
+    port; only then the app's lifespan resumes jobs and opens the cameras."""
     import uvicorn
 
     from slcapture.service.app import StartupError, check_startup, create_app
     from slcapture.service.db import Database
+    from slcapture.service.lock import DataDirLocked, acquire
 
     settings = _settings_from_args(args)
-    settings.data_dir.mkdir(parents=True, exist_ok=True)
-    db = Database(settings.database_url)
-    db.create_all()
     try:
-        check_startup(settings, db)
-    except StartupError as exc:
+        lock = acquire(settings.data_dir)
+    except DataDirLocked as exc:
         raise CliError(str(exc)) from None
-    finally:
-        db.dispose()
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    with lock:
+        db = Database(settings.database_url)
+        db.create_all()
+        try:
+            check_startup(settings, db)
+        except StartupError as exc:
+            raise CliError(str(exc)) from None
+        finally:
+            db.dispose()
+        sock = _bind(settings.host, settings.port)
+        try:
+            config = uvicorn.Config(create_app(settings), host=settings.host,
+                                    port=settings.port, log_level="info")
+            uvicorn.Server(config).run(sockets=[sock])
+        finally:
+            sock.close()
     return 0

@@ -1,6 +1,7 @@
 """The app factory: ``create_app(settings)`` builds the FastAPI app; its lifespan opens resources.
 
-Start-up (lifespan): data directory and database tables, a refusal to run
+Start-up (lifespan): the data directory's exclusive lock (``slcapture.service.lock``: one
+server per data directory), data directory and database tables, a refusal to run
 without keys beyond loopback, restart recovery of jobs, the job worker, and
 one grabber thread per configured device. Shutdown stops the grabbers (each
 reports why it ended) and the worker, and disposes of the engine.
@@ -29,6 +30,7 @@ from slcapture.service.errors import install_error_handlers
 from slcapture.service.files import DataDir
 from slcapture.service.jobs import JobQueue
 from slcapture.service.limits import BodyLimit
+from slcapture.service.lock import acquire as acquire_lock
 from slcapture.service.settings import Settings
 
 __all__ = ["Services", "StartupError", "check_startup", "create_app"]
@@ -48,9 +50,15 @@ class Services:
         from slcapture.service.workflows import job_kinds
 
         self.settings = settings
-        self.data = DataDir(settings.data_dir)
-        self.db = Database(settings.database_url)
-        self.db.create_all()
+        # before anything else: a second server on this data dir would resume our jobs
+        self._lock = acquire_lock(settings.data_dir)
+        try:
+            self.data = DataDir(settings.data_dir)
+            self.db = Database(settings.database_url)
+            self.db.create_all()
+        except BaseException:
+            self._lock.release()
+            raise
         self.caches = Caches(self)
         #: where measurements run (a process pool or here) and the bound on heavy work here
         self.compute = Compute(settings.compute_workers, settings.compute_slots)
@@ -74,6 +82,7 @@ class Services:
         if self._own_devices:
             self.devices.close()
         self.db.dispose()
+        self._lock.release()
 
 
 def check_startup(settings: Settings, db: Database) -> None:
