@@ -40,6 +40,13 @@ def simulate_wall_with(tmp_path, capsys):
     return _run
 
 
+@pytest.fixture(autouse=True)
+def _testclient_host(monkeypatch):
+    """Starlette's TestClient sends ``Host: testserver``: let the service answer to it (it
+    answers only to loopback names and its listen address by default)."""
+    monkeypatch.setenv("SLCAPTURE_ALLOWED_HOSTS", '["testserver"]')
+
+
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES

@@ -56,9 +56,10 @@ def err(resp, status: int) -> dict:
 def test_health_and_error_shape(client):
     assert client.get("/v1/health").json() == {"status": "ok", "version": "0.1.0"}
     assert err(client.get("/v1/nothing"), 404)["code"] == "not_found"
-    body = err(client.post("/v1/keys", json={"scope": "god"}), 422)
-    assert body["details"][0]["field"] == "scope"
-    assert "scope" in body["message"]
+    body = err(client.post("/v1/calibration-sessions", json={"device_id": "dev0",
+                                                             "checkerboard": {"cols": 1}}), 422)
+    assert body["details"][0]["field"] == "checkerboard.cols"
+    assert "checkerboard.cols" in body["message"]
     assert err(client.get("/v1/jobs/not-an-id"), 404)["code"] == "not_found"
     assert err(client.get("/v1/jobs/job_0123456789abcdef"), 404)["code"] == "not_found"
     assert client.get("/openapi.json").json()["info"]["title"] == "slcapture"
@@ -154,7 +155,8 @@ def test_cli_keys_and_serve_refusal(tmp_path, capsys):
     from slcapture.cli import main
 
     data = str(tmp_path / "d")
-    assert main(["keys", "create", "--scope", "operator", "--name", "x", "--data-dir", data]) == 0
+    assert main(["keys", "create", "--scope", "operator", "--name", "x", "--data-dir", data,
+                 "--init"]) == 0
     key = capsys.readouterr().out.strip()
     assert key.startswith("slc_")
     assert main(["keys", "list", "--json", "--data-dir", data]) == 0
@@ -163,6 +165,7 @@ def test_cli_keys_and_serve_refusal(tmp_path, capsys):
     db = Database(Settings(data_dir=data).database_url)
     assert verify_key(db, key).scope == "operator"
     assert main(["keys", "revoke", listed[0]["id"], "--data-dir", data]) == 0
+    assert capsys.readouterr().out.strip() == f"revoked key {listed[0]['id']}"
     assert main(["keys", "revoke", listed[0]["id"], "--data-dir", data]) == 2
     assert "no live key" in capsys.readouterr().err
     assert main(["serve", "--host", "0.0.0.0", "--data-dir", data]) == 2

@@ -103,3 +103,92 @@ def test_lifespan_takes_the_lock(tmp_path):
         holder.wait(30)
     with TestClient(create_app(Settings(data_dir=data, open_devices=False))) as c:
         assert c.get("/v1/health").status_code == 200  # free again once the holder ended
+
+
+# -- 2. keys that mean something; the Host header --------------------------------------------
+
+
+def _app_client(tmp_path, **kw):
+    from fastapi.testclient import TestClient
+    from test_service_helpers import FakeCamera
+
+    from slcapture.service import create_app
+    from slcapture.service.devices import DeviceManager
+
+    kw.setdefault("open_devices", False)
+    devices = DeviceManager.from_cameras({"dev0": FakeCamera()})
+    return TestClient(create_app(Settings(data_dir=tmp_path / "data", **kw), devices=devices))
+
+
+def _code(resp, status: int) -> str:
+    assert resp.status_code == status, resp.text
+    return resp.json()["error"]["code"]
+
+
+def test_open_mode_has_no_key_routes_and_checks_keys_sent(tmp_path):
+    from slcapture.service.security import create_key
+
+    with _app_client(tmp_path) as c:
+        assert _code(c.post("/v1/keys", json={"scope": "admin"}), 404) == "not_found"
+        assert _code(c.get("/v1/keys"), 404) == "not_found"
+        assert _code(c.delete("/v1/keys/0123456789ab"), 404) == "not_found"
+        assert not any(p.startswith("/v1/keys") for p in c.get("/openapi.json").json()["paths"])
+        assert c.get("/v1/devices").status_code == 200  # no key: the open demo
+        wrong = {"X-API-Key": "slc_0123456789ab_" + "x" * 43}
+        assert _code(c.get("/v1/devices", headers=wrong), 401) == "unauthorized"
+        assert _code(c.get("/v1/devices", headers={"Authorization": "Bearer nope"}),
+                     401) == "unauthorized"
+        _, station = create_key(c.app.state.services.db, "station")
+        st = {"X-API-Key": station}
+        assert c.get("/v1/devices", headers=st).status_code == 200
+        assert _code(c.put("/v1/devices/dev0/emitter", json={"on": False}, headers=st),
+                     403) == "forbidden"  # a station key stays a station key
+
+
+def test_key_creation_needs_an_admin_key(tmp_path):
+    from slcapture.service.db import Database as Db
+    from slcapture.service.security import create_key
+
+    settings = Settings(data_dir=tmp_path / "data", require_keys=True)
+    settings.data_dir.mkdir(parents=True)
+    db = Db(settings.database_url)
+    db.create_all()
+    _, admin = create_key(db, "admin")
+    _, operator = create_key(db, "operator")
+    db.dispose()
+    with _app_client(tmp_path, require_keys=True) as c:
+        assert _code(c.post("/v1/keys", json={"scope": "admin"}), 401) == "unauthorized"
+        assert _code(c.post("/v1/keys", json={"scope": "station"},
+                            headers={"X-API-Key": operator}), 403) == "forbidden"
+        assert c.post("/v1/keys", json={"scope": "station"},
+                      headers={"X-API-Key": admin}).status_code == 201
+
+
+@pytest.mark.parametrize(("host", "ok"), [
+    ("attacker.example", False), ("127.0.0.1:8000", True), ("localhost", True),
+    ("[::1]:8000", True), ("LOCALHOST:1", True), ("127.0.0.1.attacker.example", False),
+    ("plant.example", True), ("cam.plant.example", False), ("a.bench.example:80", True),
+    ("", False)])
+def test_host_header_is_checked(tmp_path, host, ok):
+    with _app_client(tmp_path, allowed_hosts=["plant.example", "*.bench.example"]) as c:
+        r = c.get("/v1/devices", headers={"Host": host})
+        if ok:
+            assert r.status_code == 200, r.text
+        else:
+            assert _code(r, 400) == "bad_host"
+            assert "--allowed-host" in r.json()["error"]["message"]
+
+
+def test_cli_keys_refuse_a_missing_data_dir(tmp_path, capsys):
+    data = tmp_path / "typo"
+    assert main(["keys", "create", "--scope", "admin", "--data-dir", str(data)]) == 2
+    assert "no data directory" in capsys.readouterr().err
+    assert main(["keys", "list", "--data-dir", str(data)]) == 2
+    assert not data.exists()
+    data.mkdir()  # a directory that is not a data dir: no database in it
+    assert main(["keys", "list", "--data-dir", str(data)]) == 2
+    assert "no database" in capsys.readouterr().err
+    assert not (data / "slcapture.db").exists()
+    assert main(["keys", "create", "--scope", "admin", "--init", "--data-dir", str(data)]) == 0
+    assert capsys.readouterr().out.startswith("slc_")
+    assert main(["keys", "list", "--data-dir", str(data)]) == 0

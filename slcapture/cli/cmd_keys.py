@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 
 from slcapture.cli import CliError
 from slcapture.cli.cmd_serve import _settings_from_args, add_store_flags
@@ -21,6 +22,10 @@ def register(subparsers) -> None:
                    help="station: measure; operator: + capture, calibrate; admin: + keys, devices")
     c.add_argument("--name", default="", help="a label to recognise the key by")
     c.add_argument("--json", action="store_true", help="print JSON to stdout")
+    c.add_argument("--init", action="store_true",
+                   help="create the data directory and its database when they do not exist "
+                        "yet (the first key of a new install); without it a missing one is "
+                        "refused, so that a mistyped --data-dir creates nothing")
     add_store_flags(c)
     c.set_defaults(handler=create)
     ls = sub.add_parser("list", help="list keys (never their secrets)")
@@ -34,9 +39,19 @@ def register(subparsers) -> None:
 
 
 def _db(args: argparse.Namespace):
+    """The service's database; refused (exit 2) when the data dir or its SQLite file does not
+    exist, unless ``keys create --init``."""
     from slcapture.service.db import Database
 
     settings = _settings_from_args(args)
+    if not getattr(args, "init", False):
+        if not settings.data_dir.is_dir():
+            raise CliError(f"no data directory {settings.data_dir}: check --data-dir (or "
+                           "create a new install with 'slcapture keys create --init …')")
+        sqlite_file = settings.database_url.removeprefix("sqlite:///")
+        if settings.database_url.startswith("sqlite:///") and not os.path.isfile(sqlite_file):
+            raise CliError(f"no database {sqlite_file}: check --data-dir / --database (or "
+                           "create a new install with 'slcapture keys create --init …')")
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     db = Database(settings.database_url)
     db.create_all()
@@ -87,4 +102,5 @@ def revoke(args: argparse.Namespace) -> int:
             raise CliError(f"no live key {args.key_id!r} (see 'slcapture keys list')")
     finally:
         db.dispose()
+    print(f"revoked key {args.key_id}")
     return 0

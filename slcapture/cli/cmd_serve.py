@@ -18,7 +18,8 @@ def _settings_from_args(args: argparse.Namespace):
 
     given = {}
     for flag, key in (("host", "host"), ("port", "port"), ("data_dir", "data_dir"),
-                      ("database", "database"), ("device", "devices")):
+                      ("database", "database"), ("device", "devices"),
+                      ("allowed_host", "allowed_hosts")):
         value = getattr(args, flag, None)
         if value is not None:
             given[key] = value
@@ -56,6 +57,9 @@ def register(subparsers) -> None:
                    help="device URI to open (repeatable; default sim://astra?scene=box_on_floor)")
     p.add_argument("--require-keys", action="store_true",
                    help="require API keys even on loopback")
+    p.add_argument("--allowed-host", action="append", default=None, metavar="NAME",
+                   help="a Host header name to answer besides the loopback names and the "
+                        "listen address (repeatable; '*.example.org', '*' for any)")
     p.add_argument("--compute-workers", type=int, default=None, metavar="N",
                    help="processes that measure boxes (default: the CPU count; 0: in the "
                         "request threads)")

@@ -28,6 +28,7 @@ from slcapture.service.db import ApiKeyRow, Database
 from slcapture.service.devices import DeviceManager
 from slcapture.service.errors import install_error_handlers
 from slcapture.service.files import DataDir
+from slcapture.service.hosts import TrustedHosts
 from slcapture.service.jobs import JobQueue
 from slcapture.service.limits import BodyLimit
 from slcapture.service.lock import acquire as acquire_lock
@@ -137,9 +138,14 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
     install_error_handlers(app)
     # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
     app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024)
-    from slcapture.service.routes import ROUTERS
+    # outermost: a request for a name this server is not (DNS rebinding) goes no further
+    app.add_middleware(TrustedHosts, listen_host=settings.host,
+                       allowed=list(settings.allowed_hosts))
+    from slcapture.service.routes import KEY_ROUTER, ROUTERS
 
     for router in ROUTERS:
         app.include_router(router)
+    if settings.keys_required:  # open mode has no key management at all: keys come from the CLI
+        app.include_router(KEY_ROUTER)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     return app

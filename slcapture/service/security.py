@@ -7,8 +7,10 @@ leaked database gives no usable key. Scopes nest: ``admin`` ⊇ ``operator`` ⊇
 ``admin`` also manages keys and devices).
 
 Clients send ``Authorization: Bearer KEY`` or ``X-API-Key: KEY``. When the
-settings do not require keys (loopback, no ``--require-keys``) every request
-is let through as the open ``admin`` principal.
+settings do not require keys (loopback, no ``--require-keys``) a request
+without a key is let through as the open ``admin`` principal; a key that is
+sent is checked in every mode (a wrong one is a 401, a station key stays a
+station key).
 """
 
 from __future__ import annotations
@@ -118,7 +120,7 @@ def require_scope(needed: str):
     ) -> Principal:
         services = request.app.state.services
         token = header or (bearer.credentials if bearer is not None else None)
-        if not services.settings.keys_required:
+        if not token and not services.settings.keys_required:
             return Principal(None, "admin")
         if not token:
             raise ApiError(401, "unauthorized",

@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     )
     devices: list[str] = Field(default_factory=lambda: [DEFAULT_DEVICE])
     require_keys: bool = False
+    allowed_hosts: list[str] = Field(
+        default_factory=list,
+        description="Host header names answered besides the loopback names and the listen "
+                    "address: exact names, '*.example.org', or '*' for any")
     max_upload_bytes: int = Field(200 * 1024 * 1024, gt=0)
     max_uncompressed_bytes: int = Field(1024 * 1024 * 1024, gt=0)
     max_zip_members: int = Field(20000, gt=0)

@@ -13,9 +13,13 @@ from slcapture.service.routes import (
     web,
 )
 
+#: the routes of every mode
 ROUTERS = [
-    health.router, keys.router, devices.router, recordings.router, calibrations.router,
+    health.router, devices.router, recordings.router, calibrations.router,
     sessions.router, jobs.router, refinements.router, dimensioning.router, web.router,
 ]
 
-__all__ = ["ROUTERS"]
+#: key management, mounted only when keys are required (never in the open loopback mode)
+KEY_ROUTER = keys.router
+
+__all__ = ["KEY_ROUTER", "ROUTERS"]
