@@ -48,6 +48,7 @@ from drivers.base import Frame
 
 __all__ = [
     "CALIBRATION_JSON",
+    "MAX_PNG_PIXELS",
     "RECORDING_JSON",
     "Recording",
     "RecordingWriter",
@@ -55,6 +56,7 @@ __all__ = [
     "atomic_write_text",
     "load_calibration",
     "load_recording",
+    "png_size",
     "read_json",
     "read_png16",
     "save_calibration",
@@ -67,6 +69,10 @@ CALIBRATION_JSON = "calibration.json"
 PATTERN_PNG = "pattern.png"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+#: the largest PNG decoded (width × height; 2**26 = 64 Mpx, 128 MB as uint16): a PNG states
+#: its size in its header, so a decompression bomb (a small file of a huge image) is refused
+#: before anything is inflated
+MAX_PNG_PIXELS = 1 << 26
 
 
 def _current_umask() -> int:
@@ -146,12 +152,22 @@ def read_json(path: str | os.PathLike) -> Any:
 # -- 16-bit PNG -----------------------------------------------------------------------------
 
 
-def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None) -> np.ndarray:
+def png_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's IHDR chunk (the first), without decoding; ``None``
+    when ``data`` does not start with a PNG signature and an IHDR chunk."""
+    if len(data) < 24 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
+def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None,
+               max_pixels: int = MAX_PNG_PIXELS) -> np.ndarray:
     """A single-channel uint16 PNG → ``(H, W)`` uint16 array.
 
     ``shape`` (``(height, width)``), when given, is checked. Raises
     ``FormatError`` naming the file when it is missing, not a PNG, truncated
-    or corrupt, not 16-bit single-channel, or of another size.
+    or corrupt, not 16-bit single-channel, or of another size. The size in the
+    header is checked (against ``shape`` and ``max_pixels``) before decoding.
     """
     path = Path(path)
     try:
@@ -165,6 +181,16 @@ def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None) ->
     if _PNG_IEND not in data[-1024:]:
         raise FormatError(f"{path}: truncated PNG (no IEND chunk; {len(data)} bytes)",
                           source=str(path))
+    size = png_size(data)
+    if size is None:
+        raise FormatError(f"{path}: corrupt PNG (no IHDR chunk first)", source=str(path))
+    w, h = size
+    if w * h > max_pixels:
+        raise FormatError(f"{path}: image is {w}x{h}, more than the limit of {max_pixels} "
+                          "pixels (not decoded)", source=str(path))
+    if shape is not None and (h, w) != tuple(shape):
+        raise FormatError(f"{path}: image is {w}x{h} but the camera is {shape[1]}x{shape[0]}",
+                          source=str(path))
     img = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise FormatError(f"{path}: corrupt PNG (cannot be decoded)", source=str(path))
@@ -173,11 +199,6 @@ def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None) ->
         raise FormatError(
             f"{path}: expected a 16-bit single-channel PNG, got {img.dtype} with "
             f"{channels} channel(s)", source=str(path),
-        )
-    if shape is not None and img.shape != tuple(shape):
-        raise FormatError(
-            f"{path}: image is {img.shape[1]}x{img.shape[0]} but the camera is "
-            f"{shape[1]}x{shape[0]}", source=str(path),
         )
     return img
 

@@ -192,3 +192,72 @@ def test_cli_keys_refuse_a_missing_data_dir(tmp_path, capsys):
     assert main(["keys", "create", "--scope", "admin", "--init", "--data-dir", str(data)]) == 0
     assert capsys.readouterr().out.startswith("slc_")
     assert main(["keys", "list", "--data-dir", str(data)]) == 0
+
+
+# -- 3. PNG bombs refused from the header; 4. no server paths in answers ---------------------
+
+
+def _small_recording(tmp_path):
+    from test_service_helpers import FakeCamera
+
+    from drivers.storage import RecordingWriter
+
+    cam = FakeCamera()
+    with cam:
+        frames = [cam.read() for _ in range(2)]
+    out = tmp_path / "rec"
+    with RecordingWriter(out, device={"vendor": "Test"}) as w:
+        for f in frames:
+            w.add(f)
+    return out
+
+
+def test_png_bomb_is_refused_from_its_header(tmp_path):
+    from test_service_helpers import png_bomb
+
+    from core.formats import FormatError
+    from drivers.storage import png_size, read_png16
+
+    path = tmp_path / "bomb.png"
+    path.write_bytes(png_bomb())
+    assert path.stat().st_size < 1_000_000 and png_size(path.read_bytes()) == (20000, 20000)
+    t0 = time.perf_counter()
+    with pytest.raises(FormatError, match=r"bomb\.png: image is 20000x20000, more than"):
+        read_png16(path)
+    with pytest.raises(FormatError, match=r"image is 20000x20000 but the camera is 64x48"):
+        read_png16(path, (48, 64), max_pixels=10**12)
+    assert time.perf_counter() - t0 < 0.5  # decoding it takes seconds and gigabytes
+
+
+@pytest.mark.parametrize("camera_says", ["its own size", "20000x20000"])
+def test_uploaded_png_bomb_is_refused_cheaply(tmp_path, camera_says):
+    import json
+
+    from test_service_helpers import png_bomb, zip_dir
+
+    rec = _small_recording(tmp_path)
+    (rec / "frames" / "000000_ir.png").write_bytes(png_bomb())
+    if camera_says != "its own size":
+        meta = json.loads((rec / "recording.json").read_text())
+        meta["camera"]["width"] = meta["camera"]["height"] = 20000
+        (rec / "recording.json").write_text(json.dumps(meta))
+    with _app_client(tmp_path) as c:
+        t0 = time.perf_counter()
+        r = c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(rec), "application/zip")})
+        assert time.perf_counter() - t0 < 2.0
+        assert _code(r, 422) == "bad_format"
+        assert "image is 20000x20000" in r.json()["error"]["message"]
+
+
+def test_mask_bomb_is_refused_from_its_header():
+    import base64
+
+    from test_service_helpers import png_bomb
+
+    from slcapture.service.errors import ApiError
+    from slcapture.service.measure import decode_mask
+
+    t0 = time.perf_counter()
+    with pytest.raises(ApiError, match="mask_png_base64 is 20000x20000 but the frame is 64x48"):
+        decode_mask(base64.b64encode(png_bomb()).decode(), (48, 64))
+    assert time.perf_counter() - t0 < 0.5

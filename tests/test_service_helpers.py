@@ -123,3 +123,29 @@ class ShotCamera(_InMemoryCamera):
         return self._stamp(ir=f.ir, depth=f.depth, depth_unit_m=f.depth_unit_m,
                            device_timestamp_s=self._n * 0.033, emitter=f.emitter,
                            camera=f.camera, reference_plane=f.reference_plane, extra=f.extra)
+
+
+def png_bomb(width: int = 20000, height: int = 20000) -> bytes:
+    """A valid 16-bit greyscale PNG of ``width × height`` zeros in well under a megabyte
+    (a decompression bomb), built without compressing the image: full-flushed deflate blocks
+    of identical input are identical, so one block of 100 rows is repeated."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + kind + data
+                + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF))
+
+    row = bytes(1 + 2 * width)  # filter byte 0 + zero pixels
+    assert height % 100 == 0
+    comp = zlib.compressobj(9)
+    header = comp.compress(b"")  # the zlib header comes out with the first flush
+    first = comp.compress(row * 100) + comp.flush(zlib.Z_FULL_FLUSH)
+    again = comp.compress(row * 100) + comp.flush(zlib.Z_FULL_FLUSH)
+    n = len(row) * height
+    adler = ((n % 65521) << 16) | 1  # adler32 of n zero bytes
+    stream = (header + first + again * (height // 100 - 1) + b"\x03\x00"
+              + struct.pack(">I", adler))
+    ihdr = struct.pack(">IIBBBBB", width, height, 16, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", stream)
+            + chunk(b"IEND", b""))

@@ -32,7 +32,7 @@ from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
-from drivers.storage import atomic_write_bytes
+from drivers.storage import atomic_write_bytes, png_size
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
 from slcapture.service.imaging import encode_png8
@@ -222,15 +222,18 @@ def decode_mask(b64: str, shape: tuple[int, int]) -> np.ndarray:
         raw = base64.b64decode(b64, validate=True)
     except ValueError:
         raise ApiError(422, "invalid_request", "mask_png_base64 is not valid base64") from None
-    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED) if raw else None
+    size = png_size(raw)
+    if size is None:
+        raise ApiError(422, "invalid_request", "mask_png_base64 is not a PNG image")
+    if size != (shape[1], shape[0]):  # from the header: a decompression bomb is not inflated
+        raise ApiError(422, "invalid_request",
+                       f"mask_png_base64 is {size[0]}x{size[1]} but the frame is "
+                       f"{shape[1]}x{shape[0]}")
+    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ApiError(422, "invalid_request", "mask_png_base64 is not a PNG image")
     if img.ndim == 3:
         img = img.max(axis=2)
-    if img.shape != tuple(shape):
-        raise ApiError(422, "invalid_request",
-                       f"mask_png_base64 is {img.shape[1]}x{img.shape[0]} but the frame is "
-                       f"{shape[1]}x{shape[0]}")
     return img > 0
 
 
