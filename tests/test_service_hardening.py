@@ -261,3 +261,36 @@ def test_mask_bomb_is_refused_from_its_header():
     with pytest.raises(ApiError, match="mask_png_base64 is 20000x20000 but the frame is 64x48"):
         decode_mask(base64.b64encode(png_bomb()).decode(), (48, 64))
     assert time.perf_counter() - t0 < 0.5
+
+
+def test_errors_name_no_server_paths(tmp_path):
+    from test_service_helpers import zip_dir, zip_members
+
+    rec = _small_recording(tmp_path)
+    good = zip_dir(rec, "myrec/")
+    (rec / "frames" / "000001_ir.png").write_bytes(b"\x89PNG\r\n\x1a\ntruncated")
+    with _app_client(tmp_path) as c:
+        root = str(c.app.state.services.data.root)
+        for prefix, name in (("", "frames/000001_ir.png"),
+                             ("myrec/", "myrec/frames/000001_ir.png")):
+            r = c.post("/v1/recordings",
+                       files={"file": ("r.zip", zip_dir(rec, prefix), "application/zip")})
+            assert _code(r, 422) == "bad_format"
+            message = r.json()["error"]["message"]
+            assert message.startswith(f"{name}: truncated PNG"), message
+            assert root not in r.text and str(tmp_path) not in r.text and "/tmp" not in r.text
+        # a stored file gone bad is named inside the data dir
+        made = c.post("/v1/recordings", files={"file": ("r.zip", good, "application/zip")})
+        rec_id = made.json()["id"]
+        (c.app.state.services.data.recording(rec_id) / "recording.json").write_text("{nope")
+        r = c.get(f"/v1/recordings/{rec_id}")
+        assert _code(r, 422) == "bad_format"
+        assert r.json()["error"]["message"].startswith(
+            f"recordings/{rec_id}/recording.json: not valid JSON"), r.text
+        assert root not in r.text and str(tmp_path) not in r.text
+        # a calibration upload's broken member
+        r = c.post("/v1/calibrations", files={"file": (
+            "c.zip", zip_members({"cal/calibration.json": b"{nope"}), "application/zip")})
+        assert _code(r, 422) == "bad_format"
+        assert r.json()["error"]["message"].startswith("cal/calibration.json: not valid JSON")
+        assert root not in r.text and str(tmp_path) not in r.text

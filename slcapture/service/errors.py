@@ -91,8 +91,12 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(exc.status_code, codes.get(exc.status_code, "http_error"), message)
 
     @app.exception_handler(FormatError)
-    async def _format(_: Request, exc: FormatError):
-        return error_response(422, "bad_format", str(exc))
+    async def _format(request: Request, exc: FormatError):
+        # a stored file is named inside the data dir (recordings/rec_…/…), never by its path
+        from slcapture.service.workflows import strip_paths
+
+        return error_response(422, "bad_format",
+                              strip_paths(str(exc), request.app.state.services.data.root))
 
     @app.exception_handler(CaptureError)
     async def _capture(_: Request, exc: CaptureError):

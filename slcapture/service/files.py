@@ -119,7 +119,8 @@ def safe_extract_zip(zip_path: Path, dest: Path, *, max_uncompressed: int,
                                 f"zip member {m.filename!r} is larger than its header says")
                         out.write(block)
         except (zipfile.BadZipFile, OSError, EOFError) as exc:
-            raise ApiError(422, "bad_upload", f"the zip is corrupt ({exc})") from None
+            why = str(exc).replace(str(dest) + "/", "").replace(str(dest), ".")  # no server path
+            raise ApiError(422, "bad_upload", f"the zip is corrupt ({why})") from None
 
 
 def find_member_dir(root: Path, marker: str) -> Path:

@@ -7,12 +7,14 @@ request values, and returns JSON-ready dicts (or raises ``ApiError``).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
-from core.formats import jsonable
+from core.formats import FormatError, jsonable
 from drivers.storage import (
     RecordingWriter,
     load_calibration,
@@ -39,6 +41,7 @@ __all__ = [
     "store_calibration",
     "store_uploaded_calibration",
     "store_uploaded_recording",
+    "strip_paths",
 ]
 
 
@@ -54,6 +57,23 @@ def job_kinds(services: Services) -> dict[str, JobKind]:
 
 
 # -- uploads ------------------------------------------------------------------------------
+
+
+@contextmanager
+def _names_inside(root: Path):
+    """``FormatError`` messages name files relative to ``root`` (the unpacked upload): the
+    client learns which member is broken, never where the server keeps it."""
+    try:
+        yield
+    except FormatError as exc:
+        raise FormatError(strip_paths(str(exc), root), source=Path(exc.source).name,
+                          field=exc.field) from None
+
+
+def strip_paths(message: str, root: Path) -> str:
+    """``message`` with the directory ``root`` (and anything inside it) named relative to it."""
+    prefix = str(root)
+    return message.replace(prefix + os.sep, "").replace(prefix, ".")
 
 
 def _unpack_upload(services: Services, stream: BinaryIO, marker: str) -> tuple[Path, Path]:
@@ -78,12 +98,13 @@ def store_uploaded_recording(services: Services, stream: BinaryIO) -> dict:
     """Validate an uploaded recording completely (every frame decodes) and store it."""
     tmp, content = _unpack_upload(services, stream, "recording.json")
     try:
-        rec = load_recording(content)
-        if len(rec) == 0:
-            raise ApiError(422, "bad_upload", "the recording has no frames")
-        for i in range(len(rec)):  # FormatError (→ 422) names the broken file
-            rec.load_ir(i)
-            rec.load_depth(i)
+        with _names_inside(tmp / "unpacked"):
+            rec = load_recording(content)
+            if len(rec) == 0:
+                raise ApiError(422, "bad_upload", "the recording has no frames")
+            for i in range(len(rec)):  # FormatError (→ 422) names the broken member
+                rec.load_ir(i)
+                rec.load_depth(i)
         rec_id = new_id("rec")
         move_into_place(content, services.data.recording(rec_id))
         with services.db.session() as db:
@@ -97,7 +118,8 @@ def store_uploaded_calibration(services: Services, stream: BinaryIO) -> dict:
     """Validate an uploaded calibration (JSON and pattern load) and store it."""
     tmp, content = _unpack_upload(services, stream, "calibration.json")
     try:
-        cal = load_calibration(content / "calibration.json")
+        with _names_inside(tmp / "unpacked"):
+            cal = load_calibration(content / "calibration.json")
         cal_id = new_id("cal")
         move_into_place(content, services.data.calibration(cal_id))
         with services.db.session() as db:
