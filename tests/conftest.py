@@ -40,11 +40,20 @@ def simulate_wall_with(tmp_path, capsys):
     return _run
 
 
-@pytest.fixture(autouse=True)
-def _testclient_host(monkeypatch):
+@pytest.fixture(autouse=True, scope="session")
+def _testclient_host():
     """Starlette's TestClient sends ``Host: testserver``: let the service answer to it (it
-    answers only to loopback names and its listen address by default)."""
-    monkeypatch.setenv("SLCAPTURE_ALLOWED_HOSTS", '["testserver"]')
+    answers only to loopback names and its listen address by default). Session-wide, so that
+    module-scoped apps see it too."""
+    import os
+
+    old = os.environ.get("SLCAPTURE_ALLOWED_HOSTS")
+    os.environ["SLCAPTURE_ALLOWED_HOSTS"] = '["testserver"]'
+    yield
+    if old is None:
+        del os.environ["SLCAPTURE_ALLOWED_HOSTS"]
+    else:
+        os.environ["SLCAPTURE_ALLOWED_HOSTS"] = old
 
 
 @pytest.fixture(scope="session")

@@ -294,3 +294,79 @@ def test_errors_name_no_server_paths(tmp_path):
         assert _code(r, 422) == "bad_format"
         assert r.json()["error"]["message"].startswith("cal/calibration.json: not valid JSON")
         assert root not in r.text and str(tmp_path) not in r.text
+
+
+# -- 5. strict requests; one documented list of error codes ---------------------------------
+
+
+def _invalid(resp, field: str, status: int = 422) -> dict:
+    from slcapture.service.errors import ERROR_CODES
+
+    assert resp.status_code == status, resp.text
+    body = resp.json()["error"]
+    assert body["code"] == "invalid_request" and "invalid_request" in ERROR_CODES
+    assert body["details"] and body["details"][0]["field"].startswith(field), body
+    return body
+
+
+def test_requests_are_strict(tmp_path):
+    with _app_client(tmp_path) as c:
+        base = {"recording_id": "rec_0123456789abcdef", "calibration_id": "cal_0123456789abcdef"}
+        problem = _invalid(c.post("/v1/dimensioning", json={**base, "frmae": 3}),
+                           "frmae")["details"][0]["problem"]
+        assert "not permitted" in problem
+        _invalid(c.post("/v1/dimensioning", json={**base, "frame": True}), "frame")
+        _invalid(c.post("/v1/dimensioning", json={**base, "frame": "1"}), "frame")
+        _invalid(c.put("/v1/devices/dev0/emitter", json={"on": "yes"}), "on")
+        _invalid(c.put("/v1/devices/dev0/emitter", json={"on": 1}), "on")
+        assert c.get("/v1/devices").json()[0]["emitter"] is True  # unchanged
+        _invalid(c.post("/v1/calibration-sessions", json={"device_id": "dev0",
+                                                          "checkerboard": {"cols": 8, "rows": 6,
+                                                                           "square_m": 0.05,
+                                                                           "sqare": 1}}),
+                 "checkerboard.sqare")
+        _invalid(c.post("/v1/devices/dev0/recordings", json={"frames": 2.0}), "frames")
+        # ints still fill floats
+        made = c.post("/v1/calibration-sessions", json={
+            "device_id": "dev0", "checkerboard": {"cols": 8, "rows": 6, "square_m": 1}})
+        assert made.status_code == 201, made.text
+
+
+def test_invalid_roi_is_invalid_request(tmp_path):
+    with _app_client(tmp_path) as c:
+        for roi in ([0, 0, 10], [0, 0, 10, 10, 1], [-1, 0, 10, 10], [0, 0, 1.5, 10]):
+            _invalid(c.post("/v1/stations/st1/tare", json={"device_id": "dev0", "roi": roi}),
+                     "roi")
+        for roi in ([0, 0, 0, 10], [60, 0, 10, 10], [0, 40, 10, 10], [64, 48, 1, 1]):
+            body = _invalid(c.post("/v1/stations/st1/tare",
+                                   json={"device_id": "dev0", "roi": roi}), "roi")
+            assert "not inside the 64x48 image" in body["message"], body
+
+
+def test_malformed_json_and_multipart(tmp_path):
+    with _app_client(tmp_path) as c:
+        r = c.post("/v1/dimensioning", content=b'{"device_id": "dev0", "frame": ',
+                   headers={"Content-Type": "application/json"})
+        body = _invalid(r, "body")
+        assert "malformed JSON" in body["details"][0]["problem"]
+        assert not any(d["field"].isdigit() for d in body["details"])
+        r = c.post("/v1/recordings", content=b"--xyz\r\nnonsense",
+                   headers={"Content-Type": "multipart/form-data; boundary=xyz"})
+        assert r.status_code in (400, 422), r.text
+        assert r.json()["error"]["code"] == "invalid_request", r.text
+
+
+def test_error_codes_are_one_documented_list():
+    import re
+    from pathlib import Path
+
+    from slcapture.service.errors import ERROR_CODES, ApiError, error_response
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    section = readme.split("### Errors", 1)[1].split("\n### ", 1)[0]
+    rows = dict(re.findall(r"^\| `([a-z_]+)` \| (\d{3}) \|", section, re.M))
+    assert rows == {code: str(status) for code, (status, _) in ERROR_CODES.items()}
+    with pytest.raises(ValueError, match="undocumented error code 'http_error'"):
+        ApiError(400, "http_error", "x")
+    with pytest.raises(ValueError, match="undocumented error code"):
+        error_response(400, "whatever", "x")

@@ -1,4 +1,5 @@
-"""Schemathesis over /openapi.json: generated requests to every operation, no server error.
+"""Schemathesis over /openapi.json: generated requests to every operation, no server error,
+and every error answer carries a code of the documented list (``ERROR_CODES``).
 
 Bounded: a few examples per operation (``SLCAPTURE_SCHEMA_EXAMPLES``, default 8) so that the
 run stays within seconds; a fake camera stands in for the device.
@@ -15,6 +16,7 @@ from test_service_helpers import FakeCamera
 
 from slcapture.service import Settings, create_app
 from slcapture.service.devices import DeviceManager
+from slcapture.service.errors import ERROR_CODES
 
 schemathesis = pytest.importorskip("schemathesis")
 from schemathesis.checks import not_a_server_error  # noqa: E402
@@ -49,7 +51,13 @@ def test_no_server_errors(api):
         def run(case):
             if case.path.endswith("preview.mjpg"):
                 case.query = {**(case.query or {}), "frames": 1}  # a stream must end
-            case.call_and_validate(checks=[not_a_server_error])
+            response = case.call()
+            case.validate_response(response, checks=[not_a_server_error])
+            if response.status_code >= 400:  # every error answer carries a documented code
+                code = response.json()["error"]["code"]
+                assert code in ERROR_CODES, f"undocumented code {code!r}: {response.text}"
+                assert ERROR_CODES[code][0] == response.status_code or code in (
+                    "invalid_request", "not_found"), response.text
 
         try:
             run()

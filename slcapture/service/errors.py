@@ -18,15 +18,59 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from core.formats import FormatError
 from drivers.base import CaptureError, DeviceBusy, DeviceNotFound, StreamTimeout
 
-__all__ = ["ERROR_RESPONSES", "ApiError", "ErrorBody", "error_response", "install_error_handlers"]
+__all__ = [
+    "ERROR_CODES",
+    "ERROR_RESPONSES",
+    "ApiError",
+    "ErrorBody",
+    "error_response",
+    "install_error_handlers",
+]
 
 log = logging.getLogger(__name__)
+
+#: every ``code`` an answer can carry, with its status and meaning (README lists the same;
+#: ``ApiError`` refuses any other, and the tests check every answer against this list)
+ERROR_CODES: dict[str, tuple[int, str]] = {
+    "invalid_request": (422, "a field is missing, unknown, of the wrong type or out of range "
+                             "(details: [{field, problem}]); 400 for a body that cannot be "
+                             "parsed at all (malformed JSON or multipart)"),
+    "bad_host": (400, "the Host header names a host this server does not answer to"),
+    "unauthorized": (401, "no API key, or a wrong, malformed or revoked one"),
+    "forbidden": (403, "the key's scope (or station) does not cover this route"),
+    "not_found": (404, "no such route, id or device"),
+    "method_not_allowed": (405, "the route exists but not with this method"),
+    "too_large": (413, "the body or the upload is larger than the limit"),
+    "bad_upload": (422, "the upload is not a usable zip (paths, members, size, layout)"),
+    "bad_format": (422, "a recording or calibration file breaks its format"),
+    "no_calibration": (422, "no calibration given and none active for the device"),
+    "calibration_mismatch": (422, "the frame's camera is not the calibration's"),
+    "no_depth": (422, "the frame has no depth image"),
+    "no_ir": (422, "the frame has no IR image"),
+    "no_box_found": (422, "no box on the floor in the frame (or roi)"),
+    "no_floor_found": (422, "no floor plane in the frame (or roi)"),
+    "nothing_detected": (422, "no primitive of the kind asked for in the depth image"),
+    "refinement_failed": (422, "the refinement did not converge to a usable result"),
+    "non_finite_result": (422, "the computation produced a non-finite number"),
+    "too_few_shots": (422, "a solve needs at least 2 shots"),
+    "no_stream": (409, "the device's frame has no image of that stream"),
+    "pose_changed": (409, "the board moved between a shot's two frames"),
+    "idempotency_conflict": (409, "the Idempotency-Key was used for a different request"),
+    "device_busy": (409, "the device is in use"),
+    "device_unavailable": (503, "the device is not there (not plugged in, failed to open)"),
+    "device_error": (503, "the device failed while streaming"),
+    "device_timeout": (504, "no frame from the device in time"),
+    "compute_unavailable": (503, "a measurement worker process died; try again"),
+    "internal_error": (500, "a bug in the server"),
+}
 
 
 class ApiError(Exception):
     """An error to answer with: HTTP status, a short machine code and a message for a person."""
 
     def __init__(self, status: int, code: str, message: str, details=None) -> None:
+        if code not in ERROR_CODES:
+            raise ValueError(f"undocumented error code {code!r}; add it to ERROR_CODES")
         super().__init__(message)
         self.status = status
         self.code = code
@@ -56,6 +100,8 @@ ERROR_RESPONSES = {
 
 
 def error_response(status: int, code: str, message: str, details=None) -> JSONResponse:
+    if code not in ERROR_CODES:
+        raise ValueError(f"undocumented error code {code!r}; add it to ERROR_CODES")
     return JSONResponse(
         status_code=status,
         content={"error": {"status": status, "code": code, "message": message, "details": details}},
@@ -65,6 +111,12 @@ def error_response(status: int, code: str, message: str, details=None) -> JSONRe
 def _validation_message(errors: list[dict]) -> tuple[str, list[dict]]:
     details = []
     for e in errors:
+        if e.get("type") == "json_invalid":  # its loc is a character offset, not a field
+            at = [p for p in e.get("loc", ()) if isinstance(p, int)]
+            why = (e.get("ctx") or {}).get("error", "invalid JSON")
+            where = f" at character {at[0]}" if at else ""
+            details.append({"field": "body", "problem": f"malformed JSON ({why}){where}"})
+            continue
         loc = ".".join(str(p) for p in e.get("loc", ()) if p not in ("body",)) or "body"
         details.append({"field": loc, "problem": str(e.get("msg", "invalid"))})
     first = details[0] if details else {"field": "body", "problem": "invalid"}
@@ -84,11 +136,18 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(_: Request, exc: StarletteHTTPException):
-        codes = {404: "not_found", 405: "method_not_allowed"}
+        codes = {404: "not_found", 405: "method_not_allowed", 413: "too_large"}
         message = str(exc.detail)
         if exc.status_code == 404 and message == "Not Found":
             message = "no such route; the API is documented at /docs and /openapi.json"
-        return error_response(exc.status_code, codes.get(exc.status_code, "http_error"), message)
+        if exc.status_code == 400:  # FastAPI: the body (JSON or multipart) did not parse
+            message = ("the request body cannot be parsed: send JSON with Content-Type "
+                       "application/json, or a well-formed multipart/form-data upload")
+            return error_response(400, "invalid_request", message,
+                                  [{"field": "body", "problem": str(exc.detail)}])
+        code = codes.get(exc.status_code,
+                         "invalid_request" if exc.status_code < 500 else "internal_error")
+        return error_response(exc.status_code, code, message)
 
     @app.exception_handler(FormatError)
     async def _format(request: Request, exc: FormatError):

@@ -77,8 +77,19 @@ def _check_camera(frame: Frame, calibration: Calibration) -> None:
                        "use a calibration of this device")
 
 
-def _roi(roi):
-    return None if roi is None else tuple(int(v) for v in roi)
+def _roi(roi, frame: Frame):
+    """``roi`` ``(x, y, w, h)`` as ints, or None; 422 ``invalid_request`` unless it lies
+    inside the frame (the request model already holds x, y ≥ 0 and w, h ≥ 1)."""
+    if roi is None:
+        return None
+    x, y, w, h = (int(v) for v in roi)
+    height, width = frame.camera.shape
+    if w < 1 or h < 1 or x < 0 or y < 0 or x + w > width or y + h > height:
+        raise ApiError(422, "invalid_request",
+                       f"roi [{x}, {y}, {w}, {h}] is not inside the {width}x{height} image: "
+                       "give [x, y, w, h] with x + w ≤ width and y + h ≤ height",
+                       [{"field": "roi", "problem": "not inside the image"}])
+    return x, y, w, h
 
 
 def _write_overlay(services: Services, overlay_id: str, frame: Frame, initial, refined,
@@ -139,7 +150,7 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
-    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi), cache_key,
+    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
                                        refine_projector_f=bool(body.get("refine_projector_f")))
     box = primitive_from_json(got["refined"], "cuboid")
     floor_plane = Plane(**got["floor"])
@@ -187,7 +198,7 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
     """Store the plane of the empty floor in ``frame`` for ``station_id``."""
     try:
         with services.compute.slot():
-            det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi))
+            det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi, frame))
     except DetectionError as exc:
         raise ApiError(422, "no_floor_found", f"no floor plane found: {exc}") from None
     floor = det.primitive
@@ -263,7 +274,7 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
                                                  initial)
     else:
         try:
-            det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi))
+            det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi, frame))
         except DetectionError as exc:
             raise ApiError(422, "nothing_detected",
                            f"no {kind} found in the depth image: {exc}; give 'init' or a "

@@ -7,26 +7,27 @@ from typing import Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from drivers.base import CaptureError
 from slcapture.service import workflows
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.imaging import encode_png16, encode_preview_jpeg
+from slcapture.service.models import StrictBody
 
 router = APIRouter(tags=["devices"], responses=ERROR_RESPONSES)
 
 
-class EmitterBody(BaseModel):
+class EmitterBody(StrictBody):
     on: bool
 
 
-class ActivateBody(BaseModel):
+class ActivateBody(StrictBody):
     calibration_id: str = Field(max_length=40)
 
 
-class CaptureBody(BaseModel):
+class CaptureBody(StrictBody):
     frames: int = Field(1, ge=1, description="how many frames to record (bounded by the server)")
 
 

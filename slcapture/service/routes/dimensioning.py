@@ -8,21 +8,22 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, Query
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field, model_validator
+from pydantic import Field, model_validator
 
 from slcapture.service import measure, workflows
 from slcapture.service.deps import DevicesDep, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
+from slcapture.service.models import Roi, StrictBody
 
 router = APIRouter(tags=["dimensioning"], responses=ERROR_RESPONSES)
 STATION_RE = re.compile(r"^[A-Za-z0-9_.-]{1,80}$")
 
 
-class FrameSource(BaseModel):
+class FrameSource(StrictBody):
     recording_id: str | None = Field(None, max_length=40)
     frame: int = Field(0, ge=0)
     device_id: str | None = Field(None, max_length=80)
-    roi: tuple[int, int, int, int] | None = Field(
+    roi: Roi | None = Field(
         None, description="pixel rectangle [x, y, w, h] to look in")
 
     @model_validator(mode="after")

@@ -11,11 +11,12 @@ from pydantic import BaseModel, Field
 from slcapture.service import security
 from slcapture.service.deps import AdminKey, ServicesDep
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
+from slcapture.service.models import StrictBody
 
 router = APIRouter(tags=["keys"], responses=ERROR_RESPONSES)
 
 
-class KeyCreate(BaseModel):
+class KeyCreate(StrictBody):
     scope: Literal["station", "operator", "admin"]
     name: str = Field("", max_length=200)
 

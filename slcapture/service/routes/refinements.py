@@ -5,25 +5,26 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from slcapture.service import measure
 from slcapture.service.db import RefinementRow
 from slcapture.service.deps import ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.files import check_id
+from slcapture.service.models import Roi, StrictBody
 
 router = APIRouter(tags=["refinements"], responses=ERROR_RESPONSES)
 
 
-class RefineBody(BaseModel):
+class RefineBody(StrictBody):
     recording_id: str = Field(max_length=40)
     frame: int = Field(0, ge=0)
     calibration_id: str = Field(max_length=40)
     primitive: Literal["plane", "sphere", "cuboid"]
     init: dict | None = Field(None, description="initial primitive JSON; default: detected")
     mask_png_base64: str | None = Field(None, max_length=20_000_000)
-    roi: tuple[int, int, int, int] | None = None
+    roi: Roi | None = None
     method: Literal["fast", "paper"] = "fast"
     refine_projector_f: bool = Field(
         False, description="also refine the projector focal length (a laser wavelength drift "

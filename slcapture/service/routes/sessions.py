@@ -6,34 +6,35 @@ from typing import Literal
 
 from fastapi import APIRouter
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from slcapture.service import sessions
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep
 from slcapture.service.errors import ERROR_RESPONSES
+from slcapture.service.models import StrictBody
 from slcapture.service.routes.jobs import job_json
 
 router = APIRouter(tags=["calibration sessions"], responses=ERROR_RESPONSES)
 
 
-class CheckerboardBody(BaseModel):
+class CheckerboardBody(StrictBody):
     cols: int = Field(ge=2, le=100, description="inner corners along a row")
     rows: int = Field(ge=2, le=100, description="inner corners along a column")
     square_m: float = Field(gt=0, le=1.0, description="side of one square, metres")
 
 
-class SessionCreate(BaseModel):
+class SessionCreate(StrictBody):
     device_id: str = Field(max_length=80)
     checkerboard: CheckerboardBody | None = None
 
 
-class ShotCreate(BaseModel):
+class ShotCreate(StrictBody):
     reference_plane: dict | None = Field(
         None, description="the known plane {'normal': [x, y, z], 'distance_m': d} (camera "
                           "frame), instead of finding the checkerboard")
 
 
-class SolveBody(BaseModel):
+class SolveBody(StrictBody):
     """Options of ``core.calibrate.CalibrationOptions`` (defaults: the library's)."""
 
     pattern_scale: float | None = Field(None, gt=0, le=4)
