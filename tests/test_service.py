@@ -598,8 +598,12 @@ def test_measurement_times_compare_in_utc(client):
 
     services = client.app.state.services
     with services.db.session() as s:
-        s.add(MeasurementRow(id=new_id("meas"), station_id="t", result={"x": 1},
-                             created_at=utcnow()))
+        m_id = new_id("meas")
+        s.add(MeasurementRow(id=m_id, station_id="t", created_at=utcnow(), result={
+            "id": m_id, "station_id": "t", "size_m": [0.3, 0.2, 0.1], "center_m": [0, 0, 1],
+            "rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "initial": {}, "refined": {},
+            "elapsed_s": 0.2, "overlay_url": f"/v1/overlays/{m_id}.png",
+            "floor": {"normal": [0, -1, 0], "distance_m": 1.0}}))
     now = dt.datetime.now(dt.UTC)
 
     def count(since):
@@ -611,7 +615,7 @@ def test_measurement_times_compare_in_utc(client):
     assert count((now - dt.timedelta(minutes=30)).astimezone(plus2)) == 1
     assert count((now + dt.timedelta(minutes=30)).astimezone(minus5)) == 0
     item = client.get("/v1/measurements", params={"station_id": "t"}).json()["items"][0]
-    assert item["created_at"].endswith("+00:00")
+    assert item["created_at"].endswith(("Z", "+00:00"))  # UTC
 
 
 def test_body_limit_applies_while_the_body_arrives(tmp_path):

@@ -80,9 +80,14 @@ def test_station_flow_tare_measure_list(tmp_path, box_data):
         # a retry returns the first result and stores nothing twice
         again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
         assert again.json() == m
-        conflict = c.post("/v1/dimensioning", json={**body, "station_id": "st-2"},
+        conflict = c.post("/v1/dimensioning", json={**body, "refine_projector_f": True},
                           headers={"Idempotency-Key": "k1"})
         assert conflict.status_code == 409
+        # idempotency keys are per station: another station's k1 is its own measurement
+        other = c.post("/v1/dimensioning", json={**body, "station_id": "st-2"},
+                       headers={"Idempotency-Key": "k1"})
+        assert other.status_code == 200 and other.json()["id"] != m["id"]
+        assert other.json()["station_id"] == "st-2"
         listed = c.get("/v1/measurements", params={"station_id": "st-1"}).json()["items"]
         assert [x["id"] for x in listed] == [m["id"]]
         since = c.get("/v1/measurements", params={"since": "2999-01-01T00:00:00Z"}).json()
@@ -104,7 +109,7 @@ def test_station_flow_tare_measure_list(tmp_path, box_data):
         assert c.get("/v1/overlays/meas_0000000000000000.png").status_code == 404
         measured_id, job_cal = m["id"], cal_id
     with _client(tmp_path) as c:  # a restart keeps measurements and calibrations
-        listed = c.get("/v1/measurements").json()["items"]
+        listed = c.get("/v1/measurements", params={"station_id": "st-1"}).json()["items"]
         assert [x["id"] for x in listed] == [measured_id]
         assert c.get(f"/v1/calibrations/{job_cal}").status_code == 200
         again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})

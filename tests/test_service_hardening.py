@@ -370,3 +370,119 @@ def test_error_codes_are_one_documented_list():
         ApiError(400, "http_error", "x")
     with pytest.raises(ValueError, match="undocumented error code"):
         error_response(400, "whatever", "x")
+
+
+# -- 6. lists with cursor pagination; typed answers -----------------------------------------
+
+
+def _pages(c, url, limit=2, **params) -> list[list[dict]]:
+    """Every page of a list, following next_cursor."""
+    pages, cursor = [], None
+    while True:
+        q = {**params, "limit": limit} | ({} if cursor is None else {"cursor": cursor})
+        r = c.get(url, params=q)
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert set(body) == {"items", "next_cursor"}
+        pages.append(body["items"])
+        cursor = body["next_cursor"]
+        if cursor is None:
+            return pages
+        assert len(pages) < 50
+
+
+def _fake_measurement(services, station_id, when=None):
+    from slcapture.service.db import MeasurementRow, new_id, utcnow
+
+    m_id = new_id("meas")
+    with services.db.session() as s:
+        s.add(MeasurementRow(id=m_id, station_id=station_id, created_at=when or utcnow(),
+                             result={
+            "id": m_id, "station_id": station_id, "size_m": [0.3, 0.2, 0.1],
+            "center_m": [0, 0, 1], "rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+            "initial": {}, "refined": {}, "elapsed_s": 0.2,
+            "overlay_url": f"/v1/overlays/{m_id}.png",
+            "floor": {"normal": [0, -1, 0], "distance_m": 1.0}}))
+    return m_id
+
+
+def test_lists_page_with_cursors(tmp_path):
+    import datetime as dt
+
+    from test_service import small_calibration
+    from test_service_helpers import zip_dir
+
+    from drivers.storage import save_calibration
+    from slcapture.service.db import JobRow
+
+    save_calibration(small_calibration(), tmp_path / "cal")
+    with _app_client(tmp_path, start_jobs=False) as c:
+        services = c.app.state.services
+        recs = [c.post("/v1/devices/dev0/recordings", json={"frames": 1}).json()["id"]
+                for _ in range(3)]
+        cals = [c.post("/v1/calibrations", files={"file": (
+            "c.zip", zip_dir(tmp_path / "cal"), "application/zip")}).json()["id"]
+            for _ in range(3)]
+        sess = [c.post("/v1/calibration-sessions", json={"device_id": "dev0"}).json()["id"]
+                for _ in range(3)]
+        t0 = dt.datetime(2026, 12, 1, tzinfo=dt.UTC)
+        with services.db.session() as s:  # two jobs at the same instant: the id breaks the tie
+            for i, state in enumerate(["done", "failed", "done"]):
+                s.add(JobRow(id=f"job_000000000000000{i}", kind="calibration_solve",
+                             state=state, params={}, created_at=t0 + dt.timedelta(
+                                 seconds=min(i, 1))))
+        for st in ("st-c", "st-a", "st-b"):
+            assert c.put(f"/v1/stations/{st}", json={}).status_code == 201
+        meas = [_fake_measurement(services, "st-a", t0 + dt.timedelta(minutes=i))
+                for i in range(5)]
+
+        for url, made, params in (("/v1/recordings", recs, {}),
+                                  ("/v1/recordings", recs, {"source": "capture"}),
+                                  ("/v1/calibrations", cals, {"source": "upload"}),
+                                  ("/v1/calibration-sessions", sess, {"device_id": "dev0"}),
+                                  ("/v1/measurements", meas, {"station_id": "st-a"})):
+            pages = _pages(c, url, **params)
+            ids = [x["id"] for p in pages for x in p]
+            assert ids == made[::-1], (url, ids)  # newest first, each once
+            assert [len(p) for p in pages] == [2] * (len(made) // 2) + [len(made) % 2] * (
+                len(made) % 2)
+        jobs = [x["id"] for p in _pages(c, "/v1/jobs") for x in p]
+        assert jobs == ["job_0000000000000002", "job_0000000000000001", "job_0000000000000000"]
+        assert [x["id"] for p in _pages(c, "/v1/jobs", state="done") for x in p] == [
+            "job_0000000000000002", "job_0000000000000000"]
+        stations = [x["id"] for p in _pages(c, "/v1/stations") for x in p]
+        assert stations == ["st-a", "st-b", "st-c"]  # stations by id
+        assert c.get("/v1/calibration-sessions").json()["items"][0]["shots"] == 0
+        assert c.get("/v1/recordings", params={"source": "upload"}).json() == {
+            "items": [], "next_cursor": None}
+        # one measurement by id
+        one = c.get(f"/v1/measurements/{meas[0]}")
+        assert one.status_code == 200 and one.json()["id"] == meas[0]
+        assert one.json()["created_at"].startswith("2026-12-01T00:00:00")
+        assert _code(c.get("/v1/measurements/meas_0123456789abcdef"), 404) == "not_found"
+        # a cursor that is not ours
+        for bad in ("nope", "bm9wZQ", "WyJ4Il0"):
+            _invalid(c.get("/v1/recordings", params={"cursor": bad}), "query.cursor")
+        _invalid(c.get("/v1/recordings", params={"limit": 0}), "query.limit")
+
+
+def test_openapi_describes_the_answers(tmp_path):
+    with _app_client(tmp_path) as c:
+        spec = c.get("/openapi.json").json()
+
+    def ok_schema(path, method):
+        responses = spec["paths"][path][method]["responses"]
+        code = next(k for k in responses if k.startswith("2"))
+        return responses[code]["content"]["application/json"]["schema"]
+
+    for path in ("/v1/recordings", "/v1/calibrations", "/v1/calibration-sessions",
+                 "/v1/jobs", "/v1/stations", "/v1/measurements"):
+        ref = ok_schema(path, "get")["$ref"].rsplit("/", 1)[1]
+        page = spec["components"]["schemas"][ref]
+        assert set(page["properties"]) == {"items", "next_cursor"}
+        assert "$ref" in page["properties"]["items"]["items"], (path, page)
+    measurement = ok_schema("/v1/dimensioning", "post")
+    assert measurement == {"$ref": "#/components/schemas/Measurement"}
+    props = spec["components"]["schemas"]["Measurement"]["properties"]
+    assert {"size_m", "center_m", "rotation", "floor", "overlay_url"} <= set(props)
+    assert ok_schema("/v1/measurements/{measurement_id}", "get") == measurement

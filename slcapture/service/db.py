@@ -27,6 +27,8 @@ from sqlalchemy import (
     TypeDecorator,
     create_engine,
     event,
+    inspect,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
@@ -87,6 +89,8 @@ class ApiKeyRow(Base):
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
     name: Mapped[str] = mapped_column(String(200), default="")
     scope: Mapped[str] = mapped_column(String(20))
+    #: a station key bound to one station may measure and tare only that one
+    station_id: Mapped[str | None] = mapped_column(String(80), default=None)
     salt: Mapped[str] = mapped_column(String(64))
     digest: Mapped[str] = mapped_column(String(128))
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -156,6 +160,12 @@ class StationRow(Base):
     id: Mapped[str] = mapped_column(String(80), primary_key=True)
     floor: Mapped[dict | None] = mapped_column(JSON, default=None)
     tared_at: Mapped[datetime | None] = mapped_column(default=None)
+    #: the station's camera, where it looks (``[x, y, w, h]``) and its scale division
+    device_id: Mapped[str | None] = mapped_column(String(80), default=None)
+    roi: Mapped[list | None] = mapped_column(JSON, default=None)
+    division_m: Mapped[float | None] = mapped_column(Float, default=None)
+    created_at: Mapped[datetime | None] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime | None] = mapped_column(default=utcnow)
 
 
 class MeasurementRow(Base):
@@ -189,7 +199,18 @@ class Database:
         self._factory = sessionmaker(self.engine, expire_on_commit=False)
 
     def create_all(self) -> None:
+        """Create missing tables, and add the columns a newer version added to existing ones
+        (each nullable: the only kind of change the schema has had)."""
         Base.metadata.create_all(self.engine)
+        existing = inspect(self.engine)
+        with self.engine.begin() as conn:
+            for table in Base.metadata.sorted_tables:
+                have = {c["name"] for c in existing.get_columns(table.name)}
+                for column in table.columns:
+                    if column.name not in have:
+                        kind = column.type.compile(dialect=self.engine.dialect)
+                        conn.execute(text(
+                            f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
 
     @contextmanager
     def session(self) -> Iterator[Session]:

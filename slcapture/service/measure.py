@@ -35,7 +35,9 @@ from drivers.base import Frame
 from drivers.storage import atomic_write_bytes, png_size
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
+from slcapture.service.files import check_id
 from slcapture.service.imaging import encode_png8
+from slcapture.service.listing import page
 
 if TYPE_CHECKING:
     from core.sensor import Calibration
@@ -47,8 +49,10 @@ __all__ = [
     "decode_mask",
     "dimension",
     "fingerprint",
+    "get_measurement",
     "list_measurements",
     "refinement",
+    "station_key",
     "tare",
 ]
 
@@ -130,9 +134,15 @@ def _stored(services: Services, key: str, fp: str) -> dict | None:
     return row.result
 
 
+def station_key(station_id: str | None, idempotency_key: str) -> str:
+    """The stored form of an ``Idempotency-Key``: scoped to its station (two stations may use
+    the same key), hashed so that any station id and key fit the column."""
+    return hashlib.sha256(f"{station_id or ''}\0{idempotency_key}".encode()).hexdigest()
+
+
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
-              cache_key=None) -> dict:
+              cache_key=None, device_id: str | None = None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
@@ -140,6 +150,7 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     detection is then cached, and only the refinement runs per request."""
     fp = fingerprint(body)
     if idempotency_key is not None:
+        idempotency_key = station_key(station_id, idempotency_key)
         previous = _stored(services, idempotency_key, fp)
         if previous is not None:
             return previous
@@ -173,6 +184,10 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "floor": got["floor"],
     }
     station = _station(services, station_id)
+    if device_id is not None:
+        out["device_id"] = device_id
+    if station is not None and station.division_m is not None:
+        out["division_m"] = station.division_m
     if station is not None and station.floor is not None:
         angle, dist = floor_change(Plane(**station.floor), floor_plane)
         out["floor_check"] = {"angle_deg": float(np.rad2deg(angle)), "distance_m": dist,
@@ -206,9 +221,10 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
     with services.db.session() as s:
         row = s.get(StationRow, station_id)
         if row is None:
-            s.add(StationRow(id=station_id, floor=floor.to_json(), tared_at=now))
+            s.add(StationRow(id=station_id, floor=floor.to_json(), tared_at=now, created_at=now,
+                             updated_at=now))
         else:
-            row.floor, row.tared_at = floor.to_json(), now
+            row.floor, row.tared_at, row.updated_at = floor.to_json(), now, now
     distance_m, tilt_rad = plane_figures(floor)
     return _finite(jsonable({"station_id": station_id, "floor": floor.to_json(),
                      "support_px": det.support,
@@ -216,15 +232,29 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
                      "tilt_deg": float(np.rad2deg(tilt_rad)), "tared_at": now.isoformat()}))
 
 
+def _measurement_json(row: MeasurementRow) -> dict:
+    return {**row.result, "created_at": row.created_at}
+
+
 def list_measurements(services: Services, station_id: str | None, since: datetime | None,
-                      limit: int) -> list[dict]:
+                      limit: int, cursor: str | None = None) -> dict:
+    """A page of measurements, newest first (``{"items", "next_cursor"}``)."""
     q = select(MeasurementRow)
     if station_id is not None:
         q = q.where(MeasurementRow.station_id == station_id)
     if since is not None:
         q = q.where(MeasurementRow.created_at >= since)
-    rows = services.db.scalars(q.order_by(MeasurementRow.created_at.desc()).limit(limit))
-    return [{**r.result, "created_at": r.created_at.isoformat()} for r in rows]
+    return page(services.db, q, MeasurementRow, limit=limit, cursor=cursor,
+                to_json=_measurement_json)
+
+
+def get_measurement(services: Services, measurement_id: str,
+                    station_id: str | None = None) -> dict:
+    """One stored measurement; with ``station_id`` (a key bound to it) only that station's."""
+    row = services.db.get(MeasurementRow, check_id(measurement_id, "measurement"))
+    if row is None or (station_id is not None and row.station_id != station_id):
+        raise ApiError(404, "not_found", f"no measurement {measurement_id!r}")
+    return _measurement_json(row)
 
 
 def decode_mask(b64: str, shape: tuple[int, int]) -> np.ndarray:

@@ -47,10 +47,12 @@ _KEY_RE = re.compile(r"^slc_([0-9a-f]{12})_([A-Za-z0-9_-]{20,100})$")
 
 @dataclass(frozen=True)
 class Principal:
-    """Who is calling: a key id (``None`` in open mode) and its scope."""
+    """Who is calling: a key id (``None`` in open mode), its scope and the station it is
+    bound to (``None``: any)."""
 
     key_id: str | None
     scope: str
+    station_id: str | None = None
 
 
 def scope_allows(held: str, needed: str) -> bool:
@@ -64,14 +66,19 @@ def _digest(salt_hex: str, secret: str) -> str:
     return hashlib.sha256(bytes.fromhex(salt_hex) + secret.encode("utf-8")).hexdigest()
 
 
-def create_key(db: Database, scope: str, name: str = "") -> tuple[ApiKeyRow, str]:
-    """A new key of ``scope``: the stored row and the key text (shown once, never stored)."""
+def create_key(db: Database, scope: str, name: str = "",
+               station_id: str | None = None) -> tuple[ApiKeyRow, str]:
+    """A new key of ``scope`` (a ``station`` key optionally bound to ``station_id``): the
+    stored row and the key text (shown once, never stored)."""
     if scope not in SCOPES:
         raise ValueError(f"scope must be one of {', '.join(SCOPES)}, got {scope!r}")
+    if station_id is not None and scope != "station":
+        raise ValueError(f"only a station key can be bound to a station, not a {scope} key")
     key_id = secrets.token_hex(6)
     secret = secrets.token_urlsafe(32)
     salt = secrets.token_hex(16)
-    row = ApiKeyRow(id=key_id, name=name, scope=scope, salt=salt, digest=_digest(salt, secret))
+    row = ApiKeyRow(id=key_id, name=name, scope=scope, salt=salt, digest=_digest(salt, secret),
+                    station_id=station_id)
     with db.session() as s:
         s.add(row)
     return row, f"slc_{key_id}_{secret}"
@@ -133,6 +140,6 @@ def require_scope(needed: str):
             raise ApiError(403, "forbidden",
                            f"this route needs a key of scope '{needed}' or higher; "
                            f"the key has scope '{row.scope}'")
-        return Principal(row.id, row.scope)
+        return Principal(row.id, row.scope, row.station_id)
 
     return dependency

@@ -23,7 +23,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from core.feedback import plane_depth_disagreement, plane_figures, shot_coverage
 from core.formats import jsonable
@@ -35,6 +35,7 @@ from slcapture.service.db import SessionRow, ShotRow, new_id
 from slcapture.service.errors import ApiError
 from slcapture.service.files import check_id
 from slcapture.service.jobs import JobContext, JobFailed
+from slcapture.service.listing import page
 from slcapture.service.workflows import store_calibration
 
 if TYPE_CHECKING:
@@ -47,6 +48,7 @@ __all__ = [
     "create_session",
     "delete_shot",
     "get_shot",
+    "list_sessions",
     "list_shots",
     "session_json",
     "solve_job",
@@ -105,6 +107,23 @@ def session_json(services: Services, sid: str) -> dict:
     return {"id": row.id, "device_id": row.device_id, "checkerboard": row.checkerboard,
             "created_at": row.created_at.isoformat(), "shots": [shot_json(s) for s in shots],
             "coverage": _coverage(shots)}
+
+
+def list_sessions(services: Services, device_id: str | None, limit: int,
+                  cursor: str | None) -> dict:
+    """A page of sessions, newest first, each with its number of shots."""
+    q = select(SessionRow)
+    if device_id is not None:
+        q = q.where(SessionRow.device_id == device_id)
+
+    def info(row: SessionRow) -> dict:
+        with services.db.session() as s:
+            n = s.scalar(select(func.count()).select_from(ShotRow)
+                         .where(ShotRow.session_id == row.id))
+        return {"id": row.id, "device_id": row.device_id, "checkerboard": row.checkerboard,
+                "shots": n, "created_at": row.created_at}
+
+    return page(services.db, q, SessionRow, limit=limit, cursor=cursor, to_json=info)
 
 
 def take_shot(services: Services, handle: DeviceHandle, sid: str,

@@ -14,6 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
+from sqlalchemy import select
+
 from core.formats import FormatError, jsonable
 from drivers.storage import (
     RecordingWriter,
@@ -22,10 +24,18 @@ from drivers.storage import (
     read_json,
     save_calibration,
 )
-from slcapture.service.db import CalibrationRow, DeviceCalibrationRow, RecordingRow, new_id, utcnow
+from slcapture.service.db import (
+    CalibrationRow,
+    DeviceCalibrationRow,
+    JobRow,
+    RecordingRow,
+    new_id,
+    utcnow,
+)
 from slcapture.service.errors import ApiError
 from slcapture.service.files import find_member_dir, move_into_place, safe_extract_zip, spool_upload
 from slcapture.service.jobs import JobKind
+from slcapture.service.listing import page
 
 if TYPE_CHECKING:
     from slcapture.service.app import Services
@@ -34,9 +44,14 @@ if TYPE_CHECKING:
 __all__ = [
     "activate_calibration",
     "active_calibration_id",
+    "calibration_info",
     "calibration_json",
     "capture_recording",
     "job_kinds",
+    "list_calibrations",
+    "list_jobs",
+    "list_recordings",
+    "recording_info",
     "recording_json",
     "store_calibration",
     "store_uploaded_calibration",
@@ -230,3 +245,46 @@ def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -
 
 def dumps(value) -> str:
     return json.dumps(jsonable(value), sort_keys=True)
+
+
+# -- lists --------------------------------------------------------------------------------
+
+
+def calibration_info(row: CalibrationRow) -> dict:
+    return {"id": row.id, "source": row.source, "session_id": row.session_id,
+            "created_at": row.created_at}
+
+
+def recording_info(row: RecordingRow) -> dict:
+    return {"id": row.id, "frames": row.frames, "source": row.source,
+            "device_id": row.device_id, "created_at": row.created_at}
+
+
+def list_calibrations(services: Services, source: str | None, limit: int,
+                      cursor: str | None) -> dict:
+    q = select(CalibrationRow)
+    if source is not None:
+        q = q.where(CalibrationRow.source == source)
+    return page(services.db, q, CalibrationRow, limit=limit, cursor=cursor,
+                to_json=calibration_info)
+
+
+def list_recordings(services: Services, source: str | None, device_id: str | None,
+                    limit: int, cursor: str | None) -> dict:
+    q = select(RecordingRow)
+    if source is not None:
+        q = q.where(RecordingRow.source == source)
+    if device_id is not None:
+        q = q.where(RecordingRow.device_id == device_id)
+    return page(services.db, q, RecordingRow, limit=limit, cursor=cursor,
+                to_json=recording_info)
+
+
+def list_jobs(services: Services, state: str | None, kind: str | None, limit: int,
+              cursor: str | None, to_json) -> dict:
+    q = select(JobRow)
+    if state is not None:
+        q = q.where(JobRow.state == state)
+    if kind is not None:
+        q = q.where(JobRow.kind == kind)
+    return page(services.db, q, JobRow, limit=limit, cursor=cursor, to_json=to_json)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, UploadFile
+from fastapi import APIRouter, File, Query, UploadFile
 
 from slcapture.service import workflows
 from slcapture.service.deps import OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES
+from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
+from slcapture.service.schemas import CalibrationInfo, Page
 
 router = APIRouter(tags=["calibrations"], responses=ERROR_RESPONSES)
 
@@ -20,6 +22,17 @@ def upload_calibration(
 ) -> dict:
     """Store an uploaded calibration after loading it completely (JSON and pattern)."""
     return workflows.store_uploaded_calibration(services, file.file)
+
+
+@router.get("/v1/calibrations", response_model=Page[CalibrationInfo])
+def list_calibrations(
+    services: ServicesDep, _: StationKey,
+    source: Literal["upload", "session", "simulator"] | None = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
+) -> dict:
+    """The stored calibrations, newest first (``next_cursor`` pages on)."""
+    return workflows.list_calibrations(services, source, limit, cursor)
 
 
 @router.get("/v1/calibrations/{calibration_id}")

@@ -1,110 +1,177 @@
-"""Dimensioning stations: measure a box, tare the floor, list measurements; overlays."""
+"""Dimensioning stations: the station resources, measure a box, tare the floor, the
+measurements; overlays."""
 
 from __future__ import annotations
 
-import re
 from datetime import datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Header, Query
+from fastapi import APIRouter, Header, Query, Response
 from fastapi.responses import FileResponse
 from pydantic import Field, model_validator
 
-from slcapture.service import measure, workflows
-from slcapture.service.deps import DevicesDep, ServicesDep, StationKey
+from slcapture.service import measure, stations, workflows
+from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
+from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import Roi, StrictBody
+from slcapture.service.schemas import Measurement, Page, Station
 
 router = APIRouter(tags=["dimensioning"], responses=ERROR_RESPONSES)
-STATION_RE = re.compile(r"^[A-Za-z0-9_.-]{1,80}$")
+
+Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description="items per page")]
+Cursor = Annotated[str | None, Query(max_length=200,
+                                     description="next_cursor of the previous page")]
 
 
 class FrameSource(StrictBody):
     recording_id: str | None = Field(None, max_length=40)
     frame: int = Field(0, ge=0)
-    device_id: str | None = Field(None, max_length=80)
+    device_id: str | None = Field(
+        None, max_length=80, description="capture now from this device (default: the "
+                                         "station's device)")
     roi: Roi | None = Field(
         None, description="pixel rectangle [x, y, w, h] to look in")
 
     @model_validator(mode="after")
     def _one_source(self):
-        if (self.recording_id is None) == (self.device_id is None):
-            raise ValueError("give either recording_id (+ frame) or device_id (capture now)")
+        if self.recording_id is not None and self.device_id is not None:
+            raise ValueError("give either recording_id (+ frame) or device_id (capture now), "
+                             "not both")
         return self
 
 
 class DimensionBody(FrameSource):
     calibration_id: str | None = Field(
         None, max_length=40, description="default: the device's active calibration")
-    station_id: str | None = Field(None, max_length=80)
+    station_id: str | None = Field(
+        None, max_length=80, description="the station: its device and roi are the defaults "
+                                         "(a key bound to a station: that one)")
     refine_projector_f: bool = Field(
         False, description="refine the projector focal length from the floor too (a laser "
                            "wavelength drift since the calibration)")
 
 
 class TareBody(FrameSource):
-    """Where the empty floor's frame comes from (a recording or a capture), and its roi."""
+    """Where the empty floor's frame comes from (a recording or a capture; default: the
+    station's device), and its roi (default: the whole image)."""
 
 
-def _station_id(value: str | None) -> str | None:
-    if value is not None and not STATION_RE.match(value):
-        raise ApiError(422, "invalid_request",
-                       "station_id must be 1–80 letters, digits, '_', '.' or '-'")
-    return value
+class StationBody(StrictBody):
+    device_id: str | None = Field(None, max_length=80,
+                                  description="the camera that measures at this station")
+    roi: Roi | None = Field(None, description="[x, y, w, h] where the box stands")
+    division_m: float | None = Field(None, gt=0, le=1.0,
+                                     description="the station's scale division, metres")
 
 
-def _frame_source(services, devices, body: FrameSource):
+def _source(devices, body: FrameSource, station) -> tuple[str | None, str | None]:
+    """``(recording_id, device_id)`` of the request, the station's device by default."""
+    if body.recording_id is not None or body.device_id is not None:
+        return body.recording_id, body.device_id
+    if station is not None and station.device_id is not None:
+        return None, station.device_id
+    raise ApiError(422, "invalid_request",
+                   "give recording_id (+ frame) or device_id, or bind the station to a device "
+                   "with PUT /v1/stations/{id} {\"device_id\": …}",
+                   [{"field": "device_id", "problem": "no frame source"}])
+
+
+def _frame_source(services, devices, recording_id, frame_index, device_id):
     """A function giving the request's frame (a recorded one, or a capture with emitter on)."""
-    if body.recording_id is not None:
-        return lambda: services.caches.frame(body.recording_id, body.frame)
-    handle = devices.get(body.device_id)
+    if recording_id is not None:
+        return lambda: services.caches.frame(recording_id, frame_index)
+    handle = devices.get(device_id)
     handle.require()
     return lambda: handle.capture(emitter=True, timeout_s=services.settings.frame_timeout_s)
 
 
-@router.post("/v1/dimensioning")
-def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, _: StationKey,
+@router.post("/v1/dimensioning", response_model=Measurement)
+def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, who: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
     """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
     the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none.
-    With ``Idempotency-Key`` a retry returns the first result and records nothing twice."""
-    station_id = _station_id(body.station_id)
+    ``{"station_id": "st1"}`` alone measures with the station's device and roi. With
+    ``Idempotency-Key`` (per station) a retry returns the first result and records nothing
+    twice."""
+    station_id = stations.station_for(who, body.station_id)
+    station = stations.station_row(services, station_id)
+    recording_id, device_id = _source(devices, body, station)
+    roi = body.roi if body.roi is not None else (None if station is None else station.roi)
     cal_id = body.calibration_id
-    if cal_id is None and body.device_id is not None:
-        devices.get(body.device_id)
-        cal_id = workflows.active_calibration_id(services, body.device_id)
+    if cal_id is None and device_id is not None:
+        devices.get(device_id)
+        cal_id = workflows.active_calibration_id(services, device_id)
     if cal_id is None:
         raise ApiError(422, "no_calibration",
                        "no calibration: give calibration_id, or activate one for the device "
                        "with PUT /v1/devices/{id}/calibration")
     calibration = services.caches.calibration(cal_id)
-    return measure.dimension(services, frame_source=_frame_source(services, devices, body),
-                             calibration=calibration, calibration_id=cal_id,
-                             station_id=station_id, roi=body.roi,
-                             idempotency_key=idempotency_key,
-                             body=body.model_dump() | {"calibration_id": cal_id},
-                             cache_key=None if body.recording_id is None
-                             else (body.recording_id, body.frame))
+    resolved = body.model_dump() | {"calibration_id": cal_id, "station_id": station_id,
+                                    "device_id": device_id, "roi": roi}
+    return measure.dimension(
+        services,
+        frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
+        calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
+        idempotency_key=idempotency_key, body=resolved, device_id=device_id,
+        cache_key=None if recording_id is None else (recording_id, body.frame))
+
+
+@router.get("/v1/stations", response_model=Page[Station])
+def list_stations(services: ServicesDep, who: StationKey, limit: Limit = DEFAULT_LIMIT,
+                  cursor: Cursor = None) -> dict:
+    """The stations by id (a key bound to a station sees only its own)."""
+    return stations.list_stations(services, who, limit, cursor)
+
+
+@router.get("/v1/stations/{station_id}", response_model=Station)
+def get_station(station_id: str, services: ServicesDep, who: StationKey) -> dict:
+    return stations.get_station(services, stations.station_for(who, station_id))
+
+
+@router.put("/v1/stations/{station_id}", response_model=Station,
+            responses={201: {"model": Station, "description": "created"}})
+def put_station(station_id: str, body: StationBody, services: ServicesDep, devices: DevicesDep,
+                _: OperatorKey, response: Response) -> dict:
+    """Create a station or replace its settings: ``device_id``, ``roi``, ``division_m`` (its
+    tare is kept). 201 when created, 200 when replaced."""
+    if body.device_id is not None:
+        devices.get(body.device_id)  # 404 for an unknown device
+    created, out = stations.put_station(services, station_id, body.device_id, body.roi,
+                                        body.division_m)
+    response.status_code = 201 if created else 200
+    return out
 
 
 @router.post("/v1/stations/{station_id}/tare")
-def tare(station_id: str, body: TareBody, services: ServicesDep, devices: DevicesDep,
-         _: StationKey) -> dict:
-    """Store the empty floor's plane for the station (from a recorded frame or a capture)."""
-    _station_id(station_id)
-    frame = _frame_source(services, devices, body)()
+def tare(station_id: str, services: ServicesDep, devices: DevicesDep, who: StationKey,
+         body: TareBody | None = None) -> dict:
+    """Store the empty floor's plane for the station (from a recorded frame or a capture;
+    default: the station's device)."""
+    station_id = stations.station_for(who, station_id)
+    body = body or TareBody()
+    recording_id, device_id = _source(devices, body, stations.station_row(services, station_id))
+    frame = _frame_source(services, devices, recording_id, body.frame, device_id)()
     return measure.tare(services, station_id, frame, body.roi)
 
 
-@router.get("/v1/measurements")
+@router.get("/v1/measurements", response_model=Page[Measurement])
 def list_measurements(
-    services: ServicesDep, _: StationKey,
+    services: ServicesDep, who: StationKey,
     station_id: Annotated[str | None, Query(max_length=80)] = None,
     since: Annotated[datetime | None, Query(description="ISO 8601 time")] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+    limit: Limit = DEFAULT_LIMIT, cursor: Cursor = None,
 ) -> dict:
-    """Measurements, newest first, optionally of one station and since a time."""
-    return {"items": measure.list_measurements(services, station_id, since, limit)}
+    """Measurements, newest first, optionally of one station and since a time (a key bound
+    to a station: its own)."""
+    return measure.list_measurements(services, stations.station_for(who, station_id), since,
+                                     limit, cursor)
+
+
+@router.get("/v1/measurements/{measurement_id}", response_model=Measurement)
+def get_measurement(measurement_id: str, services: ServicesDep, who: StationKey) -> dict:
+    """One stored measurement, as ``POST /v1/dimensioning`` answered it, with ``created_at``."""
+    return measure.get_measurement(services, measurement_id, who.station_id)
 
 
 @router.get("/v1/overlays/{overlay_id}.png",

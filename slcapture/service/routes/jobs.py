@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 from pydantic import BaseModel
 
 from slcapture.service.deps import OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.files import check_id
+from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
+from slcapture.service.schemas import Page
+from slcapture.service.workflows import list_jobs as _list_jobs
 
 router = APIRouter(tags=["jobs"], responses=ERROR_RESPONSES)
 
@@ -37,6 +40,18 @@ def _row(services, job_id: str):
     if row is None:
         raise ApiError(404, "not_found", f"no job {job_id!r}")
     return row
+
+
+@router.get("/v1/jobs", response_model=Page[Job])
+def list_jobs(
+    services: ServicesDep, _: StationKey,
+    state: Literal["queued", "running", "done", "failed", "cancelled"] | None = None,
+    kind: Annotated[str | None, Query(max_length=40)] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
+) -> dict:
+    """The jobs, newest first (``next_cursor`` pages on)."""
+    return _list_jobs(services, state, kind, limit, cursor, job_json)
 
 
 @router.get("/v1/jobs/{job_id}", response_model=Job)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
-from fastapi import APIRouter, File, UploadFile
+from fastapi import APIRouter, File, Query, UploadFile
 
 from slcapture.service import workflows
 from slcapture.service.deps import OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES
+from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
+from slcapture.service.schemas import Page, RecordingInfo
 
 router = APIRouter(tags=["recordings"], responses=ERROR_RESPONSES)
 
@@ -20,6 +22,18 @@ def upload_recording(
 ) -> dict:
     """Store an uploaded recording (``recording.json`` + ``frames/``); every frame is validated."""
     return workflows.store_uploaded_recording(services, file.file)
+
+
+@router.get("/v1/recordings", response_model=Page[RecordingInfo])
+def list_recordings(
+    services: ServicesDep, _: StationKey,
+    source: Literal["upload", "capture", "session"] | None = None,
+    device_id: Annotated[str | None, Query(max_length=80)] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
+) -> dict:
+    """The stored recordings, newest first (``next_cursor`` pages on)."""
+    return workflows.list_recordings(services, source, device_id, limit, cursor)
 
 
 @router.get("/v1/recordings/{recording_id}")

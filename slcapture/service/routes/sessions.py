@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse
 from pydantic import Field
 
 from slcapture.service import sessions
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep
 from slcapture.service.errors import ERROR_RESPONSES
+from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import StrictBody
 from slcapture.service.routes.jobs import job_json
+from slcapture.service.schemas import Page, SessionInfo
 
 router = APIRouter(tags=["calibration sessions"], responses=ERROR_RESPONSES)
 
@@ -52,6 +54,18 @@ def create_session(body: SessionCreate, services: ServicesDep, devices: DevicesD
     devices.get(body.device_id)
     cb = None if body.checkerboard is None else body.checkerboard.model_dump()
     return sessions.create_session(services, body.device_id, cb)
+
+
+@router.get("/v1/calibration-sessions", response_model=Page[SessionInfo])
+def list_sessions(
+    services: ServicesDep, _: OperatorKey,
+    device_id: Annotated[str | None, Query(max_length=80)] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
+) -> dict:
+    """The calibration sessions, newest first, with their number of shots (the page
+    reopens the latest of its device after a reload)."""
+    return sessions.list_sessions(services, device_id, limit, cursor)
 
 
 @router.get("/v1/calibration-sessions/{sid}")
