@@ -374,3 +374,47 @@ def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys):
     np.testing.assert_allclose(m["center_m"], cli_box.center_m, atol=1e-9)
     assert m["refined"]["iterations"] == cli["iterations"]
     assert m["refined"]["cost"] == cli["cost"]
+
+
+def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data):
+    """PUT /v1/stations/{id}: a device, a roi and a division; then {"station_id"} alone tares
+    and measures with them."""
+    from drivers.replay import ReplayCamera
+
+    box_dir = fixtures_dir / "recordings" / "box"
+    devices = DeviceManager.from_cameras(
+        {"box": ReplayCamera(f"replay://{box_dir}?loop=1", box_dir, loop=True)})
+    with _client(tmp_path, devices) as c:
+        _, cal_id = _upload(c, box_data)
+        assert c.put("/v1/devices/box/calibration",
+                     json={"calibration_id": cal_id}).status_code == 200
+        made = c.put("/v1/stations/st1", json={"device_id": "box", "roi": list(FLOOR_ROI),
+                                               "division_m": 0.001})
+        assert made.status_code == 201, made.text
+        assert made.json() | {"created_at": None, "updated_at": None} == {
+            "id": "st1", "device_id": "box", "roi": list(FLOOR_ROI), "division_m": 0.001,
+            "floor": None, "tared_at": None, "created_at": None, "updated_at": None}
+        # the tare: the station's device, the whole image unless a roi is given
+        t = c.post("/v1/stations/st1/tare", json={"roi": list(FLOOR_ROI)})
+        assert t.status_code == 200, t.text
+        assert c.get("/v1/stations/st1").json()["floor"] == t.json()["floor"]
+        # the station's roi holds only floor: no box there — so the roi was used
+        r = c.post("/v1/dimensioning", json={"station_id": "st1"})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "no_box_found", r.text
+        again = c.put("/v1/stations/st1", json={"device_id": "box", "division_m": 0.001})
+        assert again.status_code == 200 and again.json()["roi"] is None
+        assert again.json()["floor"] == t.json()["floor"]  # the tare is kept
+        r = c.post("/v1/dimensioning", json={"station_id": "st1"})
+        assert r.status_code == 200, r.text
+        m = r.json()
+        assert (m["station_id"], m["device_id"], m["division_m"]) == ("st1", "box", 0.001)
+        assert m["floor_check"]["moved"] is False
+        assert np.abs(np.array(m["size_m"]) - BOX_TRUTH_SIZE_M).sum() < 0.03
+        assert c.get(f"/v1/measurements/{m['id']}").json()["id"] == m["id"]
+        # a station without a device, and an unknown device
+        assert c.put("/v1/stations/bare", json={}).status_code == 201
+        r = c.post("/v1/dimensioning", json={"station_id": "bare"})
+        assert r.status_code == 422 and "PUT /v1/stations" in r.json()["error"]["message"]
+        assert c.put("/v1/stations/st2", json={"device_id": "nope"}).status_code == 404
+        assert c.get("/v1/stations/nope").status_code == 404
+        assert c.put("/v1/stations/a%20b", json={}).status_code == 422

@@ -486,3 +486,64 @@ def test_openapi_describes_the_answers(tmp_path):
     props = spec["components"]["schemas"]["Measurement"]["properties"]
     assert {"size_m", "center_m", "rotation", "floor", "overlay_url"} <= set(props)
     assert ok_schema("/v1/measurements/{measurement_id}", "get") == measurement
+
+
+# -- 7. station-scoped keys ------------------------------------------------------------------
+
+
+def test_station_keys_act_only_for_their_station(tmp_path, capsys):
+    from slcapture.service.db import Database as Db
+    from slcapture.service.security import create_key
+
+    settings = Settings(data_dir=tmp_path / "data", require_keys=True)
+    settings.data_dir.mkdir(parents=True)
+    db = Db(settings.database_url)
+    db.create_all()
+    _, admin = create_key(db, "admin")
+    _, bound = create_key(db, "station", "st1 only", station_id="st1")
+    _, free = create_key(db, "station")
+    db.dispose()
+    a, b, f = ({"X-API-Key": k} for k in (admin, bound, free))
+    with _app_client(tmp_path, require_keys=True) as c:
+        services = c.app.state.services
+        for st in ("st1", "st2"):
+            assert c.put(f"/v1/stations/{st}", json={}, headers=a).status_code == 201
+        assert _code(c.put("/v1/stations/st1", json={}, headers=b), 403) == "forbidden"
+        m1, m2 = _fake_measurement(services, "st1"), _fake_measurement(services, "st2")
+        # the bound key: its station only
+        assert _code(c.post("/v1/stations/st2/tare", json={"device_id": "dev0"}, headers=b),
+                     403) == "forbidden"
+        assert _code(c.post("/v1/dimensioning", json={"station_id": "st2",
+                                                      "device_id": "dev0"}, headers=b),
+                     403) == "forbidden"
+        assert "bound to station 'st1'" in c.post(
+            "/v1/dimensioning", json={"station_id": "st2", "device_id": "dev0"},
+            headers=b).json()["error"]["message"]
+        assert [x["id"] for x in c.get("/v1/stations", headers=b).json()["items"]] == ["st1"]
+        assert _code(c.get("/v1/stations/st2", headers=b), 403) == "forbidden"
+        assert [x["id"] for x in c.get("/v1/measurements", headers=b).json()["items"]] == [m1]
+        assert _code(c.get("/v1/measurements", params={"station_id": "st2"}, headers=b),
+                     403) == "forbidden"
+        assert _code(c.get(f"/v1/measurements/{m2}", headers=b), 404) == "not_found"
+        assert c.get(f"/v1/measurements/{m1}", headers=b).status_code == 200
+        # a measurement without station_id is the bound station's (st1 has no device yet)
+        r = c.post("/v1/dimensioning", json={}, headers=b)
+        assert _invalid(r, "device_id")["details"][0]["problem"] == "no frame source"
+        assert "bind the station to a device" in r.json()["error"]["message"]
+        # an unbound station key: any station
+        assert len(c.get("/v1/measurements", headers=f).json()["items"]) == 2
+        # keys over HTTP: bound keys for station scope only
+        made = c.post("/v1/keys", json={"scope": "station", "station_id": "st2"}, headers=a)
+        assert made.status_code == 201 and made.json()["station_id"] == "st2"
+        _invalid(c.post("/v1/keys", json={"scope": "operator", "station_id": "st2"},
+                        headers=a), "station_id")
+    data = str(tmp_path / "data")
+    assert main(["keys", "create", "--scope", "station", "--station", "st9", "--json",
+                 "--data-dir", data]) == 0
+    import json
+
+    assert json.loads(capsys.readouterr().out)["station_id"] == "st9"
+    assert main(["keys", "create", "--scope", "operator", "--station", "st9",
+                 "--data-dir", data]) == 2
+    assert main(["keys", "list", "--data-dir", data]) == 0
+    assert "station@st9" in capsys.readouterr().out

@@ -21,6 +21,9 @@ def register(subparsers) -> None:
     c.add_argument("--scope", required=True, choices=("station", "operator", "admin"),
                    help="station: measure; operator: + capture, calibrate; admin: + keys, devices")
     c.add_argument("--name", default="", help="a label to recognise the key by")
+    c.add_argument("--station", default=None, metavar="ID",
+                   help="bind a station key to this station (it measures, tares and lists "
+                        "only there)")
     c.add_argument("--json", action="store_true", help="print JSON to stdout")
     c.add_argument("--init", action="store_true",
                    help="create the data directory and its database when they do not exist "
@@ -61,13 +64,21 @@ def _db(args: argparse.Namespace):
 def create(args: argparse.Namespace) -> int:
     from slcapture.service.security import create_key
 
+    if args.station is not None:
+        from slcapture.service.stations import STATION_RE
+
+        if args.scope != "station":
+            raise CliError("--station binds a station key; use it with --scope station")
+        if not STATION_RE.match(args.station):
+            raise CliError("--station must be 1–80 letters, digits, '_', '.' or '-'")
     db = _db(args)
     try:
-        row, key = create_key(db, args.scope, args.name)
+        row, key = create_key(db, args.scope, args.name, args.station)
     finally:
         db.dispose()
     if args.json:
-        print(json.dumps({"id": row.id, "scope": row.scope, "name": row.name, "key": key}))
+        print(json.dumps({"id": row.id, "scope": row.scope, "name": row.name,
+                          "station_id": row.station_id, "key": key}))
     else:
         print(key)
     return 0
@@ -81,7 +92,7 @@ def list_(args: argparse.Namespace) -> int:
         rows = list_keys(db)
     finally:
         db.dispose()
-    items = [{"id": r.id, "scope": r.scope, "name": r.name,
+    items = [{"id": r.id, "scope": r.scope, "name": r.name, "station_id": r.station_id,
               "created_at": r.created_at.isoformat(),
               "revoked_at": r.revoked_at.isoformat() if r.revoked_at else None} for r in rows]
     if args.json:
@@ -89,7 +100,9 @@ def list_(args: argparse.Namespace) -> int:
     else:
         for it in items:
             state = "revoked" if it["revoked_at"] else "live"
-            print(f"{it['id']}  {it['scope']:<8}  {state:<7}  {it['created_at']}  {it['name']}")
+            where = f"@{it['station_id']}" if it["station_id"] else ""
+            print(f"{it['id']}  {it['scope'] + where:<8}  {state:<7}  {it['created_at']}  "
+                  f"{it['name']}")
     return 0
 
 

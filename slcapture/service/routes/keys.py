@@ -19,12 +19,17 @@ router = APIRouter(tags=["keys"], responses=ERROR_RESPONSES)
 class KeyCreate(StrictBody):
     scope: Literal["station", "operator", "admin"]
     name: str = Field("", max_length=200)
+    station_id: str | None = Field(
+        None, max_length=80, pattern=r"^[A-Za-z0-9_.-]{1,80}$",
+        description="bind a station key to this station: it measures, tares and lists only "
+                    "there")
 
 
 class KeyInfo(BaseModel):
     id: str
     name: str
     scope: str
+    station_id: str | None
     created_at: datetime
     revoked_at: datetime | None
 
@@ -34,13 +39,16 @@ class KeyCreated(KeyInfo):
 
 
 def _info(row) -> dict:
-    return {"id": row.id, "name": row.name, "scope": row.scope, "created_at": row.created_at,
-            "revoked_at": row.revoked_at}
+    return {"id": row.id, "name": row.name, "scope": row.scope, "station_id": row.station_id,
+            "created_at": row.created_at, "revoked_at": row.revoked_at}
 
 
 @router.post("/v1/keys", response_model=KeyCreated, status_code=201)
 def create_key(body: KeyCreate, services: ServicesDep, _: AdminKey) -> dict:
-    row, key = security.create_key(services.db, body.scope, body.name)
+    if body.station_id is not None and body.scope != "station":
+        raise ApiError(422, "invalid_request", "only a station key can be bound to a station",
+                       [{"field": "station_id", "problem": f"not for a {body.scope} key"}])
+    row, key = security.create_key(services.db, body.scope, body.name, body.station_id)
     return {**_info(row), "key": key}
 
 
