@@ -547,3 +547,25 @@ def test_station_keys_act_only_for_their_station(tmp_path, capsys):
                  "--data-dir", data]) == 2
     assert main(["keys", "list", "--data-dir", data]) == 0
     assert "station@st9" in capsys.readouterr().out
+
+
+# -- 8. /docs and /redoc without a CDN -------------------------------------------------------
+
+
+def test_docs_are_served_locally(tmp_path):
+    import re
+
+    with _app_client(tmp_path) as c:
+        for page in ("/docs", "/redoc"):
+            html = c.get(page)
+            assert html.status_code == 200 and "/openapi.json" in html.text
+            urls = re.findall(r"""(?:src|href)\s*=\s*["']([^"']+)["']""", html.text)
+            urls += re.findall(r"""url\s*:\s*["']([^"']+)["']""", html.text)
+            assert urls, html.text
+            for url in urls:
+                assert url.startswith("/"), f"{page} loads {url} from elsewhere"
+                assert c.get(url).status_code == 200, url
+            assert "http://" not in html.text and "https://" not in html.text.replace(
+                "https://swagger.io", ""), html.text
+        js = c.get("/docs-static/swagger-ui-bundle.js")
+        assert js.status_code == 200 and len(js.content) > 100_000

@@ -134,6 +134,8 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         description="Structured-light capture, calibration sessions, primitive refinement and "
                     "box dimensioning (API v1).",
         lifespan=lifespan,
+        docs_url=None,  # /docs and /redoc come from routes/web.py, with local assets
+        redoc_url=None,
     )
     install_error_handlers(app)
     # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
@@ -148,4 +150,7 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
     if settings.keys_required:  # open mode has no key management at all: keys come from the CLI
         app.include_router(KEY_ROUTER)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    from slcapture.service.routes.web import DOCS_ASSETS, DOCS_PREFIX
+
+    app.mount(DOCS_PREFIX, StaticFiles(directory=str(DOCS_ASSETS)), name="docs-static")
     return app
