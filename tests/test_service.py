@@ -54,7 +54,8 @@ def err(resp, status: int) -> dict:
 
 
 def test_health_and_error_shape(client):
-    assert client.get("/v1/health").json() == {"status": "ok", "version": "0.1.0"}
+    assert client.get("/v1/health").json() == {"status": "ok", "version": "0.1.0",
+                                                "keys_required": False}
     assert err(client.get("/v1/nothing"), 404)["code"] == "not_found"
     body = err(client.post("/v1/calibration-sessions", json={"device_id": "dev0",
                                                              "checkerboard": {"cols": 1}}), 422)

@@ -569,3 +569,26 @@ def test_docs_are_served_locally(tmp_path):
                 "https://swagger.io", ""), html.text
         js = c.get("/docs-static/swagger-ui-bundle.js")
         assert js.status_code == 200 and len(js.content) > 100_000
+
+
+# -- 9. what the page asks: does this server need keys, what may this key do ----------------
+
+
+def test_health_says_whether_keys_are_needed_and_me_names_the_key(tmp_path):
+    from slcapture.service.db import Database as Db
+    from slcapture.service.security import create_key
+
+    with _app_client(tmp_path / "open") as c:
+        assert c.get("/v1/health").json()["keys_required"] is False
+        assert c.get("/v1/me").json() == {"key_id": None, "scope": "admin", "station_id": None}
+    settings = Settings(data_dir=tmp_path / "data", require_keys=True)
+    settings.data_dir.mkdir(parents=True)
+    db = Db(settings.database_url)
+    db.create_all()
+    row, key = create_key(db, "station", station_id="st1")
+    db.dispose()
+    with _app_client(tmp_path, require_keys=True) as c:
+        assert c.get("/v1/health").json()["keys_required"] is True
+        assert _code(c.get("/v1/me"), 401) == "unauthorized"
+        assert c.get("/v1/me", headers={"X-API-Key": key}).json() == {
+            "key_id": row.id, "scope": "station", "station_id": "st1"}

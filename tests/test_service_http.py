@@ -117,7 +117,10 @@ class DevTools:
     def wait_for(self, expression: str, timeout_s: float = 60.0):
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            value = self.js(expression)
+            try:
+                value = self.js(expression)
+            except RuntimeError:  # the page is (re)loading: the element is not there yet
+                value = None
             if value:
                 return value
             time.sleep(0.2)
@@ -193,3 +196,99 @@ def test_workbench_page_in_chromium(live, browser, tmp_path):
     shot = dt.call("Page.captureScreenshot", format="png")
     out = Path(os.environ.get("SLCAPTURE_SCREENSHOT", tmp_path / "workbench.png"))
     out.write_bytes(base64.b64decode(shot["data"]))
+
+
+@pytest.fixture
+def bench_server(tmp_path, fixtures_dir):
+    """A server with the bench and the station cameras, and its ``Services`` (to plant a
+    finished solve job without running one)."""
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    bench = ShotCamera([rec.load_frame(i) for i in range(2)])
+    box_dir = fixtures_dir / "recordings" / "box"
+    station = ReplayCamera(f"replay://{box_dir}?loop=1", box_dir, loop=True)
+    devices = DeviceManager.from_cameras({"bench": bench, "station": station}, rate_hz=10)
+    app = create_app(Settings(data_dir=tmp_path / "data", open_devices=False), devices=devices)
+    with LiveServer(app) as url:
+        with httpx.Client(base_url=url, timeout=30) as c:
+            cal = c.post("/v1/calibrations", files={"file": (
+                "c.zip", zip_dir(fixtures_dir / "recordings" / "true_calibration"))})
+            assert cal.status_code == 201, cal.text
+            assert c.put("/v1/devices/station/calibration",
+                         json={"calibration_id": cal.json()["id"]}).status_code == 200
+        yield url, app.state.services, cal.json()["id"]
+    devices.close()
+
+
+def _select(dt, device: str) -> None:
+    dt.js(f"(s => {{ s.value = '{device}'; s.dispatchEvent(new Event('change')); }})"
+          "(document.getElementById('device'))")
+    dt.wait_for(f"document.getElementById('device').value === '{device}'")
+
+
+def test_page_activates_on_the_sessions_device_and_survives_a_reload(bench_server, browser):
+    from slcapture.service.db import JobRow, new_id
+
+    url, services, station_cal = bench_server
+    dt = browser
+    dt.call("Page.enable")
+    dt.call("Page.navigate", url=url + "/")
+    dt.wait_for("document.getElementById('device').options.length === 2")
+    assert dt.js("document.getElementById('apikey').placeholder").startswith("optional")
+    # a session on the bench, one shot
+    _select(dt, "bench")
+    dt.js("document.getElementById('new-session').click()")
+    dt.wait_for("!document.getElementById('shot').disabled")
+    sid = dt.js("document.getElementById('session-id').textContent").split()[0]
+    dt.js("document.getElementById('shot').click()")
+    dt.wait_for("document.querySelectorAll('#shots li').length === 1")
+    # a reload keeps the session: it is reopened on its device, with its shot
+    dt.call("Page.reload")
+    dt.wait_for(f"document.getElementById('session-id').textContent.startsWith('{sid}')")
+    dt.wait_for("document.querySelectorAll('#shots li').length === 1")
+    assert dt.js("document.getElementById('device').value") == "bench"
+    # a solve that finished (planted: the real one takes minutes), then a reload while the
+    # page still tracked it: the quality figures come before "Activate"
+    job_id = new_id("job")
+    with services.db.session() as s:
+        s.add(JobRow(id=job_id, kind="calibration_solve", state="done", progress=1.0,
+                     stage="done", params={"session_id": sid},
+                     result={"calibration_id": station_cal, "session_id": sid, "shots": 5,
+                             "quality": {"images_used": 5, "converged": True,
+                                         "baseline_m": 0.0751, "cost_mean": 0.0123}}))
+    dt.js(f"localStorage.setItem('slcapture.job', '{job_id}')")
+    dt.call("Page.reload")
+    dt.wait_for("!document.getElementById('activate').hidden")
+    quality = dt.js("document.getElementById('quality').textContent")
+    assert "images used: 5" in quality and "baseline 75.1 mm" in quality, quality
+    # the operator looks at the station meanwhile; Activate still means the session's bench
+    _select(dt, "station")
+    assert dt.js("document.getElementById('activate').textContent").endswith("on bench")
+    dt.js("document.getElementById('activate').click()")
+    dt.wait_for("document.getElementById('status').textContent.includes('active on bench')")
+    assert dt.js("document.getElementById('device').value") == "station"  # no fallback
+    with httpx.Client(base_url=url, timeout=30) as c:
+        active = {d["id"]: d["calibration_id"] for d in c.get("/v1/devices").json()}
+    assert active == {"bench": station_cal, "station": station_cal}
+    # a second click changes nothing on the station either
+    dt.js("document.getElementById('activate').click()")
+    dt.wait_for("document.getElementById('status').textContent.includes('active on bench')")
+
+
+def test_page_overlay_opens_full_size(live, browser):
+    dt = browser
+    dt.call("Page.enable")
+    dt.call("Page.navigate", url=live + "/")
+    dt.wait_for("document.getElementById('device').options.length === 2")
+    _select(dt, "station")
+    dt.js("document.getElementById('station-id').value = 'overlay-test'")
+    dt.js("document.getElementById('measure').click()")
+    dt.wait_for("document.querySelectorAll('#measurements tr.measurement').length === 1")
+    dt.wait_for("document.querySelector('#measurements img').naturalWidth === 640")
+    row = dt.js("document.querySelector('#measurements tr.measurement').textContent")
+    assert "station · cal_" in row and "station not tared" in row, row
+    assert not dt.js("document.getElementById('viewer').open")
+    dt.js("document.querySelector('#measurements img').click()")
+    dt.wait_for("document.getElementById('viewer').open")
+    dt.wait_for("document.getElementById('viewer-img').naturalWidth === 640")
+    width = dt.js("document.getElementById('viewer-img').getBoundingClientRect().width")
+    assert width >= 640, width  # full size, not the 160 px thumbnail

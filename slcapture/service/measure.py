@@ -184,6 +184,7 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "floor": got["floor"],
     }
     station = _station(services, station_id)
+    out["calibration_id"] = calibration_id
     if device_id is not None:
         out["device_id"] = device_id
     if station is not None and station.division_m is not None:

@@ -98,4 +98,5 @@ class Measurement(BaseModel):
                                                              "the station's tare")
     division_m: float | None = Field(None, description="the station's scale division")
     device_id: str | None = Field(None, description="the camera, when one captured the frame")
+    calibration_id: str | None = Field(None, description="the calibration it was measured with")
     created_at: datetime | None = None

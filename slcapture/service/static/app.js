@@ -2,7 +2,11 @@
 "use strict";
 
 const $ = (id) => document.getElementById(id);
-const state = { device: null, session: null, job: null, calibration: null, preview: null };
+// sessionDevice: the device of the open calibration session — a solve's calibration is
+// activated there, whatever device the selector shows meanwhile
+const state = { device: null, session: null, sessionDevice: null, job: null, calibration: null,
+                calibrationDevice: null, preview: null, me: null };
+const STORE = { key: "slcapture.key", session: "slcapture.session", job: "slcapture.job" };
 
 function headers(json) {
   const h = {};
@@ -48,7 +52,9 @@ async function loadDevices() {
     o.textContent = d.id + " — " + (d.available ? (d.info.model || d.uri) : "unavailable");
     sel.appendChild(o);
   }
-  if (devices.length) selectDevice(devices[0].id, devices);
+  // keep the device in use (a reload of the list must not fall back to the first one)
+  const keep = devices.find((d) => d.id === state.device);
+  if (devices.length) selectDevice(keep ? keep.id : devices[0].id, devices);
   else status("no devices configured", true);
 }
 
@@ -110,17 +116,50 @@ async function newSession() {
   const body = { device_id: state.device, checkerboard: typed ? null : {
     cols: +$("cb-cols").value, rows: +$("cb-rows").value, square_m: +$("cb-square").value } };
   const s = await api("POST", "/v1/calibration-sessions", body);
-  state.session = s.id;
-  $("session-id").textContent = s.id;
-  $("shot").disabled = false;
+  showSession(s);
   $("feedback").textContent = s.coverage.advice;
   $("feedback").className = "panel";
+}
+
+function showSession(s) {
+  state.session = s.id;
+  state.sessionDevice = s.device_id;
+  localStorage.setItem(STORE.session, s.id);
+  $("session-id").textContent = s.id + " on " + s.device_id;
+  $("shot").disabled = false;
+  $("cb-none").checked = !s.checkerboard;
+  $("plane-row").hidden = !!s.checkerboard;
+  if (s.checkerboard) {
+    $("cb-cols").value = s.checkerboard.cols;
+    $("cb-rows").value = s.checkerboard.rows;
+    $("cb-square").value = s.checkerboard.square_m;
+  }
   renderShots(s.shots);
+}
+
+async function openSession(id) {
+  const s = await api("GET", "/v1/calibration-sessions/" + id);
+  if (s.device_id !== state.device) selectDevice(s.device_id, await api("GET", "/v1/devices"));
+  showSession(s);
+  $("feedback").textContent = "reopened " + s.id + " (" + s.shots.length + " shot(s)) · " +
+                              s.coverage.advice;
+  $("feedback").className = "panel";
+}
+
+async function reopenLatest() {
+  const r = await api("GET", "/v1/calibration-sessions?limit=1&device_id=" +
+                             encodeURIComponent(state.device));
+  if (!r.items.length) { status("no session on " + state.device + " yet", true); return; }
+  await openSession(r.items[0].id);
 }
 
 async function takeShot() {
   $("shot").disabled = true;
-  status("capturing…");
+  const t0 = Date.now();
+  const tick = () => status("capturing (board with the emitter off, then the dots)… " +
+                            Math.round((Date.now() - t0) / 1000) + " s");
+  tick();
+  const timer = setInterval(tick, 1000);
   try {
     let body;
     if ($("cb-none").checked) {
@@ -141,8 +180,10 @@ async function takeShot() {
     $("feedback").className = "panel " + (r.accepted ? "ok" : "bad");
     const sess = await api("GET", "/v1/calibration-sessions/" + state.session);
     renderShots(sess.shots);
-    status("shot " + (r.accepted ? "kept" : "not kept"));
+    status("shot " + (r.accepted ? "kept" : "not kept") + " in " +
+           ((Date.now() - t0) / 1000).toFixed(1) + " s");
   } finally {
+    clearInterval(timer);
     $("shot").disabled = false;
   }
 }
@@ -150,33 +191,61 @@ async function takeShot() {
 async function solve() {
   const job = await api("POST", "/v1/calibration-sessions/" + state.session + "/solve", {});
   state.job = job.id;
+  localStorage.setItem(STORE.job, job.id);
   $("job").hidden = false;
   $("activate").hidden = true;
+  $("quality").hidden = true;
   pollJob();
+}
+
+function fmt(v, digits) { return typeof v === "number" ? v.toFixed(digits) : "–"; }
+
+function renderQuality(q) {
+  // the figures to judge a calibration by, before it is activated
+  const lines = [
+    "images used: " + q.images_used + " · converged: " + (q.converged ? "yes" : "NO"),
+    "baseline " + fmt(q.baseline_m * 1000, 1) + " mm · mean cost " + fmt(q.cost_mean, 4),
+  ];
+  if (q.fd_refined_mean_fd_mm !== undefined)
+    lines.push("flatness (refined planes) " + fmt(q.fd_refined_mean_fd_mm, 2) + " mm, least " +
+               "squares " + fmt(q.fd_least_squares_mean_fd_mm, 2) + " mm");
+  if (typeof q.pattern_coverage === "number")
+    lines.push("pattern coverage " + fmt(q.pattern_coverage * 100, 0) + " %");
+  $("quality").textContent = lines.join("\n");
+  $("quality").className = "quality panel " + (q.converged ? "ok" : "bad");
+  $("quality").hidden = false;
 }
 
 async function pollJob() {
   if (!state.job) return;
   const j = await api("GET", "/v1/jobs/" + state.job);
+  $("job").hidden = false;
   $("job-progress").value = j.progress;
   $("job-stage").textContent = j.state + " · " + j.stage + (j.error ? " · " + j.error : "");
   if (j.state === "done") {
     state.calibration = j.result.calibration_id;
+    const s = await api("GET", "/v1/calibration-sessions/" + j.result.session_id);
+    state.calibrationDevice = s.device_id;
+    renderQuality(j.result.quality || {});
     $("activate").hidden = false;
+    $("activate").textContent = "Activate calibration on " + state.calibrationDevice;
     $("job-stage").textContent += " · calibration " + state.calibration;
     state.job = null;
+    localStorage.removeItem(STORE.job);
   } else if (j.state === "failed" || j.state === "cancelled") {
     state.job = null;
+    localStorage.removeItem(STORE.job);
   } else {
-    setTimeout(pollJob, 500);
+    setTimeout(guard(pollJob), 500);
   }
 }
 
 async function activate() {
-  await api("PUT", "/v1/devices/" + state.device + "/calibration",
-            { calibration_id: state.calibration });
-  status("calibration " + state.calibration + " active on " + state.device);
-  loadDevices();
+  // the session's device, not whichever the selector shows now
+  const dev = state.calibrationDevice;
+  await api("PUT", "/v1/devices/" + dev + "/calibration", { calibration_id: state.calibration });
+  await loadDevices();
+  status("calibration " + state.calibration + " active on " + dev);
 }
 
 // -- station -----------------------------------------------------------------------------
@@ -184,8 +253,8 @@ async function tare() {
   const st = $("station-id").value.trim();
   const r = await api("POST", "/v1/stations/" + encodeURIComponent(st) + "/tare",
                       { device_id: state.device });
-  $("measure-result").textContent = "floor at " + r.distance_m.toFixed(3) + " m, tilt " +
-                                    r.tilt_deg.toFixed(1) + "°";
+  $("tare-result").textContent = "tared " + new Date(r.tared_at).toLocaleTimeString() +
+    ": floor at " + r.distance_m.toFixed(3) + " m, tilt " + r.tilt_deg.toFixed(1) + "°";
 }
 
 async function measureNow() {
@@ -204,6 +273,19 @@ async function measureNow() {
   }
 }
 
+function warnings(m) {
+  const w = [];
+  if (m.floor_check && m.floor_check.moved) w.push("floor moved " +
+    m.floor_check.distance_m.toFixed(3) + " m / " + m.floor_check.angle_deg.toFixed(1) + "°");
+  if (!m.floor_check) w.push("station not tared");
+  return w;
+}
+
+async function showFull(url) {
+  $("viewer-img").src = url;
+  $("viewer").showModal();
+}
+
 async function loadMeasurements() {
   const st = $("station-id").value.trim();
   const r = await api("GET", "/v1/measurements?limit=10&station_id=" + encodeURIComponent(st));
@@ -217,14 +299,31 @@ async function loadMeasurements() {
     when.textContent = new Date(m.created_at).toLocaleTimeString();
     const size = document.createElement("td");
     size.textContent = m.size_m.map((v) => (v * 100).toFixed(1)).join(" × ");
+    const src = document.createElement("td");
+    src.textContent = (m.device_id || "recording") + " · " + (m.calibration_id || "?");
+    const warn = document.createElement("td");
+    warn.className = "warn";
+    warn.textContent = warnings(m).join("; ");
     const ov = document.createElement("td");
     const img = document.createElement("img");
     img.alt = "overlay of " + m.id;
+    img.title = "click: full size";
     blobUrl(m.overlay_url).then((u) => { img.src = u; }).catch(() => {});
+    img.onclick = () => showFull(img.src);
     ov.appendChild(img);
-    tr.append(when, size, ov);
+    tr.append(when, size, src, warn, ov);
     tbody.appendChild(tr);
   }
+}
+
+async function whoAmI(keysRequired) {
+  $("apikey").placeholder = keysRequired ? "required by this server"
+                                         : "optional here (loopback, keys not required)";
+  state.me = await api("GET", "/v1/me");
+  // a station key measures and tares; it cannot calibrate or switch the emitter
+  const station = state.me.scope === "station";
+  $("calibration").hidden = station;
+  $("emitter").disabled = station;
 }
 
 // -- wiring ------------------------------------------------------------------------------
@@ -233,25 +332,36 @@ function guard(fn) {
 }
 
 window.addEventListener("DOMContentLoaded", () => {
-  $("apikey").value = localStorage.getItem("slcapture.key") || "";
-  $("apikey").onchange = () => { localStorage.setItem("slcapture.key", $("apikey").value.trim());
-                                 guard(loadDevices)(); };
+  $("apikey").value = localStorage.getItem(STORE.key) || "";
+  $("apikey").onchange = () => { localStorage.setItem(STORE.key, $("apikey").value.trim());
+                                 guard(start)(); };
   $("device").onchange = guard(async () => selectDevice($("device").value,
                                                         await api("GET", "/v1/devices")));
   $("emitter").onclick = guard(toggleEmitter);
   $("cb-none").onchange = () => { $("plane-row").hidden = !$("cb-none").checked; };
   $("new-session").onclick = guard(newSession);
+  $("reopen").onclick = guard(reopenLatest);
   $("shot").onclick = guard(takeShot);
   $("solve").onclick = guard(solve);
   $("activate").onclick = guard(activate);
   $("tare").onclick = guard(tare);
   $("measure").onclick = guard(measureNow);
   $("station-id").onchange = guard(loadMeasurements);
-  guard(async () => {
-    const h = await api("GET", "/v1/health");
-    status("slcapture " + h.version);
-    await loadDevices();
-    await loadMeasurements();
-  })();
+  guard(start)();
   state.preview = setInterval(refreshPreview, 1000);
 });
+
+async function start() {
+  const h = await api("GET", "/v1/health");
+  status("slcapture " + h.version);
+  await whoAmI(h.keys_required);
+  await loadDevices();
+  // a reload keeps the calibration session (and a solve still running)
+  const sid = localStorage.getItem(STORE.session);
+  if (sid && !state.session && state.me.scope !== "station") {
+    try { await openSession(sid); } catch (e) { localStorage.removeItem(STORE.session); }
+  }
+  const job = localStorage.getItem(STORE.job);
+  if (job && !state.job) { state.job = job; pollJob().catch(() => localStorage.removeItem(STORE.job)); }
+  await loadMeasurements();
+}
