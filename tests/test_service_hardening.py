@@ -592,3 +592,67 @@ def test_health_says_whether_keys_are_needed_and_me_names_the_key(tmp_path):
         assert _code(c.get("/v1/me"), 401) == "unauthorized"
         assert c.get("/v1/me", headers={"X-API-Key": key}).json() == {
             "key_id": row.id, "scope": "station", "station_id": "st1"}
+
+
+# -- 10. the small things -------------------------------------------------------------------
+
+
+def test_malformed_ids_say_what_their_ids_look_like(tmp_path):
+    with _app_client(tmp_path) as c:
+        for url, example in (("/v1/jobs/not-an-id", "job_0123456789abcdef"),
+                             ("/v1/recordings/x", "rec_0123456789abcdef"),
+                             ("/v1/calibrations/x", "cal_0123456789abcdef"),
+                             ("/v1/calibration-sessions/x", "ses_0123456789abcdef"),
+                             ("/v1/measurements/x", "meas_0123456789abcdef"),
+                             ("/v1/refinements/x", "ref_0123456789abcdef")):
+            r = c.get(url)
+            assert _code(r, 404) == "not_found"
+            assert f"look like '{example}'" in r.json()["error"]["message"], r.text
+
+
+def test_too_large_says_megabytes(tmp_path):
+    with _app_client(tmp_path, max_upload_bytes=2 * 1024 * 1024) as c:
+        r = c.post("/v1/recordings", content=b"x" * (4 * 1024 * 1024),
+                   headers={"Content-Type": "application/octet-stream"})
+        assert _code(r, 413) == "too_large"
+        assert "upload limit of 2 MB" in r.json()["error"]["message"], r.text
+    from slcapture.service.files import megabytes
+
+    assert (megabytes(200 * 1024 * 1024), megabytes(1536 * 1024)) == ("200 MB", "1.5 MB")
+
+
+def test_answers_round_floats():
+    import json
+
+    from slcapture.service.tidy import TidyJSONResponse, tidy
+
+    assert 0.4 * 3 == 1.2000000000000002  # what sums of bin widths give
+    body = json.loads(TidyJSONResponse({"a": [0.4 * 3, 0.1 + 0.21], "b": {"c": 1e-13 / 3},
+                                        "n": 3, "s": "x", "t": (0.1 + 0.2,)}).body)
+    assert body == {"a": [1.2, 0.31], "b": {"c": 3.33333333333e-14}, "n": 3, "s": "x",
+                    "t": [0.3]}
+    assert tidy(float("inf")) == float("inf") and tidy(True) is True
+
+
+def test_session_coverage_bins_are_round(tmp_path):
+    with _app_client(tmp_path) as c:
+        s = c.post("/v1/calibration-sessions", json={"device_id": "dev0"})
+        assert s.status_code == 201
+        assert "0000000" not in s.text and "9999999" not in s.text, s.text
+
+
+def test_no_box_advice_is_what_the_api_can_take():
+    import numpy as np
+    from test_service import small_calibration
+    from test_service_helpers import SMALL_CAMERA
+
+    from drivers.base import Frame
+    from slcapture.service.compute import measure_box
+
+    flat = Frame(ir=np.full((48, 64), 500, np.uint16), depth=np.full((48, 64), 1000, np.uint16),
+                 depth_unit_m=0.001, device_timestamp_s=0.0, host_monotonic_ns=0, sequence=0,
+                 emitter=True, camera=SMALL_CAMERA)
+    out = measure_box(flat, small_calibration(), None)
+    status, code, message = out["error"]
+    assert (status, code) == (422, "no_box_found")
+    assert "seed" not in message and "give a roi around it" in message, message

@@ -33,6 +33,7 @@ from slcapture.service.jobs import JobQueue
 from slcapture.service.limits import BodyLimit
 from slcapture.service.lock import acquire as acquire_lock
 from slcapture.service.settings import Settings
+from slcapture.service.tidy import TidyJSONResponse
 
 __all__ = ["Services", "StartupError", "check_startup", "create_app"]
 
@@ -134,12 +135,14 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         description="Structured-light capture, calibration sessions, primitive refinement and "
                     "box dimensioning (API v1).",
         lifespan=lifespan,
+        default_response_class=TidyJSONResponse,  # floats to 12 significant digits
         docs_url=None,  # /docs and /redoc come from routes/web.py, with local assets
         redoc_url=None,
     )
     install_error_handlers(app)
     # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
-    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024)
+    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024,
+                       upload_limit_bytes=settings.max_upload_bytes)
     # outermost: a request for a name this server is not (DNS rebinding) goes no further
     app.add_middleware(TrustedHosts, listen_host=settings.host,
                        allowed=list(settings.allowed_hosts))

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing
+import re
 import threading
 from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
@@ -81,8 +82,10 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         try:
             det = detect_box(frame.depth_m(), frame.camera, roi=roi)
         except DetectionError as exc:
+            # the API takes no seed pixel (the CLI does): drop core's advice to give one
+            why = re.sub(r"\s*\(give a seed pixel[^)]*\)", "", str(exc))
             return {"error": (422, "no_box_found",
-                              f"no box found on the floor: {exc}. Put one box fully in view on "
+                              f"no box found on the floor: {why}. Put one box fully in view on "
                               "the floor, or give a roi around it")}
         if key is not None:
             _remember(_DETECTIONS, key, det, 256)

@@ -18,17 +18,41 @@ from typing import BinaryIO
 
 from slcapture.service.errors import ApiError
 
-__all__ = ["ID_RE", "DataDir", "check_id", "find_member_dir", "safe_extract_zip", "spool_upload"]
+__all__ = [
+    "ID_PREFIXES",
+    "ID_RE",
+    "DataDir",
+    "check_id",
+    "find_member_dir",
+    "megabytes",
+    "safe_extract_zip",
+    "spool_upload",
+]
 
 ID_RE = re.compile(r"^[a-z]{2,8}_[0-9a-f]{16}$")
 
 
+#: what each kind of id starts with (for the 404 of a malformed one)
+ID_PREFIXES = {"recording": "rec", "calibration": "cal", "calibration session": "ses",
+               "shot": "shot", "job": "job", "refinement": "ref", "measurement": "meas",
+               "overlay": "meas"}
+
+
 def check_id(value: str, what: str) -> str:
-    """``value`` if it is a server-made id; else a 404 naming ``what``."""
+    """``value`` if it is a server-made id; else a 404 naming ``what`` and its id's form."""
     if not ID_RE.match(value):
+        example = f"{ID_PREFIXES.get(what, 'rec')}_0123456789abcdef"
+        also = " or 'ref_…'" if what == "overlay" else ""
         raise ApiError(404, "not_found",
-                       f"no {what} {value!r} (ids look like 'rec_0123456789abcdef')")
+                       f"no {what} {value!r} ({what} ids look like '{example}'{also})")
     return value
+
+
+def megabytes(n_bytes: int) -> str:
+    """A byte count as people read it: ``200 MB`` (MiB, as the README's limits), exact when
+    whole, else with one decimal."""
+    mb = n_bytes / (1024 * 1024)
+    return f"{mb:.0f} MB" if mb == int(mb) else f"{mb:.1f} MB"
 
 
 class DataDir:
@@ -66,7 +90,7 @@ def spool_upload(src: BinaryIO, dest: Path, max_bytes: int, chunk: int = 1 << 20
             total += len(block)
             if total > max_bytes:
                 raise ApiError(413, "too_large",
-                               f"the upload exceeds the limit of {max_bytes} bytes")
+                               f"the upload exceeds the limit of {megabytes(max_bytes)}")
             out.write(block)
     return total
 
@@ -100,7 +124,7 @@ def safe_extract_zip(zip_path: Path, dest: Path, *, max_uncompressed: int,
             total += m.file_size
             if total > max_uncompressed:
                 raise ApiError(422, "bad_upload",
-                               f"the zip unpacks to more than {max_uncompressed} bytes")
+                               f"the zip unpacks to more than {megabytes(max_uncompressed)}")
         try:
             for m in members:
                 target = dest.joinpath(*PurePosixPath(m.filename.replace("\\", "/")).parts)

@@ -20,14 +20,19 @@ class _TooLarge(Exception):
 class BodyLimit:
     """ASGI middleware: bodies above ``max_bytes`` get the service's 413 error."""
 
-    def __init__(self, app, max_bytes: int) -> None:
+    def __init__(self, app, max_bytes: int, upload_limit_bytes: int | None = None) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        #: the limit people are told (the upload's; the body may be a little larger: multipart)
+        self.upload_limit_bytes = upload_limit_bytes or max_bytes
 
     def _message(self) -> bytes:
+        from slcapture.service.files import megabytes
+
         return json.dumps({"error": {
             "status": 413, "code": "too_large",
-            "message": f"the request body exceeds the limit of {self.max_bytes} bytes",
+            "message": "the request body exceeds the upload limit of "
+                       f"{megabytes(self.upload_limit_bytes)} (SLCAPTURE_MAX_UPLOAD_BYTES)",
             "details": None}}).encode()
 
     async def _reject(self, send) -> None:

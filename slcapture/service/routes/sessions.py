@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
-from fastapi.responses import JSONResponse
 from pydantic import Field
 
 from slcapture.service import sessions
@@ -15,6 +14,7 @@ from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import StrictBody
 from slcapture.service.routes.jobs import job_json
 from slcapture.service.schemas import Page, SessionInfo
+from slcapture.service.tidy import TidyJSONResponse
 
 router = APIRouter(tags=["calibration sessions"], responses=ERROR_RESPONSES)
 
@@ -83,7 +83,7 @@ def take_shot(sid: str, services: ServicesDep, devices: DevicesDep, _: OperatorK
     row = sessions.session_json(services, sid)
     plane = None if body is None else body.reference_plane
     accepted, answer = sessions.take_shot(services, devices.get(row["device_id"]), sid, plane)
-    return JSONResponse(answer, status_code=201 if accepted else 200)
+    return TidyJSONResponse(answer, status_code=201 if accepted else 200)
 
 
 @router.get("/v1/calibration-sessions/{sid}/shots")
