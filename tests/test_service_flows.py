@@ -19,6 +19,7 @@ from drivers.replay import ReplayCamera
 from drivers.storage import load_calibration, load_recording
 from slcapture.service import Settings, create_app
 from slcapture.service.devices import DeviceManager
+from slcapture.service.tidy import tidy
 
 BOX_TRUTH_SIZE_M = np.array([0.324, 0.264, 0.1])  # fixtures/scenes/box_on_floor.json
 FLOOR_ROI = (0, 400, 640, 80)  # the bottom rows of box_on_floor: floor only
@@ -139,8 +140,8 @@ def test_refinement_matches_core(tmp_path, box_data):
         direct = refine(frame.ir, load_calibration(box_data["cal"]), initial,
                         mask=mask > 0).to_json()
         for key in ("primitive", "initial", "refined", "cost", "iterations", "stop_reason",
-                    "method", "n_pixels"):
-            assert out[key] == direct[key], key
+                    "method", "n_pixels"):  # answers round floats to 12 significant digits
+            assert out[key] == tidy(direct[key]), key
         assert out["cost"]["final"] <= out["cost"]["initial"]
         floor = Plane(**out["refined"])
         assert abs(floor.distance_m - 0.85) < 0.02  # the scene's floor
@@ -293,8 +294,8 @@ def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
             "mask_png_base64": base64.b64encode(png.tobytes()).decode()}).json()
     assert set(api) - set(cli) == {"id", "overlay_url"}
     for key in cli:
-        if key != "elapsed_s":
-            assert api[key] == cli[key], key
+        if key != "elapsed_s":  # the API rounds floats to 12 significant digits
+            assert api[key] == tidy(cli[key]), key
 
 
 
@@ -373,7 +374,7 @@ def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys):
     np.testing.assert_allclose(m["size_m"], cli_box.size_m, atol=1e-9)
     np.testing.assert_allclose(m["center_m"], cli_box.center_m, atol=1e-9)
     assert m["refined"]["iterations"] == cli["iterations"]
-    assert m["refined"]["cost"] == cli["cost"]
+    assert m["refined"]["cost"] == tidy(cli["cost"])
 
 
 def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data):

@@ -486,6 +486,16 @@ def test_openapi_describes_the_answers(tmp_path):
     props = spec["components"]["schemas"]["Measurement"]["properties"]
     assert {"size_m", "center_m", "rotation", "floor", "overlay_url"} <= set(props)
     assert ok_schema("/v1/measurements/{measurement_id}", "get") == measurement
+    # every JSON answer has a schema (no bare "object, any properties")
+    untyped = []
+    for path, methods in spec["paths"].items():
+        for method, op in methods.items():
+            for code, resp in op["responses"].items():
+                schema = resp.get("content", {}).get("application/json", {}).get("schema")
+                if code.startswith("2") and schema is not None and not (
+                        "$ref" in schema or schema.get("type") == "array"):
+                    untyped.append(f"{method.upper()} {path} {code}: {schema}")
+    assert not untyped, "\n".join(untyped)
 
 
 # -- 7. station-scoped keys ------------------------------------------------------------------

@@ -1,5 +1,6 @@
 """Schemathesis over /openapi.json: generated requests to every operation, no server error,
-and every error answer carries a code of the documented list (``ERROR_CODES``).
+every answer matches its documented response schema, and every error answer carries a code
+of the documented list (``ERROR_CODES``).
 
 Bounded: a few examples per operation (``SLCAPTURE_SCHEMA_EXAMPLES``, default 8) so that the
 run stays within seconds; a fake camera stands in for the device.
@@ -20,6 +21,7 @@ from slcapture.service.errors import ERROR_CODES
 
 schemathesis = pytest.importorskip("schemathesis")
 from schemathesis.checks import not_a_server_error  # noqa: E402
+from schemathesis.specs.openapi.checks import response_schema_conformance  # noqa: E402
 
 EXAMPLES = int(os.environ.get("SLCAPTURE_SCHEMA_EXAMPLES", "8"))
 
@@ -52,7 +54,9 @@ def test_no_server_errors(api):
             if case.path.endswith("preview.mjpg"):
                 case.query = {**(case.query or {}), "frames": 1}  # a stream must end
             response = case.call()
-            case.validate_response(response, checks=[not_a_server_error])
+            # answers match their documented schemas (errors too: ErrorBody)
+            case.validate_response(response, checks=[not_a_server_error,
+                                                     response_schema_conformance])
             if response.status_code >= 400:  # every error answer carries a documented code
                 code = response.json()["error"]["code"]
                 assert code in ERROR_CODES, f"undocumented code {code!r}: {response.text}"

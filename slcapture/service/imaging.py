@@ -4,8 +4,17 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+from fastapi.responses import Response, StreamingResponse
 
-__all__ = ["encode_png8", "encode_png16", "encode_preview_jpeg", "to_display8"]
+__all__ = [
+    "JPEGResponse",
+    "MJPEGResponse",
+    "PNGResponse",
+    "encode_png8",
+    "encode_png16",
+    "encode_preview_jpeg",
+    "to_display8",
+]
 
 
 def encode_png16(image: np.ndarray) -> bytes:
@@ -43,3 +52,17 @@ def encode_png8(image: np.ndarray) -> bytes:
     if not ok:
         raise ValueError("PNG encoding failed")
     return buf.tobytes()
+
+
+class PNGResponse(Response):
+    """A PNG answer (so that OpenAPI documents ``image/png``, not JSON)."""
+
+    media_type = "image/png"
+
+
+class JPEGResponse(Response):
+    media_type = "image/jpeg"
+
+
+class MJPEGResponse(StreamingResponse):
+    media_type = "multipart/x-mixed-replace; boundary=frame"

@@ -100,3 +100,121 @@ class Measurement(BaseModel):
     device_id: str | None = Field(None, description="the camera, when one captured the frame")
     calibration_id: str | None = Field(None, description="the calibration it was measured with")
     created_at: datetime | None = None
+
+
+class DeviceCamera(BaseModel):
+    width: int
+    height: int
+
+
+class Device(BaseModel):
+    id: str
+    uri: str
+    available: bool
+    error: str | None = Field(description="why the device is unavailable")
+    info: dict | None = Field(None, description="vendor, model, serial, backend, uri …")
+    emitter: bool | None = None
+    camera: DeviceCamera | None = None
+    grabber: dict | None = Field(None, description="the grabber thread's state and counters")
+    calibration_id: str | None = Field(description="the active calibration")
+
+
+class EmitterState(BaseModel):
+    id: str
+    emitter: bool
+
+
+class ActiveCalibration(BaseModel):
+    id: str
+    calibration_id: str
+
+
+class RecordingCreated(BaseModel):
+    id: str
+    frames: int
+
+
+class RecordingDetail(RecordingInfo):
+    recording: dict = Field(description="recording.json as stored")
+
+
+class CalibrationCreated(BaseModel):
+    id: str
+    quality: dict
+
+
+class CalibrationDetail(BaseModel):
+    """calibration.json as stored (unknown keys kept) with the service's fields beside it."""
+
+    model_config = ConfigDict(extra="allow")
+    format: str
+    camera: dict
+    projector: dict
+    camera_to_projector: dict
+    pattern: str
+    quality: dict
+    id: str
+    source: Literal["upload", "session", "simulator"]
+    session_id: str | None
+    created_at: datetime
+
+
+class Coverage(BaseModel):
+    bins: list[dict] = Field(description="[{from_m, to_m, shots}]")
+    shots: int
+    tilted: int
+    outside_range: int
+    ready: bool
+    advice: str
+
+
+class Shot(BaseModel):
+    id: str
+    session_id: str
+    emitter: bool
+    reference_plane: dict | None
+    feedback: dict = Field(description="board_found, distance_m, tilt_deg, warnings, …")
+    created_at: datetime
+
+
+class Session(BaseModel):
+    id: str
+    device_id: str
+    checkerboard: dict | None
+    created_at: datetime
+    shots: list[Shot]
+    coverage: Coverage
+
+
+class ShotAnswer(BaseModel):
+    accepted: bool
+    shot: Shot | None = Field(description="the shot kept (null: not kept)")
+    feedback: dict = Field(description="board_found, distance_m, tilt_deg, "
+                                       "depth_disagreement_m, warnings, coverage, next")
+
+
+class Refinement(BaseModel):
+    """``slcapture refine --json``'s object, plus ``id`` and ``overlay_url``."""
+
+    id: str
+    overlay_url: str
+    primitive: Literal["plane", "sphere", "cuboid"]
+    initial: dict = Field(description="primitive JSON")
+    refined: dict = Field(description="primitive JSON")
+    cost: dict = Field(description="{initial, final}")
+    iterations: int
+    elapsed_s: float
+    method: str
+    stop_reason: str
+    n_pixels: int
+    projector_f: float | None = Field(None, description="with refine_projector_f")
+
+
+class Tare(BaseModel):
+    station_id: str
+    floor: PlaneJson
+    support_px: int
+    rms_m: float
+    distance_m: float = Field(description="where the optical axis meets the floor")
+    tilt_deg: float
+    tared_at: datetime

@@ -10,12 +10,17 @@ from slcapture.service import workflows
 from slcapture.service.deps import OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
-from slcapture.service.schemas import CalibrationInfo, Page
+from slcapture.service.schemas import (
+    CalibrationCreated,
+    CalibrationDetail,
+    CalibrationInfo,
+    Page,
+)
 
 router = APIRouter(tags=["calibrations"], responses=ERROR_RESPONSES)
 
 
-@router.post("/v1/calibrations", status_code=201)
+@router.post("/v1/calibrations", status_code=201, response_model=CalibrationCreated)
 def upload_calibration(
     services: ServicesDep, _: OperatorKey,
     file: Annotated[UploadFile, File(description="a .zip of calibration.json and its pattern")],
@@ -35,7 +40,7 @@ def list_calibrations(
     return workflows.list_calibrations(services, source, limit, cursor)
 
 
-@router.get("/v1/calibrations/{calibration_id}")
+@router.get("/v1/calibrations/{calibration_id}", response_model=CalibrationDetail)
 def get_calibration(calibration_id: str, services: ServicesDep, _: StationKey) -> dict:
     """The calibration JSON (as in calibration.json, with its quality block) plus ``id``,
     ``source`` (upload, session, simulator), ``session_id`` and ``created_at``."""

@@ -13,8 +13,15 @@ from drivers.base import CaptureError
 from slcapture.service import workflows
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
-from slcapture.service.imaging import encode_png16, encode_preview_jpeg
+from slcapture.service.imaging import (
+    JPEGResponse,
+    MJPEGResponse,
+    PNGResponse,
+    encode_png16,
+    encode_preview_jpeg,
+)
 from slcapture.service.models import StrictBody
+from slcapture.service.schemas import ActiveCalibration, Device, EmitterState, RecordingCreated
 
 router = APIRouter(tags=["devices"], responses=ERROR_RESPONSES)
 
@@ -31,7 +38,7 @@ class CaptureBody(StrictBody):
     frames: int = Field(1, ge=1, description="how many frames to record (bounded by the server)")
 
 
-@router.get("/v1/devices")
+@router.get("/v1/devices", response_model=list[Device])
 def list_devices(services: ServicesDep, devices: DevicesDep, _: StationKey) -> list[dict]:
     """The configured devices, each with availability, emitter state, grabber state and the
     active calibration."""
@@ -41,7 +48,7 @@ def list_devices(services: ServicesDep, devices: DevicesDep, _: StationKey) -> l
     return out
 
 
-@router.get("/v1/devices/{device_id}/frame",
+@router.get("/v1/devices/{device_id}/frame", response_class=PNGResponse,
             responses={200: {"content": {"image/png": {}}, "description": "16-bit PNG"}})
 def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                  stream: Literal["ir", "depth"] = "ir") -> Response:
@@ -57,7 +64,7 @@ def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                              "X-Emitter": "on" if frame.emitter else "off"})
 
 
-@router.get("/v1/devices/{device_id}/preview.jpg",
+@router.get("/v1/devices/{device_id}/preview.jpg", response_class=JPEGResponse,
             responses={200: {"content": {"image/jpeg": {}}}})
 def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey) -> Response:
     """The latest IR frame as a display-scaled 8-bit JPEG (what the web page polls)."""
@@ -68,7 +75,7 @@ def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey) -> Resp
                     headers={"Cache-Control": "no-store"})
 
 
-@router.get("/v1/devices/{device_id}/preview.mjpg",
+@router.get("/v1/devices/{device_id}/preview.mjpg", response_class=MJPEGResponse,
             responses={200: {"content": {"multipart/x-mixed-replace": {}}}})
 def preview(device_id: str, devices: DevicesDep, _: StationKey,
             frames: int | None = Query(None, ge=1, le=100000,
@@ -101,7 +108,7 @@ def preview(device_id: str, devices: DevicesDep, _: StationKey,
     return StreamingResponse(parts(), media_type="multipart/x-mixed-replace; boundary=frame")
 
 
-@router.put("/v1/devices/{device_id}/emitter")
+@router.put("/v1/devices/{device_id}/emitter", response_model=EmitterState)
 def set_emitter(device_id: str, body: EmitterBody, devices: DevicesDep,
                 _: OperatorKey) -> dict:
     """Switch the device's projector on or off."""
@@ -112,7 +119,7 @@ def set_emitter(device_id: str, body: EmitterBody, devices: DevicesDep,
     return {"id": device_id, "emitter": camera.emitter}
 
 
-@router.put("/v1/devices/{device_id}/calibration")
+@router.put("/v1/devices/{device_id}/calibration", response_model=ActiveCalibration)
 def activate_calibration(device_id: str, body: ActivateBody, services: ServicesDep,
                          devices: DevicesDep, _: OperatorKey) -> dict:
     """Make a stored calibration the device's active one (used when a request names none)."""
@@ -121,7 +128,8 @@ def activate_calibration(device_id: str, body: ActivateBody, services: ServicesD
     return {"id": device_id, "calibration_id": body.calibration_id}
 
 
-@router.post("/v1/devices/{device_id}/recordings", status_code=201)
+@router.post("/v1/devices/{device_id}/recordings", status_code=201,
+             response_model=RecordingCreated)
 def capture_recording(device_id: str, body: CaptureBody, services: ServicesDep,
                       devices: DevicesDep, _: OperatorKey) -> dict:
     """Capture ``frames`` new frames from the device into a new recording."""

@@ -13,9 +13,10 @@ from pydantic import Field, model_validator
 from slcapture.service import measure, stations, workflows
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
+from slcapture.service.imaging import PNGResponse
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import Roi, StrictBody
-from slcapture.service.schemas import Measurement, Page, Station
+from slcapture.service.schemas import Measurement, Page, Station, Tare
 
 router = APIRouter(tags=["dimensioning"], responses=ERROR_RESPONSES)
 
@@ -143,7 +144,7 @@ def put_station(station_id: str, body: StationBody, services: ServicesDep, devic
     return out
 
 
-@router.post("/v1/stations/{station_id}/tare")
+@router.post("/v1/stations/{station_id}/tare", response_model=Tare)
 def tare(station_id: str, services: ServicesDep, devices: DevicesDep, who: StationKey,
          body: TareBody | None = None) -> dict:
     """Store the empty floor's plane for the station (from a recorded frame or a capture;
@@ -174,7 +175,7 @@ def get_measurement(measurement_id: str, services: ServicesDep, who: StationKey)
     return measure.get_measurement(services, measurement_id, who.station_id)
 
 
-@router.get("/v1/overlays/{overlay_id}.png",
+@router.get("/v1/overlays/{overlay_id}.png", response_class=PNGResponse,
             responses={200: {"content": {"image/png": {}}}})
 def overlay(overlay_id: str, services: ServicesDep, _: StationKey) -> FileResponse:
     """The overlay image of a measurement or refinement (IR with the outlines drawn)."""

@@ -10,12 +10,12 @@ from slcapture.service import workflows
 from slcapture.service.deps import OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
-from slcapture.service.schemas import Page, RecordingInfo
+from slcapture.service.schemas import Page, RecordingCreated, RecordingDetail, RecordingInfo
 
 router = APIRouter(tags=["recordings"], responses=ERROR_RESPONSES)
 
 
-@router.post("/v1/recordings", status_code=201)
+@router.post("/v1/recordings", status_code=201, response_model=RecordingCreated)
 def upload_recording(
     services: ServicesDep, _: OperatorKey,
     file: Annotated[UploadFile, File(description="a .zip of a recording directory")],
@@ -36,7 +36,7 @@ def list_recordings(
     return workflows.list_recordings(services, source, device_id, limit, cursor)
 
 
-@router.get("/v1/recordings/{recording_id}")
+@router.get("/v1/recordings/{recording_id}", response_model=RecordingDetail)
 def get_recording(recording_id: str, services: ServicesDep, _: StationKey) -> dict:
     """The recording's metadata: device, camera, depth unit and frame entries."""
     return workflows.recording_json(services, recording_id)

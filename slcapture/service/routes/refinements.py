@@ -13,6 +13,7 @@ from slcapture.service.deps import ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.files import check_id
 from slcapture.service.models import Roi, StrictBody
+from slcapture.service.schemas import Refinement
 
 router = APIRouter(tags=["refinements"], responses=ERROR_RESPONSES)
 
@@ -31,7 +32,7 @@ class RefineBody(StrictBody):
                            "since the calibration; fast, planes and boxes on their floor)")
 
 
-@router.post("/v1/refinements")
+@router.post("/v1/refinements", response_model=Refinement, response_model_exclude_none=True)
 def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) -> dict:
     """The same JSON as ``slcapture refine --json``, plus ``id`` and ``overlay_url``."""
     frame = services.caches.frame(body.recording_id, body.frame)
@@ -44,7 +45,8 @@ def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) ->
                               refine_projector_f=body.refine_projector_f)
 
 
-@router.get("/v1/refinements/{refinement_id}")
+@router.get("/v1/refinements/{refinement_id}", response_model=Refinement,
+            response_model_exclude_none=True)
 def get_refinement(refinement_id: str, services: ServicesDep, _: StationKey) -> dict:
     row = services.db.get(RefinementRow, check_id(refinement_id, "refinement"))
     if row is None:

@@ -12,8 +12,8 @@ from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep
 from slcapture.service.errors import ERROR_RESPONSES
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import StrictBody
-from slcapture.service.routes.jobs import job_json
-from slcapture.service.schemas import Page, SessionInfo
+from slcapture.service.routes.jobs import Job, job_json
+from slcapture.service.schemas import Page, Session, SessionInfo, Shot, ShotAnswer
 from slcapture.service.tidy import TidyJSONResponse
 
 router = APIRouter(tags=["calibration sessions"], responses=ERROR_RESPONSES)
@@ -47,7 +47,7 @@ class SolveBody(StrictBody):
     blur_levels_px: list[float] | None = Field(None, min_length=1, max_length=6)
 
 
-@router.post("/v1/calibration-sessions", status_code=201)
+@router.post("/v1/calibration-sessions", status_code=201, response_model=Session)
 def create_session(body: SessionCreate, services: ServicesDep, devices: DevicesDep,
                    _: OperatorKey) -> dict:
     """Start a session on a device, with the checkerboard it will show (or none)."""
@@ -68,14 +68,15 @@ def list_sessions(
     return sessions.list_sessions(services, device_id, limit, cursor)
 
 
-@router.get("/v1/calibration-sessions/{sid}")
+@router.get("/v1/calibration-sessions/{sid}", response_model=Session)
 def get_session(sid: str, services: ServicesDep, _: OperatorKey) -> dict:
     """The session with its shots and how they cover the working range."""
     return sessions.session_json(services, sid)
 
 
-@router.post("/v1/calibration-sessions/{sid}/shots", status_code=201,
-             responses={200: {"description": "not accepted (e.g. board not found): feedback only"}})
+@router.post("/v1/calibration-sessions/{sid}/shots", status_code=201, response_model=ShotAnswer,
+             responses={200: {"model": ShotAnswer,
+                              "description": "not accepted (e.g. board not found): feedback only"}})
 def take_shot(sid: str, services: ServicesDep, devices: DevicesDep, _: OperatorKey,
               body: ShotCreate | None = None):
     """Capture one pose and answer at once with feedback (board found, distance, tilt,
@@ -86,23 +87,23 @@ def take_shot(sid: str, services: ServicesDep, devices: DevicesDep, _: OperatorK
     return TidyJSONResponse(answer, status_code=201 if accepted else 200)
 
 
-@router.get("/v1/calibration-sessions/{sid}/shots")
+@router.get("/v1/calibration-sessions/{sid}/shots", response_model=list[Shot])
 def list_shots(sid: str, services: ServicesDep, _: OperatorKey) -> list[dict]:
     return sessions.list_shots(services, sid)
 
 
-@router.get("/v1/calibration-sessions/{sid}/shots/{shot_id}")
+@router.get("/v1/calibration-sessions/{sid}/shots/{shot_id}", response_model=Shot)
 def get_shot(sid: str, shot_id: str, services: ServicesDep, _: OperatorKey) -> dict:
     return sessions.get_shot(services, sid, shot_id)
 
 
-@router.delete("/v1/calibration-sessions/{sid}/shots/{shot_id}")
+@router.delete("/v1/calibration-sessions/{sid}/shots/{shot_id}", response_model=Session)
 def delete_shot(sid: str, shot_id: str, services: ServicesDep, _: OperatorKey) -> dict:
     """Drop a shot; answers with the session as it is now."""
     return sessions.delete_shot(services, sid, shot_id)
 
 
-@router.post("/v1/calibration-sessions/{sid}/solve", status_code=202)
+@router.post("/v1/calibration-sessions/{sid}/solve", status_code=202, response_model=Job)
 def solve(sid: str, services: ServicesDep, _: OperatorKey, body: SolveBody | None = None) -> dict:
     """Queue the calibration over the session's shots; poll GET /v1/jobs/{id}. The finished
     job's result names the new calibration (``calibration_id``)."""
