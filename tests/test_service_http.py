@@ -292,3 +292,21 @@ def test_page_overlay_opens_full_size(live, browser):
     dt.wait_for("document.getElementById('viewer-img').naturalWidth === 640")
     width = dt.js("document.getElementById('viewer-img').getBoundingClientRect().width")
     assert width >= 640, width  # full size, not the 160 px thumbnail
+
+
+def test_docs_render_offline_in_chromium(live, browser):
+    """Swagger UI and ReDoc render from the server alone: every request the page makes goes
+    to the server's own origin (the machine's network may be off)."""
+    dt = browser
+    dt.call("Network.enable")
+    dt.call("Page.enable")
+    dt.call("Page.navigate", url=live + "/docs")
+    title = dt.wait_for("(e => e && e.textContent)(document.querySelector('.swagger-ui .title'))")
+    assert title.startswith("slcapture"), title
+    dt.wait_for("document.querySelectorAll('.opblock').length > 30")
+    loaded = "performance.getEntriesByType('resource').map(e => new URL(e.name).origin)"
+    origins = dt.js(loaded)
+    dt.call("Page.navigate", url=live + "/redoc")
+    dt.wait_for("document.querySelectorAll('[data-section-id]').length > 10")
+    origins += dt.js(loaded)
+    assert origins and set(origins) == {live}, origins
