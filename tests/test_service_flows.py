@@ -4,6 +4,7 @@ simulator's ground truth and against direct calls of core (what the CLI runs).""
 from __future__ import annotations
 
 import base64
+import time
 
 import cv2
 import numpy as np
@@ -419,3 +420,33 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
         assert c.put("/v1/stations/st2", json={"device_id": "nope"}).status_code == 404
         assert c.get("/v1/stations/nope").status_code == 404
         assert c.put("/v1/stations/a%20b", json={}).status_code == 422
+
+
+def test_preview_draws_the_board_where_it_is_found(tmp_path, fixtures_dir):
+    from test_service_helpers import ShotCamera
+
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    bench = ShotCamera([rec.load_frame(i) for i in range(2)])
+    with _client(tmp_path, DeviceManager.from_cameras({"bench": bench}, rate_hz=20)) as c:
+        assert "X-Board-Found" not in c.get("/v1/devices/bench/preview.jpg").headers
+        assert c.put("/v1/devices/bench/emitter", json={"on": False}).status_code == 200
+        found = None
+        for _ in range(20):  # until a frame read after the switch (the board, no dots)
+            r = c.get("/v1/devices/bench/preview.jpg", params={"board": "8x6"})
+            assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+            found = r.headers["X-Board-Found"]
+            if found == "yes":
+                break
+            time.sleep(0.1)
+        assert found == "yes"
+        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (480, 640, 3) and np.ptp(img.astype(int), axis=2).max() > 100
+        with c.stream("GET", "/v1/devices/bench/preview.mjpg",
+                      params={"frames": 2, "fps": 30, "board": "8x6"}) as s:
+            body = b"".join(s.iter_bytes())
+        assert body.count(b"X-Board-Found: yes") == 2
+        wrong = c.get("/v1/devices/bench/preview.jpg", params={"board": "9x9"})
+        assert wrong.headers["X-Board-Found"] == "no"
+        for bad in ("1x6", "8", "axb"):
+            r = c.get("/v1/devices/bench/preview.jpg", params={"board": bad})
+            assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_request"

@@ -239,6 +239,11 @@ def test_page_activates_on_the_sessions_device_and_survives_a_reload(bench_serve
     dt.js("document.getElementById('new-session').click()")
     dt.wait_for("!document.getElementById('shot').disabled")
     sid = dt.js("document.getElementById('session-id').textContent").split()[0]
+    # the live preview is the MJPEG stream, with the session's board looked for in each frame
+    dt.wait_for("!document.getElementById('board-state').hidden")
+    assert dt.js("document.getElementById('board-state').textContent").startswith("board ")
+    frames = int(dt.js("document.getElementById('preview').dataset.frames"))
+    dt.wait_for(f"+document.getElementById('preview').dataset.frames > {frames + 1}")
     dt.js("document.getElementById('shot').click()")
     dt.wait_for("document.querySelectorAll('#shots li').length === 1")
     # a reload keeps the session: it is reopened on its device, with its shot

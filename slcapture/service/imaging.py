@@ -13,6 +13,7 @@ __all__ = [
     "encode_png8",
     "encode_png16",
     "encode_preview_jpeg",
+    "preview_with_board",
     "to_display8",
 ]
 
@@ -44,6 +45,29 @@ def encode_preview_jpeg(image: np.ndarray, quality: int = 80) -> bytes:
         raise ValueError("JPEG encoding failed")
     return buf.tobytes()
 
+
+def preview_with_board(image: np.ndarray, board_size: tuple[int, int] | None,
+                       quality: int = 80) -> tuple[bytes, bool | None]:
+    """The preview JPEG with the checkerboard's inner corners drawn where they are found
+    (``core.intrinsics.find_checkerboard``; a red frame when not); ``(jpeg, found)`` —
+    ``found`` is None when no ``board_size`` (cols, rows) was asked for."""
+    if board_size is None:
+        return encode_preview_jpeg(image, quality), None
+    from core.intrinsics import Checkerboard, find_checkerboard
+
+    corners = find_checkerboard(image, Checkerboard(board_size[0], board_size[1], 1.0))
+    canvas = cv2.cvtColor(to_display8(image), cv2.COLOR_GRAY2BGR)
+    if corners is not None:
+        # drawChessboardCorners wants float32 (N, 1, 2) corners
+        cv2.drawChessboardCorners(canvas, board_size,
+                                  corners.astype(np.float32).reshape(-1, 1, 2), True)
+    else:
+        h, w = canvas.shape[:2]
+        cv2.rectangle(canvas, (1, 1), (w - 2, h - 2), (0, 0, 255), 3)
+    ok, buf = cv2.imencode(".jpg", canvas, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return buf.tobytes(), corners is not None
 
 
 def encode_png8(image: np.ndarray) -> bytes:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
@@ -18,7 +18,7 @@ from slcapture.service.imaging import (
     MJPEGResponse,
     PNGResponse,
     encode_png16,
-    encode_preview_jpeg,
+    preview_with_board,
 )
 from slcapture.service.models import StrictBody
 from slcapture.service.schemas import ActiveCalibration, Device, EmitterState, RecordingCreated
@@ -64,15 +64,39 @@ def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                              "X-Emitter": "on" if frame.emitter else "off"})
 
 
+BoardQuery = Annotated[str | None, Query(
+    pattern=r"^[0-9]{1,3}x[0-9]{1,3}$",
+    description="COLSxROWS inner corners (e.g. 8x6): draw the checkerboard where it is found "
+                "(X-Board-Found: yes|no)")]
+
+
+def _board_size(board: str | None) -> tuple[int, int] | None:
+    if board is None:
+        return None
+    cols, rows = (int(v) for v in board.split("x"))
+    if cols < 2 or rows < 2:
+        raise ApiError(422, "invalid_request", "board needs at least 2x2 inner corners",
+                       [{"field": "query.board", "problem": "fewer than 2x2 corners"}])
+    return cols, rows
+
+
+def _found(found: bool | None) -> dict:
+    return {} if found is None else {"X-Board-Found": "yes" if found else "no"}
+
+
 @router.get("/v1/devices/{device_id}/preview.jpg", response_class=JPEGResponse,
             responses={200: {"content": {"image/jpeg": {}}}})
-def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey) -> Response:
-    """The latest IR frame as a display-scaled 8-bit JPEG (what the web page polls)."""
+def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey,
+                     board: BoardQuery = None) -> Response:
+    """The latest IR frame as a display-scaled 8-bit JPEG (with ``board``: the checkerboard
+    drawn where it is found)."""
+    size = _board_size(board)
     _, grabber = devices.get(device_id).require()
     frame = grabber.fresh_frame(max_age_s=2.0, timeout_s=10.0)
     image = frame.ir if frame.ir is not None else frame.depth
-    return Response(encode_preview_jpeg(image), media_type="image/jpeg",
-                    headers={"Cache-Control": "no-store"})
+    jpeg, found = preview_with_board(image, size)
+    return Response(jpeg, media_type="image/jpeg",
+                    headers={"Cache-Control": "no-store", **_found(found)})
 
 
 @router.get("/v1/devices/{device_id}/preview.mjpg", response_class=MJPEGResponse,
@@ -80,8 +104,10 @@ def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey) -> Resp
 def preview(device_id: str, devices: DevicesDep, _: StationKey,
             frames: int | None = Query(None, ge=1, le=100000,
                                        description="end the stream after this many frames"),
-            fps: float = Query(5.0, gt=0, le=30)) -> StreamingResponse:
-    """Live IR preview as MJPEG (multipart/x-mixed-replace), display-scaled to 8 bit."""
+            fps: float = Query(5.0, gt=0, le=30), board: BoardQuery = None) -> StreamingResponse:
+    """Live IR preview as MJPEG (multipart/x-mixed-replace), display-scaled to 8 bit; with
+    ``board`` each part has the checkerboard drawn and an ``X-Board-Found`` header."""
+    size = _board_size(board)
     handle = devices.get(device_id)
     _, grabber = handle.require()
 
@@ -99,8 +125,9 @@ def preview(device_id: str, devices: DevicesDep, _: StationKey,
                     return
             last_seq = frame.sequence
             image = frame.ir if frame.ir is not None else frame.depth
-            jpeg = encode_preview_jpeg(image)
-            yield (b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+            jpeg, found = preview_with_board(image, size)
+            extra = "".join(f"{k}: {v}\r\n" for k, v in _found(found).items()).encode()
+            yield (b"--frame\r\nContent-Type: image/jpeg\r\n" + extra + b"Content-Length: "
                    + str(len(jpeg)).encode() + b"\r\n\r\n" + jpeg + b"\r\n")
             sent += 1
             time.sleep(max(0.0, period - (time.monotonic() - t0)))

@@ -4,8 +4,9 @@
 const $ = (id) => document.getElementById(id);
 // sessionDevice: the device of the open calibration session — a solve's calibration is
 // activated there, whatever device the selector shows meanwhile
-const state = { device: null, session: null, sessionDevice: null, job: null, calibration: null,
-                calibrationDevice: null, preview: null, me: null };
+const state = { device: null, session: null, sessionDevice: null, sessionBoard: null, job: null,
+                calibration: null, calibrationDevice: null, stream: null, previewRetry: null,
+                me: null };
 const STORE = { key: "slcapture.key", session: "slcapture.session", job: "slcapture.job" };
 
 function headers(json) {
@@ -59,8 +60,10 @@ async function loadDevices() {
 }
 
 function selectDevice(id, devices) {
+  const changed = state.device !== id;
   state.device = id;
   $("device").value = id;
+  if (changed) restartPreview();
   const d = (devices || []).find((x) => x.id === id);
   if (d) {
     $("emitter").textContent = "Emitter: " + (d.emitter ? "on" : "off");
@@ -69,15 +72,80 @@ function selectDevice(id, devices) {
   }
 }
 
-async function refreshPreview() {
+// The live preview is the MJPEG stream, read with fetch() so that the key goes in a header
+// (an <img src> could not send it). With a checkerboard session open, the server draws the
+// board where it finds it and says so per frame (X-Board-Found).
+const CRLF2 = [13, 10, 13, 10];
+
+function indexOfSeq(buf, seq, from) {
+  outer: for (let i = from || 0; i <= buf.length - seq.length; i++) {
+    for (let j = 0; j < seq.length; j++) if (buf[i + j] !== seq[j]) continue outer;
+    return i;
+  }
+  return -1;
+}
+
+function showFrame(jpeg, found) {
+  const img = $("preview");
+  const url = URL.createObjectURL(new Blob([jpeg], { type: "image/jpeg" }));
+  if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
+  img.src = url;
+  img.dataset.url = url;
+  img.dataset.frames = String(+(img.dataset.frames || 0) + 1);
+  const badge = $("board-state");
+  badge.hidden = found === null;
+  if (found !== null) {
+    badge.textContent = found ? "board found" : "board not found";
+    badge.className = found ? "ok" : "warn";
+  }
+}
+
+function boardParam() {
+  const cb = state.sessionBoard;
+  return cb && state.sessionDevice === state.device ? cb.cols + "x" + cb.rows : null;
+}
+
+function restartPreview() {
+  if (state.stream) state.stream.abort();
+  state.stream = null;
+  clearTimeout(state.previewRetry);
+  state.previewRetry = setTimeout(() => streamPreview().catch(() => {}), 50);
+}
+
+async function streamPreview() {
   if (!state.device) return;
+  const ctrl = new AbortController();
+  state.stream = ctrl;
+  const board = boardParam();
+  const url = "/v1/devices/" + state.device + "/preview.mjpg?fps=2" + (board ? "&board=" + board : "");
   try {
-    const url = await blobUrl("/v1/devices/" + state.device + "/preview.jpg");
-    const img = $("preview");
-    if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
-    img.src = url;
-    img.dataset.url = url;
-  } catch (e) { /* shown in the status line */ }
+    const resp = await fetch(url, { headers: headers(false), signal: ctrl.signal });
+    if (!resp.ok) throw new Error(resp.status + " " + resp.statusText);
+    const reader = resp.body.getReader();
+    let buf = new Uint8Array(0);
+    for (;;) {
+      const { value, done } = await reader.read();
+      if (done) break;
+      const next = new Uint8Array(buf.length + value.length);
+      next.set(buf);
+      next.set(value, buf.length);
+      buf = next;
+      for (;;) {  // every complete part: headers, blank line, Content-Length bytes, CRLF
+        const end = indexOfSeq(buf, CRLF2);
+        if (end < 0) break;
+        const head = new TextDecoder().decode(buf.slice(0, end));
+        const len = +(/Content-Length: *(\d+)/i.exec(head) || [0, -1])[1];
+        if (len < 0) { buf = buf.slice(end + 4); continue; }
+        if (buf.length < end + 4 + len) break;
+        const found = /X-Board-Found: *(\w+)/i.exec(head);
+        showFrame(buf.slice(end + 4, end + 4 + len), found ? found[1] === "yes" : null);
+        buf = buf.slice(end + 4 + len + 2);
+      }
+    }
+  } catch (e) {
+    if (ctrl.signal.aborted) return;
+  }
+  if (state.stream === ctrl) state.previewRetry = setTimeout(() => streamPreview().catch(() => {}), 1000);
 }
 
 async function toggleEmitter() {
@@ -124,6 +192,8 @@ async function newSession() {
 function showSession(s) {
   state.session = s.id;
   state.sessionDevice = s.device_id;
+  state.sessionBoard = s.checkerboard;
+  restartPreview();  // with the session's board drawn
   localStorage.setItem(STORE.session, s.id);
   $("session-id").textContent = s.id + " on " + s.device_id;
   $("shot").disabled = false;
@@ -334,7 +404,7 @@ function guard(fn) {
 window.addEventListener("DOMContentLoaded", () => {
   $("apikey").value = localStorage.getItem(STORE.key) || "";
   $("apikey").onchange = () => { localStorage.setItem(STORE.key, $("apikey").value.trim());
-                                 guard(start)(); };
+                                 restartPreview(); guard(start)(); };
   $("device").onchange = guard(async () => selectDevice($("device").value,
                                                         await api("GET", "/v1/devices")));
   $("emitter").onclick = guard(toggleEmitter);
@@ -348,7 +418,6 @@ window.addEventListener("DOMContentLoaded", () => {
   $("measure").onclick = guard(measureNow);
   $("station-id").onchange = guard(loadMeasurements);
   guard(start)();
-  state.preview = setInterval(refreshPreview, 1000);
 });
 
 async function start() {
