@@ -96,12 +96,15 @@ class DevTools:
     def __init__(self, ws) -> None:
         self.ws = ws
         self._id = 0
+        self.events: list[dict] = []  # what the page reported meanwhile (Network.* when enabled)
 
     def call(self, method: str, **params):
         self._id += 1
         self.ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
         while True:
             msg = json.loads(self.ws.recv(timeout=60))
+            if "method" in msg:
+                self.events.append(msg)
             if msg.get("id") == self._id:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")
@@ -286,11 +289,17 @@ def test_page_overlay_opens_full_size(live, browser):
     dt.wait_for("document.getElementById('device').options.length === 2")
     _select(dt, "station")
     dt.js("document.getElementById('station-id').value = 'overlay-test'")
+    dt.js("document.getElementById('tare').click()")
+    dt.wait_for("document.getElementById('tare-result').textContent.includes('floor at')")
     dt.js("document.getElementById('measure').click()")
+    dt.wait_for("document.getElementById('measure-result').textContent.startsWith('box ')")
     dt.wait_for("document.querySelectorAll('#measurements tr.measurement').length === 1")
     dt.wait_for("document.querySelector('#measurements img').naturalWidth === 640")
     row = dt.js("document.querySelector('#measurements tr.measurement').textContent")
-    assert "station · cal_" in row and "station not tared" in row, row
+    assert "station · cal_" in row, row
+    # the tare's result stays beside the measurement's
+    assert "floor at" in dt.js("document.getElementById('tare-result').textContent")
+    assert dt.js("document.getElementById('measure-result').textContent").startswith("box ")
     assert not dt.js("document.getElementById('viewer').open")
     dt.js("document.querySelector('#measurements img').click()")
     dt.wait_for("document.getElementById('viewer').open")
@@ -309,9 +318,17 @@ def test_docs_render_offline_in_chromium(live, browser):
     title = dt.wait_for("(e => e && e.textContent)(document.querySelector('.swagger-ui .title'))")
     assert title.startswith("slcapture"), title
     dt.wait_for("document.querySelectorAll('.opblock').length > 30")
-    loaded = "performance.getEntriesByType('resource').map(e => new URL(e.name).origin)"
-    origins = dt.js(loaded)
     dt.call("Page.navigate", url=live + "/redoc")
     dt.wait_for("document.querySelectorAll('[data-section-id]').length > 10")
-    origins += dt.js(loaded)
-    assert origins and set(origins) == {live}, origins
+    time.sleep(1.0)  # ReDoc adds its maker's logo (from a CDN) a moment after the content
+    dt.js("1")  # collect the events that came meanwhile
+    sent = {e["params"]["requestId"]: e["params"]["request"]["url"] for e in dt.events
+            if e["method"] == "Network.requestWillBeSent"}
+    blocked = {e["params"]["requestId"] for e in dt.events
+               if e["method"] == "Network.loadingFailed"
+               and e["params"].get("blockedReason") == "csp"}
+    assert any(u.endswith("/docs-static/swagger-ui-bundle.js") for u in sent.values())
+    assert any(u.endswith("/docs-static/redoc.standalone.js") for u in sent.values())
+    elsewhere = {u for rid, u in sent.items()
+                 if not u.startswith((live, "data:", "blob:")) and rid not in blocked}
+    assert not elsewhere, elsewhere  # anything else the page tried was refused by its CSP
