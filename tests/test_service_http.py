@@ -332,3 +332,38 @@ def test_docs_render_offline_in_chromium(live, browser):
     elsewhere = {u for rid, u in sent.items()
                  if not u.startswith((live, "data:", "blob:")) and rid not in blocked}
     assert not elsewhere, elsewhere  # anything else the page tried was refused by its CSP
+
+
+def test_page_with_keys_required_and_a_station_key(tmp_path, fixtures_dir, browser):
+    """The key field says a key is required; a station key sees no calibration controls."""
+    from slcapture.service.db import Database
+    from slcapture.service.security import create_key
+
+    settings = Settings(data_dir=tmp_path / "data", open_devices=False, require_keys=True)
+    settings.data_dir.mkdir(parents=True)
+    db = Database(settings.database_url)
+    db.create_all()
+    _, station_key = create_key(db, "station", "bench page")
+    _, operator_key = create_key(db, "operator")
+    db.dispose()
+    box_dir = fixtures_dir / "recordings" / "box"
+    devices = DeviceManager.from_cameras(
+        {"station": ReplayCamera(f"replay://{box_dir}?loop=1", box_dir, loop=True)}, rate_hz=10)
+    try:
+        with LiveServer(create_app(settings, devices=devices)) as url:
+            dt = browser
+            dt.call("Page.enable")
+            dt.call("Page.navigate", url=url + "/")
+            dt.wait_for("document.getElementById('apikey').placeholder === "
+                        "'required by this server'")
+            dt.wait_for("document.getElementById('status').className === 'bad'")  # 401 shown
+            for key, hidden in ((station_key, True), (operator_key, False)):
+                dt.js(f"localStorage.setItem('slcapture.key', '{key}')")
+                dt.call("Page.reload")
+                dt.wait_for("document.getElementById('device').options.length === 1")
+                shown = "true" if hidden else "false"
+                dt.wait_for(f"document.getElementById('calibration').hidden === {shown}")
+                assert dt.js("document.getElementById('emitter').disabled") is hidden
+                dt.wait_for("document.getElementById('preview').naturalWidth === 640")
+    finally:
+        devices.close()
