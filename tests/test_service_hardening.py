@@ -666,3 +666,32 @@ def test_no_box_advice_is_what_the_api_can_take():
     status, code, message = out["error"]
     assert (status, code) == (422, "no_box_found")
     assert "seed" not in message and "give a roi around it" in message, message
+
+
+def test_an_older_database_gains_the_new_columns(tmp_path):
+    """A data dir from before stations became resources: start-up adds the nullable columns
+    (station device, roi, division; a key's station) and keeps the rows."""
+    import sqlite3
+
+    from sqlalchemy import inspect
+
+    from slcapture.service.db import Database as Db
+    from slcapture.service.db import StationRow
+
+    path = tmp_path / "old.db"
+    with sqlite3.connect(path) as con:
+        con.execute("CREATE TABLE stations (id VARCHAR(80) PRIMARY KEY, floor JSON, "
+                    "tared_at DATETIME)")
+        con.execute("CREATE TABLE api_keys (id VARCHAR(40) PRIMARY KEY, name VARCHAR(200), "
+                    "scope VARCHAR(20), salt VARCHAR(64), digest VARCHAR(128), "
+                    "created_at DATETIME, revoked_at DATETIME)")
+        con.execute("INSERT INTO stations VALUES ('st1', NULL, NULL)")
+    db = Db(f"sqlite:///{path}")
+    db.create_all()
+    columns = {c["name"] for c in inspect(db.engine).get_columns("stations")}
+    assert {"device_id", "roi", "division_m", "created_at", "updated_at"} <= columns
+    assert "station_id" in {c["name"] for c in inspect(db.engine).get_columns("api_keys")}
+    row = db.get(StationRow, "st1")
+    assert row.device_id is None and row.roi is None
+    db.create_all()  # again: nothing to add
+    db.dispose()
