@@ -53,6 +53,7 @@ from drivers.base import Frame
 
 __all__ = [
     "CALIBRATION_JSON",
+    "MAX_PNG_PIXELS",
     "RECORDING_JSON",
     "Recording",
     "RecordingWriter",
@@ -63,6 +64,7 @@ __all__ = [
     "load_calibration",
     "load_recording",
     "png_header",
+    "png_size",
     "read_json",
     "read_png16",
     "read_png_file_header",
@@ -77,6 +79,10 @@ PATTERN_PNG = "pattern.png"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+#: the largest PNG decoded (width × height; 2**26 = 64 Mpx, 128 MB as uint16): a PNG states
+#: its size in its header, so a decompression bomb (a small file of a huge image) is refused
+#: before anything is inflated
+MAX_PNG_PIXELS = 1 << 26
 
 
 def _current_umask() -> int:
@@ -222,8 +228,16 @@ def read_png_file_header(path: str | os.PathLike) -> tuple[int, int, int, int]:
     return png_header(head, path)
 
 
+def png_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` from a PNG's IHDR chunk (the first), without decoding; ``None``
+    when ``data`` does not start with a PNG signature and an IHDR chunk."""
+    if len(data) < 24 or not data.startswith(_PNG_SIGNATURE) or data[12:16] != b"IHDR":
+        return None
+    return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+
+
 def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None,
-               what: str = "camera") -> np.ndarray:
+               what: str = "camera", max_pixels: int = MAX_PNG_PIXELS) -> np.ndarray:
     """A single-channel uint16 PNG → ``(H, W)`` uint16 array.
 
     Refused before it is opened unless a regular file; the header (IHDR) is
@@ -231,7 +245,8 @@ def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None,
     (``(height, width)`` of the ``what``) when given, else at most
     ``core.plausible.IMAGE_SIDE_PX`` a side. Raises
     ``FormatError`` naming the file when it is missing, not a PNG, truncated
-    or corrupt, not 16-bit single-channel, or of another size.
+    or corrupt, not 16-bit single-channel, or of another size. The size in the
+    header is checked (against ``shape`` and ``max_pixels``) before decoding.
     """
     path = Path(path)
     data = _read_bytes(path)
@@ -248,6 +263,9 @@ def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None,
             f"{path}: image is {width}x{height} but the {what} is {shape[1]}x{shape[0]}",
             source=str(path),
         )
+    if width * height > max_pixels:  # a decompression bomb: refused from its header
+        raise FormatError(f"{path}: image is {width}x{height}, more than the limit of "
+                          f"{max_pixels} pixels (not decoded)", source=str(path))
     side = IMAGE_SIDE_PX[1]
     if width > side or height > side:
         raise FormatError(f"{path}: image is {width}x{height}; expected at most {side} pixels "
@@ -263,11 +281,6 @@ def read_png16(path: str | os.PathLike, shape: tuple[int, int] | None = None,
         raise FormatError(
             f"{path}: expected a 16-bit single-channel PNG, got {img.dtype} with "
             f"{channels} channel(s)", source=str(path),
-        )
-    if shape is not None and img.shape != tuple(shape):
-        raise FormatError(
-            f"{path}: image is {img.shape[1]}x{img.shape[0]} but the camera is "
-            f"{shape[1]}x{shape[0]}", source=str(path),
         )
     return img
 

@@ -54,11 +54,13 @@ def err(resp, status: int) -> dict:
 
 
 def test_health_and_error_shape(client):
-    assert client.get("/v1/health").json() == {"status": "ok", "version": "0.1.0"}
+    assert client.get("/v1/health").json() == {"status": "ok", "version": "0.1.0",
+                                                "keys_required": False}
     assert err(client.get("/v1/nothing"), 404)["code"] == "not_found"
-    body = err(client.post("/v1/keys", json={"scope": "god"}), 422)
-    assert body["details"][0]["field"] == "scope"
-    assert "scope" in body["message"]
+    body = err(client.post("/v1/calibration-sessions", json={"device_id": "dev0",
+                                                             "checkerboard": {"cols": 1}}), 422)
+    assert body["details"][0]["field"] == "checkerboard.cols"
+    assert "checkerboard.cols" in body["message"]
     assert err(client.get("/v1/jobs/not-an-id"), 404)["code"] == "not_found"
     assert err(client.get("/v1/jobs/job_0123456789abcdef"), 404)["code"] == "not_found"
     assert client.get("/openapi.json").json()["info"]["title"] == "slcapture"
@@ -154,7 +156,8 @@ def test_cli_keys_and_serve_refusal(tmp_path, capsys):
     from slcapture.cli import main
 
     data = str(tmp_path / "d")
-    assert main(["keys", "create", "--scope", "operator", "--name", "x", "--data-dir", data]) == 0
+    assert main(["keys", "create", "--scope", "operator", "--name", "x", "--data-dir", data,
+                 "--init"]) == 0
     key = capsys.readouterr().out.strip()
     assert key.startswith("slc_")
     assert main(["keys", "list", "--json", "--data-dir", data]) == 0
@@ -163,6 +166,7 @@ def test_cli_keys_and_serve_refusal(tmp_path, capsys):
     db = Database(Settings(data_dir=data).database_url)
     assert verify_key(db, key).scope == "operator"
     assert main(["keys", "revoke", listed[0]["id"], "--data-dir", data]) == 0
+    assert capsys.readouterr().out.strip() == f"revoked key {listed[0]['id']}"
     assert main(["keys", "revoke", listed[0]["id"], "--data-dir", data]) == 2
     assert "no live key" in capsys.readouterr().err
     assert main(["serve", "--host", "0.0.0.0", "--data-dir", data]) == 2
@@ -595,8 +599,12 @@ def test_measurement_times_compare_in_utc(client):
 
     services = client.app.state.services
     with services.db.session() as s:
-        s.add(MeasurementRow(id=new_id("meas"), station_id="t", result={"x": 1},
-                             created_at=utcnow()))
+        m_id = new_id("meas")
+        s.add(MeasurementRow(id=m_id, station_id="t", created_at=utcnow(), result={
+            "id": m_id, "station_id": "t", "size_m": [0.3, 0.2, 0.1], "center_m": [0, 0, 1],
+            "rotation": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "initial": {}, "refined": {},
+            "elapsed_s": 0.2, "overlay_url": f"/v1/overlays/{m_id}.png",
+            "floor": {"normal": [0, -1, 0], "distance_m": 1.0}}))
     now = dt.datetime.now(dt.UTC)
 
     def count(since):
@@ -608,7 +616,7 @@ def test_measurement_times_compare_in_utc(client):
     assert count((now - dt.timedelta(minutes=30)).astimezone(plus2)) == 1
     assert count((now + dt.timedelta(minutes=30)).astimezone(minus5)) == 0
     item = client.get("/v1/measurements", params={"station_id": "t"}).json()["items"][0]
-    assert item["created_at"].endswith("+00:00")
+    assert item["created_at"].endswith(("Z", "+00:00"))  # UTC
 
 
 def test_body_limit_applies_while_the_body_arrives(tmp_path):

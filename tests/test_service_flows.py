@@ -4,6 +4,7 @@ simulator's ground truth and against direct calls of core (what the CLI runs).""
 from __future__ import annotations
 
 import base64
+import time
 
 import cv2
 import numpy as np
@@ -19,6 +20,7 @@ from drivers.replay import ReplayCamera
 from drivers.storage import load_calibration, load_recording
 from slcapture.service import Settings, create_app
 from slcapture.service.devices import DeviceManager
+from slcapture.service.tidy import tidy
 
 BOX_TRUTH_SIZE_M = np.array([0.324, 0.264, 0.1])  # fixtures/scenes/box_on_floor.json
 FLOOR_ROI = (0, 400, 640, 80)  # the bottom rows of box_on_floor: floor only
@@ -80,9 +82,14 @@ def test_station_flow_tare_measure_list(tmp_path, box_data):
         # a retry returns the first result and stores nothing twice
         again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
         assert again.json() == m
-        conflict = c.post("/v1/dimensioning", json={**body, "station_id": "st-2"},
+        conflict = c.post("/v1/dimensioning", json={**body, "refine_projector_f": True},
                           headers={"Idempotency-Key": "k1"})
         assert conflict.status_code == 409
+        # idempotency keys are per station: another station's k1 is its own measurement
+        other = c.post("/v1/dimensioning", json={**body, "station_id": "st-2"},
+                       headers={"Idempotency-Key": "k1"})
+        assert other.status_code == 200 and other.json()["id"] != m["id"]
+        assert other.json()["station_id"] == "st-2"
         listed = c.get("/v1/measurements", params={"station_id": "st-1"}).json()["items"]
         assert [x["id"] for x in listed] == [m["id"]]
         since = c.get("/v1/measurements", params={"since": "2999-01-01T00:00:00Z"}).json()
@@ -104,7 +111,7 @@ def test_station_flow_tare_measure_list(tmp_path, box_data):
         assert c.get("/v1/overlays/meas_0000000000000000.png").status_code == 404
         measured_id, job_cal = m["id"], cal_id
     with _client(tmp_path) as c:  # a restart keeps measurements and calibrations
-        listed = c.get("/v1/measurements").json()["items"]
+        listed = c.get("/v1/measurements", params={"station_id": "st-1"}).json()["items"]
         assert [x["id"] for x in listed] == [measured_id]
         assert c.get(f"/v1/calibrations/{job_cal}").status_code == 200
         again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
@@ -134,8 +141,8 @@ def test_refinement_matches_core(tmp_path, box_data):
         direct = refine(frame.ir, load_calibration(box_data["cal"]), initial,
                         mask=mask > 0).to_json()
         for key in ("primitive", "initial", "refined", "cost", "iterations", "stop_reason",
-                    "method", "n_pixels"):
-            assert out[key] == direct[key], key
+                    "method", "n_pixels"):  # answers round floats to 12 significant digits
+            assert out[key] == tidy(direct[key]), key
         assert out["cost"]["final"] <= out["cost"]["initial"]
         floor = Plane(**out["refined"])
         assert abs(floor.distance_m - 0.85) < 0.02  # the scene's floor
@@ -339,8 +346,8 @@ def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
             "mask_png_base64": base64.b64encode(png.tobytes()).decode()}).json()
     assert set(api) - set(cli) == {"id", "overlay_url"}
     for key in cli:
-        if key != "elapsed_s":
-            assert api[key] == cli[key], key
+        if key != "elapsed_s":  # the API rounds floats to 12 significant digits
+            assert api[key] == tidy(cli[key]), key
 
 
 
@@ -419,4 +426,78 @@ def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys):
     np.testing.assert_allclose(m["size_m"], cli_box.size_m, atol=1e-9)
     np.testing.assert_allclose(m["center_m"], cli_box.center_m, atol=1e-9)
     assert m["refined"]["iterations"] == cli["iterations"]
-    assert m["refined"]["cost"] == cli["cost"]
+    assert m["refined"]["cost"] == tidy(cli["cost"])
+
+
+def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data):
+    """PUT /v1/stations/{id}: a device, a roi and a division; then {"station_id"} alone tares
+    and measures with them."""
+    from drivers.replay import ReplayCamera
+
+    box_dir = fixtures_dir / "recordings" / "box"
+    devices = DeviceManager.from_cameras(
+        {"box": ReplayCamera(f"replay://{box_dir}?loop=1", box_dir, loop=True)})
+    with _client(tmp_path, devices) as c:
+        _, cal_id = _upload(c, box_data)
+        assert c.put("/v1/devices/box/calibration",
+                     json={"calibration_id": cal_id}).status_code == 200
+        made = c.put("/v1/stations/st1", json={"device_id": "box", "roi": list(FLOOR_ROI),
+                                               "division_m": 0.001})
+        assert made.status_code == 201, made.text
+        assert made.json() | {"created_at": None, "updated_at": None} == {
+            "id": "st1", "device_id": "box", "roi": list(FLOOR_ROI), "division_m": 0.001,
+            "floor": None, "tared_at": None, "created_at": None, "updated_at": None}
+        # the tare: the station's device, the whole image unless a roi is given
+        t = c.post("/v1/stations/st1/tare", json={"roi": list(FLOOR_ROI)})
+        assert t.status_code == 200, t.text
+        assert c.get("/v1/stations/st1").json()["floor"] == t.json()["floor"]
+        # the station's roi holds only floor: no box there — so the roi was used
+        r = c.post("/v1/dimensioning", json={"station_id": "st1"})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "no_box_found", r.text
+        again = c.put("/v1/stations/st1", json={"device_id": "box", "division_m": 0.001})
+        assert again.status_code == 200 and again.json()["roi"] is None
+        assert again.json()["floor"] == t.json()["floor"]  # the tare is kept
+        r = c.post("/v1/dimensioning", json={"station_id": "st1"})
+        assert r.status_code == 200, r.text
+        m = r.json()
+        assert (m["station_id"], m["device_id"], m["division_m"]) == ("st1", "box", 0.001)
+        assert m["floor_check"]["moved"] is False
+        assert np.abs(np.array(m["size_m"]) - BOX_TRUTH_SIZE_M).sum() < 0.03
+        assert c.get(f"/v1/measurements/{m['id']}").json()["id"] == m["id"]
+        # a station without a device, and an unknown device
+        assert c.put("/v1/stations/bare", json={}).status_code == 201
+        r = c.post("/v1/dimensioning", json={"station_id": "bare"})
+        assert r.status_code == 422 and "PUT /v1/stations" in r.json()["error"]["message"]
+        assert c.put("/v1/stations/st2", json={"device_id": "nope"}).status_code == 404
+        assert c.get("/v1/stations/nope").status_code == 404
+        assert c.put("/v1/stations/a%20b", json={}).status_code == 422
+
+
+def test_preview_draws_the_board_where_it_is_found(tmp_path, fixtures_dir):
+    from test_service_helpers import ShotCamera
+
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    bench = ShotCamera([rec.load_frame(i) for i in range(2)])
+    with _client(tmp_path, DeviceManager.from_cameras({"bench": bench}, rate_hz=20)) as c:
+        assert "X-Board-Found" not in c.get("/v1/devices/bench/preview.jpg").headers
+        assert c.put("/v1/devices/bench/emitter", json={"on": False}).status_code == 200
+        found = None
+        for _ in range(20):  # until a frame read after the switch (the board, no dots)
+            r = c.get("/v1/devices/bench/preview.jpg", params={"board": "8x6"})
+            assert r.status_code == 200 and r.headers["content-type"] == "image/jpeg"
+            found = r.headers["X-Board-Found"]
+            if found == "yes":
+                break
+            time.sleep(0.1)
+        assert found == "yes"
+        img = cv2.imdecode(np.frombuffer(r.content, np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (480, 640, 3) and np.ptp(img.astype(int), axis=2).max() > 100
+        with c.stream("GET", "/v1/devices/bench/preview.mjpg",
+                      params={"frames": 2, "fps": 30, "board": "8x6"}) as s:
+            body = b"".join(s.iter_bytes())
+        assert body.count(b"X-Board-Found: yes") == 2
+        wrong = c.get("/v1/devices/bench/preview.jpg", params={"board": "9x9"})
+        assert wrong.headers["X-Board-Found"] == "no"
+        for bad in ("1x6", "8", "axb"):
+            r = c.get("/v1/devices/bench/preview.jpg", params={"board": bad})
+            assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_request"

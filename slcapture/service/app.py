@@ -1,6 +1,7 @@
 """The app factory: ``create_app(settings)`` builds the FastAPI app; its lifespan opens resources.
 
-Start-up (lifespan): data directory and database tables, a refusal to run
+Start-up (lifespan): the data directory's exclusive lock (``slcapture.service.lock``: one
+server per data directory), data directory and database tables, a refusal to run
 without keys beyond loopback, restart recovery of jobs, the job worker, and
 one grabber thread per configured device. Shutdown stops the grabbers (each
 reports why it ended) and the worker, and disposes of the engine.
@@ -27,9 +28,12 @@ from slcapture.service.db import ApiKeyRow, Database
 from slcapture.service.devices import DeviceManager
 from slcapture.service.errors import install_error_handlers
 from slcapture.service.files import DataDir
+from slcapture.service.hosts import TrustedHosts
 from slcapture.service.jobs import JobQueue
 from slcapture.service.limits import BodyLimit
+from slcapture.service.lock import acquire as acquire_lock
 from slcapture.service.settings import Settings
+from slcapture.service.tidy import TidyJSONResponse
 
 __all__ = ["Services", "StartupError", "check_startup", "create_app"]
 
@@ -48,9 +52,15 @@ class Services:
         from slcapture.service.workflows import job_kinds
 
         self.settings = settings
-        self.data = DataDir(settings.data_dir)
-        self.db = Database(settings.database_url)
-        self.db.create_all()
+        # before anything else: a second server on this data dir would resume our jobs
+        self._lock = acquire_lock(settings.data_dir)
+        try:
+            self.data = DataDir(settings.data_dir)
+            self.db = Database(settings.database_url)
+            self.db.create_all()
+        except BaseException:
+            self._lock.release()
+            raise
         self.caches = Caches(self)
         #: where measurements run (a process pool or here) and the bound on heavy work here
         self.compute = Compute(settings.compute_workers, settings.compute_slots)
@@ -74,6 +84,7 @@ class Services:
         if self._own_devices:
             self.devices.close()
         self.db.dispose()
+        self._lock.release()
 
 
 def check_startup(settings: Settings, db: Database) -> None:
@@ -124,13 +135,25 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         description="Structured-light capture, calibration sessions, primitive refinement and "
                     "box dimensioning (API v1).",
         lifespan=lifespan,
+        default_response_class=TidyJSONResponse,  # floats to 12 significant digits
+        docs_url=None,  # /docs and /redoc come from routes/web.py, with local assets
+        redoc_url=None,
     )
     install_error_handlers(app)
     # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
-    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024)
-    from slcapture.service.routes import ROUTERS
+    app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024,
+                       upload_limit_bytes=settings.max_upload_bytes)
+    # outermost: a request for a name this server is not (DNS rebinding) goes no further
+    app.add_middleware(TrustedHosts, listen_host=settings.host,
+                       allowed=list(settings.allowed_hosts))
+    from slcapture.service.routes import KEY_ROUTER, ROUTERS
 
     for router in ROUTERS:
         app.include_router(router)
+    if settings.keys_required:  # open mode has no key management at all: keys come from the CLI
+        app.include_router(KEY_ROUTER)
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    from slcapture.service.routes.web import DOCS_ASSETS, DOCS_PREFIX
+
+    app.mount(DOCS_PREFIX, StaticFiles(directory=str(DOCS_ASSETS)), name="docs-static")
     return app

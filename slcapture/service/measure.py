@@ -34,10 +34,12 @@ from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
 from drivers.export import write_mesh
-from drivers.storage import atomic_write_bytes
+from drivers.storage import atomic_write_bytes, png_size
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
+from slcapture.service.files import check_id
 from slcapture.service.imaging import encode_png8
+from slcapture.service.listing import page
 
 if TYPE_CHECKING:
     from core.sensor import Calibration
@@ -49,8 +51,10 @@ __all__ = [
     "decode_mask",
     "dimension",
     "fingerprint",
+    "get_measurement",
     "list_measurements",
     "refinement",
+    "station_key",
     "tare",
 ]
 
@@ -79,8 +83,19 @@ def _check_camera(frame: Frame, calibration: Calibration) -> None:
                        "use a calibration of this device")
 
 
-def _roi(roi):
-    return None if roi is None else tuple(int(v) for v in roi)
+def _roi(roi, frame: Frame):
+    """``roi`` ``(x, y, w, h)`` as ints, or None; 422 ``invalid_request`` unless it lies
+    inside the frame (the request model already holds x, y ≥ 0 and w, h ≥ 1)."""
+    if roi is None:
+        return None
+    x, y, w, h = (int(v) for v in roi)
+    height, width = frame.camera.shape
+    if w < 1 or h < 1 or x < 0 or y < 0 or x + w > width or y + h > height:
+        raise ApiError(422, "invalid_request",
+                       f"roi [{x}, {y}, {w}, {h}] is not inside the {width}x{height} image: "
+                       "give [x, y, w, h] with x + w ≤ width and y + h ≤ height",
+                       [{"field": "roi", "problem": "not inside the image"}])
+    return x, y, w, h
 
 
 def _write_overlay(services: Services, overlay_id: str, frame: Frame, initial, refined,
@@ -121,9 +136,15 @@ def _stored(services: Services, key: str, fp: str) -> dict | None:
     return row.result
 
 
+def station_key(station_id: str | None, idempotency_key: str) -> str:
+    """The stored form of an ``Idempotency-Key``: scoped to its station (two stations may use
+    the same key), hashed so that any station id and key fit the column."""
+    return hashlib.sha256(f"{station_id or ''}\0{idempotency_key}".encode()).hexdigest()
+
+
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
-              cache_key=None) -> dict:
+              cache_key=None, device_id: str | None = None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
@@ -131,6 +152,7 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     detection is then cached, and only the refinement runs per request."""
     fp = fingerprint(body)
     if idempotency_key is not None:
+        idempotency_key = station_key(station_id, idempotency_key)
         previous = _stored(services, idempotency_key, fp)
         if previous is not None:
             return previous
@@ -141,7 +163,7 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
-    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi), cache_key,
+    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
                                        refine_projector_f=bool(body.get("refine_projector_f")))
     box = primitive_from_json(got["refined"], "cuboid")
     floor_plane = Plane(**got["floor"])
@@ -164,6 +186,11 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "floor": got["floor"],
     }
     station = _station(services, station_id)
+    out["calibration_id"] = calibration_id
+    if device_id is not None:
+        out["device_id"] = device_id
+    if station is not None and station.division_m is not None:
+        out["division_m"] = station.division_m
     if station is not None and station.floor is not None:
         angle, dist = floor_change(Plane(**station.floor), floor_plane)
         out["floor_check"] = {"angle_deg": float(np.rad2deg(angle)), "distance_m": dist,
@@ -189,7 +216,7 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
     """Store the plane of the empty floor in ``frame`` for ``station_id``."""
     try:
         with services.compute.slot():
-            det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi))
+            det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi, frame))
     except DetectionError as exc:
         raise ApiError(422, "no_floor_found", f"no floor plane found: {exc}") from None
     floor = det.primitive
@@ -197,9 +224,10 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
     with services.db.session() as s:
         row = s.get(StationRow, station_id)
         if row is None:
-            s.add(StationRow(id=station_id, floor=floor.to_json(), tared_at=now))
+            s.add(StationRow(id=station_id, floor=floor.to_json(), tared_at=now, created_at=now,
+                             updated_at=now))
         else:
-            row.floor, row.tared_at = floor.to_json(), now
+            row.floor, row.tared_at, row.updated_at = floor.to_json(), now, now
     distance_m, tilt_rad = plane_figures(floor)
     return _finite(jsonable({"station_id": station_id, "floor": floor.to_json(),
                      "support_px": det.support,
@@ -207,15 +235,29 @@ def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
                      "tilt_deg": float(np.rad2deg(tilt_rad)), "tared_at": now.isoformat()}))
 
 
+def _measurement_json(row: MeasurementRow) -> dict:
+    return {**row.result, "created_at": row.created_at}
+
+
 def list_measurements(services: Services, station_id: str | None, since: datetime | None,
-                      limit: int) -> list[dict]:
+                      limit: int, cursor: str | None = None) -> dict:
+    """A page of measurements, newest first (``{"items", "next_cursor"}``)."""
     q = select(MeasurementRow)
     if station_id is not None:
         q = q.where(MeasurementRow.station_id == station_id)
     if since is not None:
         q = q.where(MeasurementRow.created_at >= since)
-    rows = services.db.scalars(q.order_by(MeasurementRow.created_at.desc()).limit(limit))
-    return [{**r.result, "created_at": r.created_at.isoformat()} for r in rows]
+    return page(services.db, q, MeasurementRow, limit=limit, cursor=cursor,
+                to_json=_measurement_json)
+
+
+def get_measurement(services: Services, measurement_id: str,
+                    station_id: str | None = None) -> dict:
+    """One stored measurement; with ``station_id`` (a key bound to it) only that station's."""
+    row = services.db.get(MeasurementRow, check_id(measurement_id, "measurement"))
+    if row is None or (station_id is not None and row.station_id != station_id):
+        raise ApiError(404, "not_found", f"no measurement {measurement_id!r}")
+    return _measurement_json(row)
 
 
 def decode_mask(b64: str, shape: tuple[int, int]) -> np.ndarray:
@@ -224,15 +266,18 @@ def decode_mask(b64: str, shape: tuple[int, int]) -> np.ndarray:
         raw = base64.b64decode(b64, validate=True)
     except ValueError:
         raise ApiError(422, "invalid_request", "mask_png_base64 is not valid base64") from None
-    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED) if raw else None
+    size = png_size(raw)
+    if size is None:
+        raise ApiError(422, "invalid_request", "mask_png_base64 is not a PNG image")
+    if size != (shape[1], shape[0]):  # from the header: a decompression bomb is not inflated
+        raise ApiError(422, "invalid_request",
+                       f"mask_png_base64 is {size[0]}x{size[1]} but the frame is "
+                       f"{shape[1]}x{shape[0]}")
+    img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ApiError(422, "invalid_request", "mask_png_base64 is not a PNG image")
     if img.ndim == 3:
         img = img.max(axis=2)
-    if img.shape != tuple(shape):
-        raise ApiError(422, "invalid_request",
-                       f"mask_png_base64 is {img.shape[1]}x{img.shape[0]} but the frame is "
-                       f"{shape[1]}x{shape[0]}")
     return img > 0
 
 
@@ -276,7 +321,7 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
                                                  initial)
     else:
         try:
-            det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi))
+            det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi, frame))
         except DetectionError as exc:
             raise ApiError(422, "nothing_detected",
                            f"no {kind} found in the depth image: {exc}; give 'init' or a "

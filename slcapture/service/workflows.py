@@ -7,12 +7,16 @@ request values, and returns JSON-ready dicts (or raises ``ApiError``).
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
-from core.formats import jsonable
+from sqlalchemy import select
+
+from core.formats import FormatError, jsonable
 from drivers.storage import (
     RecordingWriter,
     load_calibration,
@@ -20,10 +24,18 @@ from drivers.storage import (
     read_json,
     save_calibration,
 )
-from slcapture.service.db import CalibrationRow, DeviceCalibrationRow, RecordingRow, new_id, utcnow
+from slcapture.service.db import (
+    CalibrationRow,
+    DeviceCalibrationRow,
+    JobRow,
+    RecordingRow,
+    new_id,
+    utcnow,
+)
 from slcapture.service.errors import ApiError
 from slcapture.service.files import find_member_dir, move_into_place, safe_extract_zip, spool_upload
 from slcapture.service.jobs import JobKind
+from slcapture.service.listing import page
 
 if TYPE_CHECKING:
     from slcapture.service.app import Services
@@ -32,13 +44,19 @@ if TYPE_CHECKING:
 __all__ = [
     "activate_calibration",
     "active_calibration_id",
+    "calibration_info",
     "calibration_json",
     "capture_recording",
     "job_kinds",
+    "list_calibrations",
+    "list_jobs",
+    "list_recordings",
+    "recording_info",
     "recording_json",
     "store_calibration",
     "store_uploaded_calibration",
     "store_uploaded_recording",
+    "strip_paths",
 ]
 
 
@@ -54,6 +72,23 @@ def job_kinds(services: Services) -> dict[str, JobKind]:
 
 
 # -- uploads ------------------------------------------------------------------------------
+
+
+@contextmanager
+def _names_inside(root: Path):
+    """``FormatError`` messages name files relative to ``root`` (the unpacked upload): the
+    client learns which member is broken, never where the server keeps it."""
+    try:
+        yield
+    except FormatError as exc:
+        raise FormatError(strip_paths(str(exc), root), source=Path(exc.source).name,
+                          field=exc.field) from None
+
+
+def strip_paths(message: str, root: Path) -> str:
+    """``message`` with the directory ``root`` (and anything inside it) named relative to it."""
+    prefix = str(root)
+    return message.replace(prefix + os.sep, "").replace(prefix, ".")
 
 
 def _unpack_upload(services: Services, stream: BinaryIO, marker: str) -> tuple[Path, Path]:
@@ -78,12 +113,13 @@ def store_uploaded_recording(services: Services, stream: BinaryIO) -> dict:
     """Validate an uploaded recording completely (every frame decodes) and store it."""
     tmp, content = _unpack_upload(services, stream, "recording.json")
     try:
-        rec = load_recording(content)
-        if len(rec) == 0:
-            raise ApiError(422, "bad_upload", "the recording has no frames")
-        for i in range(len(rec)):  # FormatError (→ 422) names the broken file
-            rec.load_ir(i)
-            rec.load_depth(i)
+        with _names_inside(tmp / "unpacked"):
+            rec = load_recording(content)
+            if len(rec) == 0:
+                raise ApiError(422, "bad_upload", "the recording has no frames")
+            for i in range(len(rec)):  # FormatError (→ 422) names the broken member
+                rec.load_ir(i)
+                rec.load_depth(i)
         rec_id = new_id("rec")
         move_into_place(content, services.data.recording(rec_id))
         with services.db.session() as db:
@@ -97,7 +133,8 @@ def store_uploaded_calibration(services: Services, stream: BinaryIO) -> dict:
     """Validate an uploaded calibration (JSON and pattern load) and store it."""
     tmp, content = _unpack_upload(services, stream, "calibration.json")
     try:
-        cal = load_calibration(content / "calibration.json")
+        with _names_inside(tmp / "unpacked"):
+            cal = load_calibration(content / "calibration.json")
         cal_id = new_id("cal")
         move_into_place(content, services.data.calibration(cal_id))
         with services.db.session() as db:
@@ -208,3 +245,46 @@ def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -
 
 def dumps(value) -> str:
     return json.dumps(jsonable(value), sort_keys=True)
+
+
+# -- lists --------------------------------------------------------------------------------
+
+
+def calibration_info(row: CalibrationRow) -> dict:
+    return {"id": row.id, "source": row.source, "session_id": row.session_id,
+            "created_at": row.created_at}
+
+
+def recording_info(row: RecordingRow) -> dict:
+    return {"id": row.id, "frames": row.frames, "source": row.source,
+            "device_id": row.device_id, "created_at": row.created_at}
+
+
+def list_calibrations(services: Services, source: str | None, limit: int,
+                      cursor: str | None) -> dict:
+    q = select(CalibrationRow)
+    if source is not None:
+        q = q.where(CalibrationRow.source == source)
+    return page(services.db, q, CalibrationRow, limit=limit, cursor=cursor,
+                to_json=calibration_info)
+
+
+def list_recordings(services: Services, source: str | None, device_id: str | None,
+                    limit: int, cursor: str | None) -> dict:
+    q = select(RecordingRow)
+    if source is not None:
+        q = q.where(RecordingRow.source == source)
+    if device_id is not None:
+        q = q.where(RecordingRow.device_id == device_id)
+    return page(services.db, q, RecordingRow, limit=limit, cursor=cursor,
+                to_json=recording_info)
+
+
+def list_jobs(services: Services, state: str | None, kind: str | None, limit: int,
+              cursor: str | None, to_json) -> dict:
+    q = select(JobRow)
+    if state is not None:
+        q = q.where(JobRow.state == state)
+    if kind is not None:
+        q = q.where(JobRow.kind == kind)
+    return page(services.db, q, JobRow, limit=limit, cursor=cursor, to_json=to_json)

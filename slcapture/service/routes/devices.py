@@ -3,34 +3,42 @@
 from __future__ import annotations
 
 import time
-from typing import Literal
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from drivers.base import CaptureError
 from slcapture.service import workflows
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
-from slcapture.service.imaging import encode_png16, encode_preview_jpeg
+from slcapture.service.imaging import (
+    JPEGResponse,
+    MJPEGResponse,
+    PNGResponse,
+    encode_png16,
+    preview_with_board,
+)
+from slcapture.service.models import StrictBody
+from slcapture.service.schemas import ActiveCalibration, Device, EmitterState, RecordingCreated
 
 router = APIRouter(tags=["devices"], responses=ERROR_RESPONSES)
 
 
-class EmitterBody(BaseModel):
+class EmitterBody(StrictBody):
     on: bool
 
 
-class ActivateBody(BaseModel):
+class ActivateBody(StrictBody):
     calibration_id: str = Field(max_length=40)
 
 
-class CaptureBody(BaseModel):
+class CaptureBody(StrictBody):
     frames: int = Field(1, ge=1, description="how many frames to record (bounded by the server)")
 
 
-@router.get("/v1/devices")
+@router.get("/v1/devices", response_model=list[Device])
 def list_devices(services: ServicesDep, devices: DevicesDep, _: StationKey) -> list[dict]:
     """The configured devices, each with availability, emitter state, grabber state and the
     active calibration."""
@@ -40,7 +48,7 @@ def list_devices(services: ServicesDep, devices: DevicesDep, _: StationKey) -> l
     return out
 
 
-@router.get("/v1/devices/{device_id}/frame",
+@router.get("/v1/devices/{device_id}/frame", response_class=PNGResponse,
             responses={200: {"content": {"image/png": {}}, "description": "16-bit PNG"}})
 def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                  stream: Literal["ir", "depth"] = "ir") -> Response:
@@ -56,24 +64,50 @@ def latest_frame(device_id: str, devices: DevicesDep, _: StationKey,
                              "X-Emitter": "on" if frame.emitter else "off"})
 
 
-@router.get("/v1/devices/{device_id}/preview.jpg",
+BoardQuery = Annotated[str | None, Query(
+    pattern=r"^[0-9]{1,3}x[0-9]{1,3}$",
+    description="COLSxROWS inner corners (e.g. 8x6): draw the checkerboard where it is found "
+                "(X-Board-Found: yes|no)")]
+
+
+def _board_size(board: str | None) -> tuple[int, int] | None:
+    if board is None:
+        return None
+    cols, rows = (int(v) for v in board.split("x"))
+    if cols < 2 or rows < 2:
+        raise ApiError(422, "invalid_request", "board needs at least 2x2 inner corners",
+                       [{"field": "query.board", "problem": "fewer than 2x2 corners"}])
+    return cols, rows
+
+
+def _found(found: bool | None) -> dict:
+    return {} if found is None else {"X-Board-Found": "yes" if found else "no"}
+
+
+@router.get("/v1/devices/{device_id}/preview.jpg", response_class=JPEGResponse,
             responses={200: {"content": {"image/jpeg": {}}}})
-def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey) -> Response:
-    """The latest IR frame as a display-scaled 8-bit JPEG (what the web page polls)."""
+def preview_snapshot(device_id: str, devices: DevicesDep, _: StationKey,
+                     board: BoardQuery = None) -> Response:
+    """The latest IR frame as a display-scaled 8-bit JPEG (with ``board``: the checkerboard
+    drawn where it is found)."""
+    size = _board_size(board)
     _, grabber = devices.get(device_id).require()
     frame = grabber.fresh_frame(max_age_s=2.0, timeout_s=10.0)
     image = frame.ir if frame.ir is not None else frame.depth
-    return Response(encode_preview_jpeg(image), media_type="image/jpeg",
-                    headers={"Cache-Control": "no-store"})
+    jpeg, found = preview_with_board(image, size)
+    return Response(jpeg, media_type="image/jpeg",
+                    headers={"Cache-Control": "no-store", **_found(found)})
 
 
-@router.get("/v1/devices/{device_id}/preview.mjpg",
+@router.get("/v1/devices/{device_id}/preview.mjpg", response_class=MJPEGResponse,
             responses={200: {"content": {"multipart/x-mixed-replace": {}}}})
 def preview(device_id: str, devices: DevicesDep, _: StationKey,
             frames: int | None = Query(None, ge=1, le=100000,
                                        description="end the stream after this many frames"),
-            fps: float = Query(5.0, gt=0, le=30)) -> StreamingResponse:
-    """Live IR preview as MJPEG (multipart/x-mixed-replace), display-scaled to 8 bit."""
+            fps: float = Query(5.0, gt=0, le=30), board: BoardQuery = None) -> StreamingResponse:
+    """Live IR preview as MJPEG (multipart/x-mixed-replace), display-scaled to 8 bit; with
+    ``board`` each part has the checkerboard drawn and an ``X-Board-Found`` header."""
+    size = _board_size(board)
     handle = devices.get(device_id)
     _, grabber = handle.require()
 
@@ -91,8 +125,9 @@ def preview(device_id: str, devices: DevicesDep, _: StationKey,
                     return
             last_seq = frame.sequence
             image = frame.ir if frame.ir is not None else frame.depth
-            jpeg = encode_preview_jpeg(image)
-            yield (b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: "
+            jpeg, found = preview_with_board(image, size)
+            extra = "".join(f"{k}: {v}\r\n" for k, v in _found(found).items()).encode()
+            yield (b"--frame\r\nContent-Type: image/jpeg\r\n" + extra + b"Content-Length: "
                    + str(len(jpeg)).encode() + b"\r\n\r\n" + jpeg + b"\r\n")
             sent += 1
             time.sleep(max(0.0, period - (time.monotonic() - t0)))
@@ -100,7 +135,7 @@ def preview(device_id: str, devices: DevicesDep, _: StationKey,
     return StreamingResponse(parts(), media_type="multipart/x-mixed-replace; boundary=frame")
 
 
-@router.put("/v1/devices/{device_id}/emitter")
+@router.put("/v1/devices/{device_id}/emitter", response_model=EmitterState)
 def set_emitter(device_id: str, body: EmitterBody, devices: DevicesDep,
                 _: OperatorKey) -> dict:
     """Switch the device's projector on or off."""
@@ -111,7 +146,7 @@ def set_emitter(device_id: str, body: EmitterBody, devices: DevicesDep,
     return {"id": device_id, "emitter": camera.emitter}
 
 
-@router.put("/v1/devices/{device_id}/calibration")
+@router.put("/v1/devices/{device_id}/calibration", response_model=ActiveCalibration)
 def activate_calibration(device_id: str, body: ActivateBody, services: ServicesDep,
                          devices: DevicesDep, _: OperatorKey) -> dict:
     """Make a stored calibration the device's active one (used when a request names none)."""
@@ -120,7 +155,8 @@ def activate_calibration(device_id: str, body: ActivateBody, services: ServicesD
     return {"id": device_id, "calibration_id": body.calibration_id}
 
 
-@router.post("/v1/devices/{device_id}/recordings", status_code=201)
+@router.post("/v1/devices/{device_id}/recordings", status_code=201,
+             response_model=RecordingCreated)
 def capture_recording(device_id: str, body: CaptureBody, services: ServicesDep,
                       devices: DevicesDep, _: OperatorKey) -> dict:
     """Capture ``frames`` new frames from the device into a new recording."""

@@ -5,26 +5,34 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter
-from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field
+from fastapi.responses import FileResponse, Response
+from pydantic import Field
 
 from slcapture.service import measure
 from slcapture.service.db import RefinementRow
 from slcapture.service.deps import ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.files import check_id
+from slcapture.service.models import Roi, StrictBody
+from slcapture.service.schemas import Refinement
 
 router = APIRouter(tags=["refinements"], responses=ERROR_RESPONSES)
 
 
-class RefineBody(BaseModel):
+class PLYResponse(Response):
+    """A PLY answer (so that OpenAPI documents ``application/ply``, not JSON)."""
+
+    media_type = "application/ply"
+
+
+class RefineBody(StrictBody):
     recording_id: str = Field(max_length=40)
     frame: int = Field(0, ge=0)
     calibration_id: str = Field(max_length=40)
     primitive: Literal["plane", "sphere", "cuboid"]
     init: dict | None = Field(None, description="initial primitive JSON; default: detected")
     mask_png_base64: str | None = Field(None, max_length=20_000_000)
-    roi: tuple[int, int, int, int] | None = None
+    roi: Roi | None = None
     method: Literal["fast", "paper"] = "fast"
     refine_projector_f: bool = Field(
         False, description="also refine the projector focal length (a laser wavelength drift "
@@ -34,7 +42,7 @@ class RefineBody(BaseModel):
                            "metres); the answer then has 'mesh_url'")
 
 
-@router.post("/v1/refinements")
+@router.post("/v1/refinements", response_model=Refinement, response_model_exclude_none=True)
 def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) -> dict:
     """The same JSON as ``slcapture refine --json``, plus ``id`` and ``overlay_url`` (and
     ``mesh_url`` with ``"mesh": true``)."""
@@ -48,7 +56,7 @@ def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) ->
                               refine_projector_f=body.refine_projector_f, mesh=body.mesh)
 
 
-@router.get("/v1/meshes/{mesh_id}.ply",
+@router.get("/v1/meshes/{mesh_id}.ply", response_class=PLYResponse,
             responses={200: {"content": {"application/ply": {}}}})
 def mesh(mesh_id: str, services: ServicesDep, _: StationKey) -> FileResponse:
     """The PLY mesh of a refined primitive (a refinement posted with ``"mesh": true``)."""
@@ -58,7 +66,8 @@ def mesh(mesh_id: str, services: ServicesDep, _: StationKey) -> FileResponse:
     return FileResponse(path, media_type="application/ply")
 
 
-@router.get("/v1/refinements/{refinement_id}")
+@router.get("/v1/refinements/{refinement_id}", response_model=Refinement,
+            response_model_exclude_none=True)
 def get_refinement(refinement_id: str, services: ServicesDep, _: StationKey) -> dict:
     row = services.db.get(RefinementRow, check_id(refinement_id, "refinement"))
     if row is None:
