@@ -60,6 +60,7 @@ from core.segment import PlaneSegment, Segmentation, depth_noise_m, segment_plan
 from core.transforms import RigidTransform
 
 __all__ = [
+    "BoxRefused",
     "Detection",
     "DetectionError",
     "detect_background_plane",
@@ -76,6 +77,26 @@ __all__ = [
 
 class DetectionError(ValueError):
     """Nothing matching the request was found in the depth image (or the request is malformed)."""
+
+
+class BoxRefused(DetectionError):
+    """A box was found but is not measured: what the depth shows is not one whole box.
+
+    ``reason`` is a machine code: ``box_touches_border`` (the box top reaches the edge of
+    the image's depth, so part of it may lie outside the view) or ``several_boxes`` (the
+    top touches another box's top, or its outline is not one rectangle: boxes side by
+    side). ``detection`` is the box as it would have been measured (for overlays and
+    debugging); never report it as a measurement.
+    """
+
+    REASONS = ("box_touches_border", "several_boxes")
+
+    def __init__(self, reason: str, message: str, detection: Detection | None = None) -> None:
+        if reason not in self.REASONS:
+            raise ValueError(f"reason must be one of {', '.join(self.REASONS)}, got {reason!r}")
+        super().__init__(message)
+        self.reason = reason
+        self.detection = detection
 
 
 @dataclass(frozen=True)
@@ -123,15 +144,24 @@ def roi_mask(shape: tuple[int, int], roi: tuple[int, int, int, int]) -> np.ndarr
     return m
 
 
+def _region(camera: CameraModel, mask, roi) -> np.ndarray | None:
+    """``mask`` ∩ ``roi`` as an ``(H, W)`` bool (checked), or None when neither is given."""
+    region = None
+    if mask is not None:
+        region = np.asarray(mask, dtype=bool)
+        if region.shape != camera.shape:
+            raise DetectionError(f"mask has shape {region.shape}, expected {camera.shape}")
+    if roi is not None:
+        r = roi_mask(camera.shape, roi)
+        region = r if region is None else region & r
+    return region
+
+
 def _prepare(depth_m, camera: CameraModel, mask, roi) -> tuple[np.ndarray, np.ndarray]:
     points, valid = points_from_depth(depth_m, camera)
-    if mask is not None:
-        mask = np.asarray(mask, dtype=bool)
-        if mask.shape != camera.shape:
-            raise DetectionError(f"mask has shape {mask.shape}, expected {camera.shape}")
-        valid = valid & mask
-    if roi is not None:
-        valid = valid & roi_mask(camera.shape, roi)
+    region = _region(camera, mask, roi)
+    if region is not None:
+        valid = valid & region
     if valid.sum() < 3:
         raise DetectionError("the depth image has no valid pixels in the region considered")
     return points, valid
@@ -379,10 +409,117 @@ def _box_corner_signs() -> np.ndarray:
                     dtype=np.float64)
 
 
-def _top_segment(seg: Segmentation, seed, min_height_m: float, parallel_cos: float,
-                 min_support: int):
-    if seed is not None:
-        return _segment_under(seg, seed)
+def _footprint_m2(points: np.ndarray, normal: np.ndarray, camera: CameraModel) -> np.ndarray:
+    """Area (m²) on a plane with ``normal`` that each pixel of ``points`` ``(N, 3)`` covers:
+    ``z² cos θ / (fx fy |n · p̂|)`` (θ the ray's angle off the optical axis)."""
+    r = np.linalg.norm(points, axis=1)
+    cos_t = points[:, 2] / r
+    cos_i = np.maximum(np.abs(points @ normal) / r, 0.05)
+    return np.square(points[:, 2]) * cos_t / (camera.fx * camera.fy * cos_i)
+
+
+def _area_m2(points: np.ndarray, mask: np.ndarray, normal: np.ndarray,
+             camera: CameraModel) -> float:
+    return float(_footprint_m2(points[mask], normal, camera).sum())
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """A box-top candidate: the segment (or raised region) and its physical area (m²)."""
+
+    segment: PlaneSegment
+    area_m2: float
+
+
+def _inside(mask: np.ndarray, region: np.ndarray | None, valid: np.ndarray) -> bool:
+    """Whether ``mask`` is in ``region`` (None: everywhere): most of its pixels lie there, or
+    it holds most of the region's valid pixels (a rectangle inside a large top)."""
+    if region is None:
+        return True
+    common = np.count_nonzero(mask & region)
+    return common > 0.5 * min(np.count_nonzero(mask), np.count_nonzero(region & valid))
+
+
+def _raised_tops(seg: Segmentation, points, valid, floor: Plane, region, taken, camera,
+                 min_height_m: float, parallel_cos: float, min_support: int,
+                 min_area_m2: float, first_label: int) -> list[_Candidate]:
+    """Box tops too small for the cell segmentation, found on the height map over ``floor``.
+
+    A top only a few cells across never grows in ``segment_planes``: every one of its cells
+    has the floor in its 3 × 3 cell neighbourhood (a 10 cm top at 2 m is 28 px, 3.5 cells).
+    Here the pixels at least ``max(min_height_m / 2, 3 σ(z))`` above the floor (``region``
+    only, not in ``taken``) are grouped 8-connected; in each group the plane with the
+    floor's normal that most of them lie within 3 σ of (``fixed_normal_plane``) is a top
+    when it lies ``min_height_m`` above the floor, its points' own least-squares plane is
+    parallel to the floor (a strip of a side face is not) and they cover ``min_area_m2``
+    and ``min_support`` pixels. The plane returned has the floor's normal (a box resting on
+    the floor has its top parallel to it, and the floor's normal comes from far more
+    points).
+    """
+    n, d = floor.normal, floor.distance_m
+    with np.errstate(invalid="ignore"):
+        height = d - points @ n
+        raised = valid & (height > np.maximum(0.5 * min_height_m,
+                                              3.0 * depth_noise_m(points[..., 2])))
+    raised &= ~taken
+    if region is not None:
+        raised &= region
+    if np.count_nonzero(raised) < min_support:
+        return []
+    n_lab, lab, stats, _ = cv2.connectedComponentsWithStats(raised.astype(np.uint8), 8)
+    out = []
+    for i in range(1, n_lab):
+        if stats[i, cv2.CC_STAT_AREA] < min_support:
+            continue
+        comp = lab == i
+        pts = points[comp]
+        thr = 3.0 * float(depth_noise_m(np.median(pts[:, 2])))
+        try:
+            res = fixed_normal_plane(pts, n, thr, max_distance_m=d - min_height_m)
+        except ValueError:
+            continue
+        if res.support < min_support:
+            continue
+        top = np.zeros_like(comp)
+        vv, uu = np.nonzero(comp)
+        top[vv[res.inliers], uu[res.inliers]] = True
+        top_pts = points[top]
+        fit = Plane.fit(top_pts)
+        rms = float(np.sqrt(np.mean(fit.signed_distance(top_pts) ** 2)))
+        # a surface, not a strip (a level cut through a side face) or a lone rim
+        spread_m = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(top_pts.T))[1], 0.0)))
+        if abs(fit.normal @ n) < parallel_cos or rms > thr or spread_m < _RAISED_MIN_SPREAD_M:
+            continue
+        area = _area_m2(points, top, n, camera)
+        if area < min_area_m2 or not _stands_out(top, height, res.model.distance_m, d,
+                                                   valid, min_height_m):
+            continue
+        plane = Plane(n, res.model.distance_m)
+        segment = PlaneSegment(plane, top, int(top.sum()), rms, top_pts.mean(axis=0),
+                               first_label + len(out))
+        out.append(_Candidate(segment, area))
+    return out
+
+
+def _stands_out(top, height, d_top: float, d_floor: float, valid, min_height_m: float,
+                inner_px: int = 3, outer_px: int = 8) -> bool:
+    """Whether the valid pixels of a ring ``inner_px``–``outer_px`` around ``top`` lie mostly
+    at least ``min_height_m / 2`` below it (a box top drops to the floor at its edges; a
+    level band of a sloping surface continues at its own height)."""
+    def grown(r):
+        return cv2.dilate(top.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)) > 0
+
+    ring = grown(outer_px) & ~grown(inner_px) & valid
+    if not ring.any():
+        return True
+    drop = (d_floor - d_top) - height[ring]  # how far below the top the ring pixels are
+    return bool(np.median(drop) >= 0.5 * min_height_m)
+
+
+def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraModel,
+                    min_height_m: float, parallel_cos: float, min_support: int,
+                    min_area_m2: float) -> list[_Candidate]:
+    """Box-top candidates, largest first (see ``detect_box``); fragments left out."""
     n0 = seg.segments[0].plane.normal
     family = [s for s in seg.segments
               if s.plane.normal @ n0 > parallel_cos and s.support >= min_support]
@@ -390,21 +527,49 @@ def _top_segment(seg: Segmentation, seed, min_height_m: float, parallel_cos: flo
     # the floor tilted by noise has a different plane distance but its centroid on the floor
     level = {s.label: float(n0 @ s.centroid_m) for s in family}
     d_max = max(level.values())
-    above = [s for s in family if level[s.label] < d_max - min_height_m]
+    # the floor for the height map: the largest segment when it lies at the floor's level
+    # (a tilted piece of the floor may have its centroid a little farther), else the farthest
+    floor_seg = family[0] if level[family[0].label] > d_max - min_height_m else max(
+        family, key=lambda s: level[s.label])
+    above = [_Candidate(s, _area_m2(points, s.mask, s.plane.normal, camera)) for s in family
+             if level[s.label] < d_max - min_height_m and _inside(s.mask, region, valid)]
+    above = [c for c in above if c.area_m2 >= min_area_m2]
+    taken = np.zeros(valid.shape, dtype=bool)
+    for c in above:
+        taken |= c.segment.mask
+    if taken.any():  # the candidates' rims are theirs too
+        taken = cv2.dilate(taken.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    _, floor = grow_segment(seg, floor_seg, points, parallel_cos)
+    above += _raised_tops(seg, points, valid, floor, region, taken, camera, min_height_m,
+                          parallel_cos, min_support, min_area_m2, len(seg.segments))
     if not above:
         raise DetectionError(
-            "no box top found: no planar segment lies parallel to and at least "
-            f"{min_height_m * 100:.0f} cm above the floor (give a seed pixel on the box top)"
+            "no box top found: no planar surface lies parallel to and at least "
+            f"{min_height_m * 100:.0f} cm above the floor"
+            + (" inside the mask" if region is not None else "")
+            + " (give a seed pixel on the box top)"
         )
     # noisy depth breaks surfaces into pieces: a piece much smaller than the largest candidate
-    # is a fragment (of a top, a side or the floor), not a box of its own
-    big = max(s.support for s in above)
-    above = [s for s in above if s.support >= _MIN_TOP_SHARE * big]
-    return min(above, key=lambda s: float(np.linalg.norm(s.centroid_m)))
+    # (by area on the surface, so that a far box is not a fragment of a near one) is a
+    # fragment (of a top, a side or the floor), not a box of its own
+    big = max(c.area_m2 for c in above)
+    above = [c for c in above if c.area_m2 >= _MIN_TOP_SHARE * big]
+    return sorted(above, key=lambda c: -c.area_m2)
 
 
 # A candidate box top smaller than this share of the largest candidate is a fragment.
 _MIN_TOP_SHARE = 0.2
+# A top whose outline falls short of its minimum-area rectangle by more than this band (px)
+# is not one box's (see _outline_band_px). Measured on simulated station frames: single
+# boxes 10 x 10 cm to 60 x 40 cm at 1.2-2.2 m 1.1-3.6 px, two 30 x 20 cm tops side by side
+# at one height (offset, or turned by 15 degrees) 11.9-13.7 px.
+_MAX_OUTLINE_BAND_PX = 6.0
+# ... after closing notches of missing depth in its outline up to this radius (px)
+_RECT_CLOSE_PX = 3
+# A raised region is a top only when its points spread this far (standard deviation, m) in
+# both directions of its plane: a box at least about 3.5 cm wide (a strip cut through a side
+# face at one level is narrower).
+_RAISED_MIN_SPREAD_M = 0.01
 
 
 def _noise_scale(points: np.ndarray, mask: np.ndarray, plane: Plane,
@@ -465,41 +630,75 @@ def detect_box(
     min_height_m: float = 0.02,
     floor_threshold_m: float | None = None,
     parallel_angle_rad: float = np.deg2rad(10.0),
-    min_top_support: int = 500,
+    min_top_support: int = 100,
+    min_top_area_m2: float = 0.0015,
+    touch_gap_m: float = 0.02,
+    max_outline_band_px: float = _MAX_OUTLINE_BAND_PX,
+    border_px: int = 3,
     **segment_kwargs,
 ) -> Detection:
     """A box standing on a floor (paper §7.9), as a ``Cuboid`` (convention in the module docstring).
 
-    ``seed_pixel`` (u, v) on the box top selects the top plane; without it
-    the top is the segment whose centroid is nearest the camera among the
-    segments of at least ``min_top_support`` pixels parallel (within
-    ``parallel_angle_rad``) to the largest one whose centroids lie at least
-    ``min_height_m`` above the farthest of theirs (along the largest one's
-    normal), leaving out those under a fifth of the largest such candidate
-    (fragments). Segments of the same plane next to the top (within 8 px,
-    across holes) join it (``grow_segment``). The floor is the plane
-    with the top's normal, at least ``min_height_m`` beyond it, that most
-    points not on the top lie within ``floor_threshold_m`` of (default:
-    three times the noise model at the floor's median depth).
-    ``extra`` holds ``top_plane``, ``floor_plane``, ``top_support`` and
-    ``floor_support``.
+    ``mask`` and ``roi`` mark where the **box** is (its silhouette, as ``slcapture
+    detect --mask-out`` writes it, or a rectangle around it): the top is sought there,
+    the floor everywhere else. The whole image is segmented (``segment_planes``).
+    ``seed_pixel`` (u, v) on the box top selects the top plane; without it the top is
+    the candidate whose centroid is nearest the camera. Candidates: the segments of at
+    least ``min_top_support`` pixels parallel (within ``parallel_angle_rad``) to the
+    largest one whose centroids lie at least ``min_height_m`` above the farthest of
+    theirs (along the largest one's normal), and the raised regions of the height map
+    over the floor that are tops too small for the cell segmentation
+    (``_raised_tops``); each covering at least ``min_top_area_m2`` of surface (an area,
+    not a pixel count, so that a 10 × 10 cm top at 2 m counts like one at 1 m) and
+    mostly inside the mask; those under a fifth of the largest candidate's area are
+    fragments. Segments of the same plane next to the top (within 8 px, across holes)
+    join it (``grow_segment``). The floor is the plane with the top's normal, at least
+    ``min_height_m`` beyond it, that most points not on the top (and outside ``mask``)
+    lie within ``floor_threshold_m`` of (default: three times the noise model at the
+    floor's median depth). ``extra`` holds ``top_plane``, ``floor_plane``,
+    ``top_support``, ``floor_support`` and ``top_outline_band_px``.
+
+    Refusals (``BoxRefused``, a ``DetectionError``, with the box as measured):
+    ``box_touches_border`` when the top comes within ``border_px`` of the edge of the
+    image's depth; ``several_boxes`` when another candidate top (any height) comes
+    within ``touch_gap_m`` of the box's footprint, on the floor plane, or when the top's
+    outline falls short of its minimum-area rectangle by more than ``max_outline_band_px``
+    on average (two tops of one height side by side merge into one segment: an L or a
+    step, ``_outline_band_px``).
     """
-    points, valid = _prepare(depth_m, camera, mask, roi)
+    points, valid = points_from_depth(depth_m, camera)
+    region = _region(camera, mask, roi)
+    if np.count_nonzero(valid if region is None else valid & region) < 3:
+        raise DetectionError("the depth image has no valid pixels in the region considered")
     seed = _check_seed(seed_pixel, camera)
+    parallel_cos = float(np.cos(parallel_angle_rad))
     seg = segment_planes(points, valid, **segment_kwargs)
     if not seg.segments:
         raise DetectionError("no planar segment found in the depth image")
-    top = _top_segment(seg, seed, min_height_m, float(np.cos(parallel_angle_rad)),
-                       min_top_support)
-    top_mask, top_plane = grow_segment(seg, top, points, float(np.cos(parallel_angle_rad)))
+    try:
+        candidates = _top_candidates(seg, points, valid, region, camera, min_height_m,
+                                     parallel_cos, min_top_support, min_top_area_m2)
+    except DetectionError:
+        if seed is None:
+            raise
+        candidates = []
+    if seed is None:
+        top = min((c.segment for c in candidates),
+                  key=lambda s: float(np.linalg.norm(s.centroid_m)))
+    else:
+        top = _seeded_top(seg, seed, candidates)
+    top_mask, top_plane = grow_segment(seg, top, points, parallel_cos)
     n = top_plane.normal
     d_top = top_plane.distance_m
     top_centroid = points[top_mask].mean(axis=0)
 
-    # floor: normal fixed to the top's, 1-D consensus over the other points
+    # floor: normal fixed to the top's, 1-D consensus over the other points (outside the
+    # box's mask: the mask marks the box, the floor is around it)
     rest = valid & ~top_mask
+    if mask is not None:
+        rest &= ~np.asarray(mask, dtype=bool)
     if rest.sum() < 3:
-        raise DetectionError("no points outside the box top to find the floor in")
+        raise DetectionError("no points outside the box top (and its mask) to find the floor in")
     pts_rest = points[rest]
     if floor_threshold_m is None:
         s = pts_rest @ n
@@ -523,8 +722,8 @@ def detect_box(
     # the top's pixels where their rays meet the fitted top plane: the in-plane positions
     # then carry no per-pixel depth noise (the plane comes from thousands of points)
     depth_valid = np.isfinite(points[..., 2])  # before mask and ROI: where depth exists
-    rect = _top_rectangle(_RaysOnPlane(cached_ray_image(camera), n, d_top), top_mask,
-                          depth_valid, camera, origin, e1, e2)
+    rays_on_top = _RaysOnPlane(cached_ray_image(camera), n, d_top)
+    rect = _top_rectangle(rays_on_top, top_mask, depth_valid, camera, origin, e1, e2)
     length, width, a_len, top_centre = rect
     if a_len[0] < 0:  # point the length axis to increasing u (camera x)
         a_len = -a_len
@@ -545,9 +744,132 @@ def detect_box(
     cuboid = Cuboid(pose.translation_m, pose.rotation, np.array([length, width, height]))
 
     support_mask, rms = _cuboid_support(cuboid, points, valid, top_mask, camera)
+    foot_m = float(np.sqrt(np.mean(_footprint_m2(points[top_mask], n, camera))))
+    band = _outline_band_px(top_mask, rays_on_top, origin, e1, e2, foot_m)
     extra = {"top_plane": top_plane, "floor_plane": floor, "top_support": int(top_mask.sum()),
-             "floor_support": floor_res.support}
-    return Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
+             "floor_support": floor_res.support, "top_outline_band_px": band}
+    det = Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
+    _check_whole_box(det, top, top_mask, candidates, points, depth_valid, camera, border_px,
+                     touch_gap_m, max_outline_band_px)
+    return det
+
+
+def _seeded_top(seg: Segmentation, seed: tuple[int, int], candidates: list[_Candidate],
+                radius_px: int = 6) -> PlaneSegment:
+    """The segment under the seed pixel, else the raised-region candidate under it."""
+    try:
+        return _segment_under(seg, seed)
+    except DetectionError:
+        u, v = seed
+        for c in candidates:
+            m = c.segment.mask
+            if m[max(0, v - radius_px): v + radius_px + 1,
+                 max(0, u - radius_px): u + radius_px + 1].any():
+                return c.segment
+        raise
+
+
+def _top_corners(mask, plane: Plane, points, depth_valid, camera: CameraModel) -> np.ndarray:
+    """The four corners ``(4, 3)`` of the measured rectangle of a top ``mask`` on ``plane``."""
+    n, d = plane.normal, plane.distance_m
+    centroid = points[mask].mean(axis=0)
+    e1, e2 = _plane_basis(n)
+    origin = centroid - (centroid @ n - d) * n
+    length, width, a_len, centre = _top_rectangle(
+        _RaysOnPlane(cached_ray_image(camera), n, d), mask, depth_valid, camera, origin, e1, e2)
+    a_wid = np.cross(n, a_len)
+    return np.array([centre + sx * length / 2 * a_len + sy * width / 2 * a_wid
+                     for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+
+
+def _outline_band_px(top_mask, rays_on_top, origin, e1, e2, foot_m: float) -> float:
+    """How far (px, on average along its perimeter) the top's outline falls short of its
+    minimum-area rectangle: (rectangle area − outline area) / rectangle perimeter, in the
+    top plane, over the pixel footprint ``foot_m`` (m). A box top's outline is ragged and
+    rounded by the depth's matching window, 1–4 px; where two tops of one height meet side
+    by side the step between them adds a large piece (12 px and more on 30 × 20 cm boxes)."""
+    contour = _outer_contour(solid_region(top_mask, _RECT_CLOSE_PX))
+    pts = rays_on_top[contour[:, 1], contour[:, 0]] - origin
+    xy = np.stack([pts @ e1, pts @ e2], axis=1)
+    xy = xy[np.all(np.isfinite(xy), axis=1)].astype(np.float32)  # OpenCV wants float32
+    if len(xy) < 3:
+        return float("inf")
+    (_, _), (rw, rh), _ = cv2.minAreaRect(xy)
+    missing = max(float(rw * rh) - float(cv2.contourArea(xy)), 0.0)
+    return missing / max(2.0 * float(rw + rh), 1e-12) / foot_m
+
+
+def _polygon_gap_m(a: np.ndarray, b: np.ndarray, samples: int = 64) -> float:
+    """Smallest distance (m) between the outlines of two convex polygons ``(K, 2)``, zero when
+    one holds a vertex of the other."""
+    def outline(p):
+        t = np.linspace(0.0, 1.0, samples, endpoint=False)[:, None, None]
+        return (p[None] + t * (np.roll(p, -1, axis=0) - p)[None]).reshape(-1, 2)
+
+    def contains(p, q):  # vertices q inside the convex polygon p (either orientation)
+        e = np.roll(p, -1, axis=0) - p
+        rel = q[:, None, :] - p[None, :, :]
+        cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
+        return np.any(np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1))
+
+    if contains(a, b) or contains(b, a):
+        return 0.0
+    oa, ob = outline(a), outline(b)
+    return float(np.sqrt(np.min(np.sum((oa[:, None] - ob[None]) ** 2, axis=-1))))
+
+
+def _check_whole_box(det: Detection, top: PlaneSegment, top_mask, candidates, points,
+                     depth_valid, camera: CameraModel, border_px: int, touch_gap_m: float,
+                     max_outline_band_px: float) -> None:
+    """Raise ``BoxRefused`` unless the top is one whole box's (see ``detect_box``)."""
+    # the edge of the depth: the rows and columns of the image that have any
+    rows = np.flatnonzero(depth_valid.any(axis=1))
+    cols = np.flatnonzero(depth_valid.any(axis=0))
+    vv, uu = np.nonzero(solid_region(top_mask, 0))
+    if (uu.min() <= cols[0] + border_px or uu.max() >= cols[-1] - border_px
+            or vv.min() <= rows[0] + border_px or vv.max() >= rows[-1] - border_px):
+        raise BoxRefused(
+            "box_touches_border",
+            "the box top reaches the edge of the image (pixels "
+            f"u {uu.min()}–{uu.max()}, v {vv.min()}–{vv.max()} of "
+            f"{camera.width}x{camera.height}): part of the box may be out of view; move it "
+            "fully into view", det)
+    band = det.extra["top_outline_band_px"]
+    if band > max_outline_band_px:
+        raise BoxRefused(
+            "several_boxes",
+            f"the box top's outline is not one rectangle: it falls short of its rectangle by "
+            f"{band:.1f} px on average (expected at most {max_outline_band_px:.0f} px for one "
+            "box); boxes side by side at one height? Separate them", det)
+    floor = det.extra["floor_plane"]
+    e1, e2 = _plane_basis(floor.normal)
+
+    def on_floor(corners):
+        return np.stack([corners @ e1, corners @ e2], axis=1)
+
+    mine = None
+    for c in candidates:
+        s = c.segment
+        if s.label == top.label or np.any(s.mask & top_mask):
+            continue
+        if mine is None:
+            mine = on_floor(det.primitive.corners())
+            mine = mine[_hull(mine)]
+        theirs = on_floor(_top_corners(s.mask, s.plane, points, depth_valid, camera))
+        gap = _polygon_gap_m(mine, theirs)
+        if gap < touch_gap_m:
+            raise BoxRefused(
+                "several_boxes",
+                f"another box top ({c.area_m2 * 1e4:.0f} cm², "
+                f"{(floor.distance_m - s.plane.distance_m) * 100:.1f} cm above the floor) "
+                f"lies {gap * 100:.1f} cm from this box (expected at least "
+                f"{touch_gap_m * 100:.0f} cm): boxes touching each other are not measured; "
+                "separate them", det)
+
+
+def _hull(xy: np.ndarray) -> np.ndarray:
+    """Indices of the convex hull of points ``(N, 2)``, in order."""
+    return cv2.convexHull(xy.astype(np.float32), returnPoints=False)[:, 0]
 
 
 # Where in a gap of invalid depth at the box top's edge the edge is put: the middle (0.5)

@@ -227,11 +227,18 @@ def test_detect_box_errors():
         detect_box(only_floor, VGA)
     depth, floor, box = box_scene(seed=11)
     seed = np.round(VGA.project(box.center_m - 0.05 * floor.normal)).astype(int)
-    # only the top's neighbourhood is considered: nothing lies beyond it
+    # a mask marks the box, the floor is sought outside it: a mask of the whole image
+    # leaves nothing to find the floor in
+    with pytest.raises(DetectionError, match=r"no points outside the box top \(and its mask\)"):
+        detect_box(depth, VGA, seed_pixel=tuple(seed), mask=np.ones(VGA.shape, bool))
+    # a roi holding only part of the top and no floor marks where the box is: the top is
+    # found there, the floor in the rest of the image
     u, v = seed
-    roi = (int(u) - 20, int(v) - 20, 40, 40)
-    with pytest.raises(DetectionError, match="no points outside the box top"):
-        detect_box(depth, VGA, seed_pixel=tuple(seed), roi=roi, min_support=50)
+    in_roi = detect_box(depth, VGA, roi=(int(u) - 20, int(v) - 20, 40, 40))
+    assert cuboid_errors(in_roi.primitive, box).dimension_m < 0.008
+    # a roi on the floor alone holds no top
+    with pytest.raises(DetectionError, match="no box top found.*inside the mask"):
+        detect_box(depth, VGA, roi=(0, 400, 120, 80))
     # the seeded plane has only a nearer parallel plane beside it, nothing beyond it
     far = sl_depth(depth_from_primitives(VGA, [Plane(floor.normal, 0.9)]), seed=12)
     near = sl_depth(depth_from_primitives(VGA, [Plane(floor.normal, 0.8)]), seed=13)

@@ -6,7 +6,10 @@ support (the number of depth pixels that carry it). ``--json`` prints one
 object ``{"primitive": kind, "detected": {...}, "support": n, "rms_m": r,
 "elapsed_s": t, "frame": N, "extra": {...}}`` to stdout. ``--mask-out``
 writes the supporting pixels as an 8-bit PNG (255 = supporting), usable as
-``slcapture refine --mask``.
+``slcapture refine --mask``. For a cuboid ``--mask``/``--roi`` mark the box: its top is
+sought there, the floor outside. A box found but refused (``core.detect.BoxRefused``:
+touching the image border, several boxes) exits 3 with the reason on stderr (and, with
+``--json``, ``{"primitive", "frame", "refused": {"code", "message"}}`` on stdout).
 """
 
 from __future__ import annotations
@@ -20,12 +23,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.detect import Detection, detect_primitive
+from core.detect import BoxRefused, Detection, detect_primitive
 from core.primitives import Plane
 from drivers.storage import atomic_write_bytes, load_recording
 from slcapture.cli import CliError
 
-__all__ = ["parse_int_list", "read_mask_png", "register", "write_mask_png"]
+__all__ = ["parse_int_list", "read_mask_png", "refused", "register", "write_mask_png"]
+
+#: exit status of a box found but refused (DESIGN.md: "measured but refused")
+EXIT_REFUSED = 3
 
 log = logging.getLogger(__name__)
 
@@ -41,9 +47,12 @@ def register(subparsers) -> None:
     p.add_argument("--primitive", required=True, choices=("plane", "sphere", "cuboid"))
     p.add_argument("--seed-pixel", metavar="U,V",
                    help="a pixel on the plane (plane) or on the box top (cuboid)")
-    p.add_argument("--roi", metavar="X,Y,W,H", help="only consider this pixel rectangle")
+    p.add_argument("--roi", metavar="X,Y,W,H",
+                   help="only consider this pixel rectangle (cuboid: the box is in it, the "
+                        "floor is sought everywhere)")
     p.add_argument("--mask", metavar="MASK.png",
-                   help="only consider pixels where this 8-bit PNG is non-zero")
+                   help="only consider pixels where this 8-bit PNG is non-zero (cuboid: the "
+                        "box's pixels; the floor is sought outside them)")
     p.add_argument("--method", choices=("segment", "ransac"), default="segment",
                    help="plane detector (default: segment)")
     p.add_argument("--mask-out", metavar="MASK.png",
@@ -92,6 +101,14 @@ def write_mask_png(path: str | Path, mask: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.tobytes())
 
 
+def refused(exc: BoxRefused, primitive: str, frame: int, as_json: bool) -> CliError:
+    """The exit-3 error for a refused box; with ``as_json`` the refusal is printed on stdout."""
+    if as_json:
+        print(json.dumps({"primitive": primitive, "frame": frame,
+                          "refused": {"code": exc.reason, "message": str(exc)}}))
+    return CliError(f"box refused ({exc.reason}): {exc}", exit_code=EXIT_REFUSED)
+
+
 def _extra_json(det: Detection) -> dict:
     out = {}
     for key, value in det.extra.items():
@@ -121,8 +138,11 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--method only applies to --primitive plane")
 
     t0 = time.perf_counter()
-    det = detect_primitive(args.primitive, frame.depth_m(), camera, mask,
-                           seed_pixel=seed, roi=roi, method=args.method)
+    try:
+        det = detect_primitive(args.primitive, frame.depth_m(), camera, mask,
+                               seed_pixel=seed, roi=roi, method=args.method)
+    except BoxRefused as exc:
+        raise refused(exc, args.primitive, args.frame, args.json) from None
     elapsed = time.perf_counter() - t0
     log.debug("detected %s with support %d in %.3f s", args.primitive, det.support, elapsed)
     if args.mask_out:

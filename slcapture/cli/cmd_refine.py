@@ -8,8 +8,10 @@
                      [--refine-projector-f]
 
 Without ``--init`` the initial estimate comes from the frame's depth image
-(``core.detect``, inside ``--mask`` where given): plane segmentation and a
-least-squares fit, sphere RANSAC, box on a floor. For spheres and cuboids the
+(``core.detect``, inside ``--mask`` where given; for a cuboid the mask marks the box: its
+top is sought inside, the floor outside): plane segmentation and a least-squares fit,
+sphere RANSAC, box on a floor. A box the detector refuses (touching the image border,
+several boxes: ``core.detect.BoxRefused``) exits 3 with the reason. For spheres and cuboids the
 background plane (the detector's, or with ``--init`` the largest plane of the
 depth outside the primitive) is rendered too, so that the silhouette counts
 (``fast`` only; ``paper`` renders the primitive alone). ``--json`` prints exactly
@@ -35,13 +37,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from core.detect import DetectionError, detect_background_plane, detect_primitive
+from core.detect import (
+    BoxRefused,
+    DetectionError,
+    detect_background_plane,
+    detect_primitive,
+)
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, refine
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording
 from slcapture.cli import CliError
-from slcapture.cli.cmd_detect import read_mask_png
+from slcapture.cli.cmd_detect import read_mask_png, refused
 
 __all__ = ["register", "run"]
 
@@ -60,7 +67,9 @@ def register(subparsers) -> None:
                    help="calibration file (calibration.json with its pattern beside it)")
     p.add_argument("--primitive", required=True, choices=tuple(PRIMITIVE_KINDS))
     p.add_argument("--mask", metavar="MASK.png",
-                   help="8-bit PNG, non-zero = the primitive's pixels (default: all valid pixels)")
+                   help="8-bit PNG, non-zero = the primitive's pixels (default: all valid "
+                        "pixels); a cuboid's detection seeks the box top inside, the floor "
+                        "outside")
     p.add_argument("--init", metavar="INIT.json",
                    help="initial primitive in DESIGN.md's JSON (default: detected from depth)")
     p.add_argument("--method", choices=METHODS, default="fast",
@@ -148,6 +157,8 @@ def run(args) -> int:
         depth_m = np.where(frame.depth > 0, frame.depth * frame.depth_unit_m, np.nan)
         try:
             det = detect_primitive(args.primitive, depth_m, cam, mask)
+        except BoxRefused as exc:
+            raise refused(exc, args.primitive, args.frame, args.json) from None
         except DetectionError as exc:
             raise CliError(f"could not detect the {args.primitive} in the depth of frame "
                            f"{args.frame} ({exc}); give --init") from exc

@@ -18,7 +18,7 @@ from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
-from core.detect import DetectionError, detect_box
+from core.detect import BoxRefused, DetectionError, detect_box
 from core.feedback import canonical_box
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.refine import RefineError, refine
@@ -71,7 +71,9 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
     ``support_px``, ``rms_m``, ``floor`` (plane JSON), the refinement's ``cost_initial``,
     ``cost_final``, ``iterations``, ``stop_reason``, ``method``, ``projector_f`` (the refined
     projector focal length with ``refine_projector_f``, else None) and ``overlay_png`` bytes;
-    or ``{"error": (status, code, message)}`` when there is no box or it cannot be refined.
+    or ``{"error": (status, code, message)}`` when there is no box, it is refused
+    (``box_touches_border``, ``several_boxes``) or it cannot be refined. ``roi`` marks the
+    box: its top is sought inside, the floor everywhere.
     """
     cal = _calibration(calibration)
     roi = None if roi is None else tuple(int(v) for v in roi)
@@ -80,6 +82,8 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
     if det is None:
         try:
             det = detect_box(frame.depth_m(), frame.camera, roi=roi)
+        except BoxRefused as exc:  # box_touches_border, several_boxes: found, not measured
+            return {"error": (422, exc.reason, f"the box is not measured: {exc}")}
         except DetectionError as exc:
             return {"error": (422, "no_box_found",
                               f"no box found on the floor: {exc}. Put one box fully in view on "

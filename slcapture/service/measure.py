@@ -25,7 +25,13 @@ import numpy as np
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
-from core.detect import DetectionError, detect_background_plane, detect_plane, detect_primitive
+from core.detect import (
+    BoxRefused,
+    DetectionError,
+    detect_background_plane,
+    detect_plane,
+    detect_primitive,
+)
 from core.feedback import floor_change, plane_figures
 from core.formats import jsonable
 from core.overlay import BLUE, GREEN, draw_overlay
@@ -261,6 +267,8 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
     else:
         try:
             det = detect_primitive(kind, _depth_m(frame), frame.camera, mask, roi=_roi(roi))
+        except BoxRefused as exc:
+            raise ApiError(422, exc.reason, f"the box is not measured: {exc}") from None
         except DetectionError as exc:
             raise ApiError(422, "nothing_detected",
                            f"no {kind} found in the depth image: {exc}; give 'init' or a "

@@ -23,7 +23,8 @@ class FrameSource(BaseModel):
     frame: int = Field(0, ge=0)
     device_id: str | None = Field(None, max_length=80)
     roi: tuple[int, int, int, int] | None = Field(
-        None, description="pixel rectangle [x, y, w, h] to look in")
+        None, description="pixel rectangle [x, y, w, h] to look in (dimensioning: the box is "
+                          "in it, the floor is sought everywhere)")
 
     @model_validator(mode="after")
     def _one_source(self):
@@ -65,7 +66,8 @@ def _frame_source(services, devices, body: FrameSource):
 def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, _: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
     """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
-    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none.
+    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none,
+    ``box_touches_border`` / ``several_boxes`` when it is not one whole box in view.
     With ``Idempotency-Key`` a retry returns the first result and records nothing twice."""
     station_id = _station_id(body.station_id)
     cal_id = body.calibration_id
