@@ -1,0 +1,207 @@
+"""Box detection at a dimensioning station (issue 11, item 6), on simulated frames.
+
+The camera looks down (floor normal ``[0, sin a, cos a]``, a = 0–12°) at a floor 1.2–2.2 m
+below; boxes rest on it. Scenes are built here (``station``) and rendered once per module
+by ``drivers.sim`` (VGA, about 1–2 s a frame); the truth comes from the simulator.
+
+Tolerances: the sum of the three dimension errors within 2.5 cm for parcels (10 × 10 × 5 and
+12 × 10 × 6 cm, whose edges the depth's 9 px matching window blurs by 1–1.5 cm each at
+2 m), 1.6 cm for the 32.4 × 26.4 × 10 cm box (a fresh unit in ``test_detect_sim``).
+"""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from core.detect import BoxRefused, detect_box
+from core.metrics import cuboid_errors
+from core.primitives import primitive_from_json
+from drivers.sim import Simulator, parse_scene
+from drivers.storage import load_recording
+from slcapture.cli import main
+
+
+def _box(floor_n, floor_m, size, yaw_deg, offset, name="box"):
+    up = -np.asarray(floor_n)
+    e1 = np.cross(up, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    yaw = np.deg2rad(yaw_deg)
+    l1 = np.cos(yaw) * e1 + np.sin(yaw) * e2
+    on_axis = np.array([0.0, 0.0, floor_m / floor_n[2]])
+    centre = on_axis + offset[0] * e1 + offset[1] * e2 + up * size[2] / 2
+    return {"name": name, "type": "box", "center_m": centre.tolist(),
+            "rotation": np.stack([l1, np.cross(up, l1), up], axis=1).tolist(),
+            "size_m": list(size), "material": {"albedo": 0.8}}
+
+
+def station(tilt_deg, floor_m, boxes, unit=7):
+    """A scene: a floor ``floor_m`` below a camera tilted by ``tilt_deg`` from looking straight
+    down, and boxes ``(size_m, yaw_deg, (offset along the floor's two axes, m))``."""
+    a = np.deg2rad(tilt_deg)
+    n = [0.0, float(np.sin(a)), float(np.cos(a))]
+    objects = [{"name": "floor", "type": "plane", "normal": n, "distance_m": floor_m,
+                "material": {"albedo": 0.6}}]
+    objects += [_box(n, floor_m, size, yaw, off, f"box{i}")
+                for i, (size, yaw, off) in enumerate(boxes)]
+    return {"format": "slcapture.scene/1", "name": "station", "sensor": "astra",
+            "unit": {"seed": unit}, "objects": objects}
+
+
+SCENES = {
+    "parcel_2m": station(0.0, 2.0, [((0.10, 0.10, 0.05), 30.0, (0.0, 0.0))]),
+    "parcel_2m_square": station(0.0, 2.0, [((0.10, 0.10, 0.05), 0.0, (0.05, -0.03))]),
+    "parcel_1.2m": station(5.0, 1.2, [((0.12, 0.10, 0.06), 20.0, (0.0, 0.0))]),
+    "parcel_1.9m": station(3.0, 1.9, [((0.12, 0.10, 0.06), 35.0, (0.0, 0.0))]),
+    "box_1.5m": station(5.0, 1.5, [((0.324, 0.264, 0.10), 20.0, (0.0, 0.0))]),
+    "cut_by_border": station(5.0, 1.4, [((0.4, 0.3, 0.15), 10.0, (0.0, 0.7))]),
+    "touching_one_height": station(5.0, 1.6, [((0.3, 0.2, 0.15), 0.0, (0.0, -0.1)),
+                                              ((0.3, 0.2, 0.15), 0.0, (0.1, 0.1))]),
+    "touching_two_heights": station(5.0, 1.6, [((0.3, 0.2, 0.15), 0.0, (0.0, -0.1)),
+                                               ((0.3, 0.2, 0.10), 0.0, (0.0, 0.1))]),
+}
+
+
+@pytest.fixture(scope="module")
+def frames():
+    """Rendered frames by scene name: ``(frame, simulator, truths)`` (rendered on demand)."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            sim = Simulator(parse_scene(SCENES[name], name))
+            frame = sim.render(0)
+            truths = [primitive_from_json(t["primitive"]) for t in frame.extra["sim_truth"]
+                      if t["kind"] == "cuboid"]
+            cache[name] = (frame, sim, truths)
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name, tol_m", [("parcel_2m", 0.025), ("parcel_2m_square", 0.025),
+                                         ("parcel_1.2m", 0.025), ("parcel_1.9m", 0.025),
+                                         ("box_1.5m", 0.016)])
+def test_station_boxes_are_found_small_parcels_included(frames, name, tol_m):
+    frame, _, (truth,) = frames(name)
+    det = detect_box(frame.depth_m(), frame.camera)
+    err = cuboid_errors(det.primitive, truth)
+    assert err.dimension_m < tol_m, f"{name}: dimension error {err.dimension_m * 1000:.1f} mm"
+    assert err.center_m < 0.03, f"{name}: centre error {err.center_m * 1000:.1f} mm"
+    assert abs(det.primitive.size_m[2] - truth.size_m[2]) < 0.01
+
+
+def test_parcel_top_is_too_small_for_the_cell_segmentation_alone(frames):
+    """Why parcels were missed: the 10 cm top at 2 m is 28 px, 3.5 cells of 8 px; every cell's
+    3 x 3 neighbourhood holds the floor, so no segment grows there. The height map over the
+    floor finds it; with no floor outside the box, there is no height map and no top."""
+    from core.pointcloud import points_from_depth
+    from core.segment import segment_planes
+
+    frame, sim, _ = frames("parcel_2m")
+    box = sim.object_mask(0, "box0")
+    points, valid = points_from_depth(frame.depth_m(), frame.camera)
+    seg = segment_planes(points, valid)
+    on_box = seg.labels[box]
+    assert np.count_nonzero(on_box >= 0) < 0.1 * box.sum()  # the top is no segment
+    det = detect_box(frame.depth_m(), frame.camera)
+    assert np.count_nonzero(det.mask & box) > 0.5 * box.sum()
+
+
+def _silhouette_png(sim, name, path):
+    """The box's TRUE silhouette (the simulator's pixels wholly on it) as an 8-bit PNG."""
+    m = sim.object_mask(0, name)
+    assert cv2.imwrite(str(path), np.where(m, 255, 0).astype(np.uint8))
+    return m
+
+
+def test_mask_marks_the_box_and_the_floor_is_found_outside_it(frames, tmp_path):
+    frame, sim, (truth,) = frames("box_1.5m")
+    mask = _silhouette_png(sim, "box0", tmp_path / "box.png")
+    free = detect_box(frame.depth_m(), frame.camera)
+    masked = detect_box(frame.depth_m(), frame.camera, mask)
+    e_free = cuboid_errors(free.primitive, truth).dimension_m
+    e_mask = cuboid_errors(masked.primitive, truth).dimension_m
+    assert e_mask < 0.016 and abs(e_mask - e_free) < 0.003
+    # the floor came from outside the mask: the detected floor is the true floor
+    floor = masked.extra["floor_plane"]
+    true_floor = next(primitive_from_json(t["primitive"]) for t in frame.extra["sim_truth"]
+                      if t["kind"] == "plane")
+    assert abs(floor.distance_m - true_floor.distance_m) < 0.03
+    assert masked.extra["floor_support"] > 10 * mask.sum()  # the floor around the box
+
+
+def test_cli_refine_with_the_box_mask_and_no_init(frames, tmp_path, capsys):
+    """``slcapture refine --primitive cuboid --mask BOX.png`` without ``--init``: detected inside
+    the mask, with the floor outside it, then refined (it used to fail: no box top found)."""
+    _, sim, (truth,) = frames("box_1.5m")
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps(SCENES["box_1.5m"]))
+    rec, cal = tmp_path / "rec", tmp_path / "cal"
+    assert main(["simulate", str(scene), "--out", str(rec), "--frames", "1",
+                 "--export-calibration", str(cal)]) == 0
+    mask = tmp_path / "box.png"
+    _silhouette_png(sim, "box0", mask)
+    capsys.readouterr()
+    assert main(["refine", str(rec), "--frame", "0", "--calibration",
+                 str(cal / "calibration.json"), "--primitive", "cuboid", "--mask", str(mask),
+                 "--json", "--no-progress"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    initial = primitive_from_json(out["initial"], "cuboid")
+    assert cuboid_errors(initial, truth).dimension_m < 0.016
+    frame = load_recording(rec).load_frame(0)
+    free = detect_box(frame.depth_m(), frame.camera)
+    assert abs(cuboid_errors(free.primitive, truth).dimension_m
+               - cuboid_errors(initial, truth).dimension_m) < 0.003
+
+
+@pytest.mark.parametrize("name, reason, message", [
+    ("cut_by_border", "box_touches_border", "reaches the edge of the image"),
+    ("touching_one_height", "several_boxes", "not one rectangle"),
+    ("touching_two_heights", "several_boxes", "boxes touching each other"),
+])
+def test_boxes_cut_by_the_border_or_touching_are_refused(frames, name, reason, message):
+    frame, _, _ = frames(name)
+    with pytest.raises(BoxRefused, match=message) as info:
+        detect_box(frame.depth_m(), frame.camera)
+    assert info.value.reason == reason
+    assert info.value.detection is not None and info.value.detection.kind == "cuboid"
+
+
+def test_the_rules_keep_single_boxes(frames):
+    """The refusal figures of single boxes stay clear of their limits."""
+    for name in ("parcel_2m", "parcel_1.9m", "box_1.5m"):
+        frame, _, _ = frames(name)
+        det = detect_box(frame.depth_m(), frame.camera)
+        assert det.extra["top_outline_band_px"] < 4.5, name
+    frame, _, _ = frames("touching_one_height")
+    with pytest.raises(BoxRefused) as info:
+        detect_box(frame.depth_m(), frame.camera)
+    assert info.value.detection.extra["top_outline_band_px"] > 9.0
+
+
+def test_a_refused_box_exits_3_with_the_reason(frames, tmp_path, capsys):
+    scene = tmp_path / "scene.json"
+    scene.write_text(json.dumps(SCENES["touching_two_heights"]))
+    rec = tmp_path / "rec"
+    assert main(["simulate", str(scene), "--out", str(rec), "--frames", "1"]) == 0
+    capsys.readouterr()
+    assert main(["detect", str(rec), "--primitive", "cuboid"]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("slcapture detect: error: box refused (several_boxes):")
+    assert main(["detect", str(rec), "--primitive", "cuboid", "--json"]) == 3
+    out = json.loads(capsys.readouterr().out)
+    assert out["refused"]["code"] == "several_boxes" and out["frame"] == 0
+
+
+def test_the_service_answers_422_with_the_reason(frames):
+    from slcapture.service.compute import measure_box
+
+    frame, sim, _ = frames("cut_by_border")
+    out = measure_box(frame, sim.true_calibration(), None)
+    status, code, message = out["error"]
+    assert (status, code) == (422, "box_touches_border") and "edge of the image" in message
