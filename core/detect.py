@@ -494,7 +494,16 @@ def _raised_tops(seg: Segmentation, points, valid, floor: Plane, region, taken, 
         if area < min_area_m2 or not _stands_out(top, height, res.model.distance_m, d,
                                                    valid, min_height_m):
             continue
-        plane = Plane(n, res.model.distance_m)
+        # the level from the top's inner pixels: its rim, smeared towards the floor by the
+        # matching window, pulls the consensus down (parcels at 2 m: height -9 -> -5 mm)
+        d_top = res.model.distance_m
+        inner = cv2.erode(top.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        if np.count_nonzero(inner) >= 20:
+            s_in = points[inner] @ n
+            s_in = s_in[np.abs(s_in - d_top) < thr]
+            if len(s_in):
+                d_top = float(s_in.mean())
+        plane = Plane(n, d_top)
         segment = PlaneSegment(plane, top, int(top.sum()), rms, top_pts.mean(axis=0),
                                first_label + len(out))
         out.append(_Candidate(segment, area))
@@ -687,7 +696,10 @@ def detect_box(
                   key=lambda s: float(np.linalg.norm(s.centroid_m)))
     else:
         top = _seeded_top(seg, seed, candidates)
-    top_mask, top_plane = grow_segment(seg, top, points, parallel_cos)
+    if top.label < len(seg.segments):
+        top_mask, top_plane = grow_segment(seg, top, points, parallel_cos)
+    else:  # a raised region is whole already (and its plane is not a segment's)
+        top_mask, top_plane = top.mask, top.plane
     n = top_plane.normal
     d_top = top_plane.distance_m
     top_centroid = points[top_mask].mean(axis=0)
