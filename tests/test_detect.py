@@ -237,7 +237,7 @@ def test_detect_box_errors():
     in_roi = detect_box(depth, VGA, roi=(int(u) - 20, int(v) - 20, 40, 40))
     assert cuboid_errors(in_roi.primitive, box).dimension_m < 0.008
     # a roi on the floor alone holds no top
-    with pytest.raises(DetectionError, match="no box top found.*inside the mask"):
+    with pytest.raises(DetectionError, match=r"no box top found.*inside the mask"):
         detect_box(depth, VGA, roi=(0, 400, 120, 80))
     # the seeded plane has only a nearer parallel plane beside it, nothing beyond it
     far = sl_depth(depth_from_primitives(VGA, [Plane(floor.normal, 0.9)]), seed=12)

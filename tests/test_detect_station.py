@@ -135,21 +135,36 @@ def test_mask_marks_the_box_and_the_floor_is_found_outside_it(frames, tmp_path):
     assert masked.extra["floor_support"] > 10 * mask.sum()  # the floor around the box
 
 
-def test_cli_refine_with_the_box_mask_and_no_init(frames, tmp_path, capsys):
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """``recorded(name)``: ``slcapture simulate`` of a scene (one frame) with the unit's
+    calibration exported; ``(recording dir, calibration.json)``, made once per module."""
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            d = tmp_path_factory.mktemp(name)
+            scene = d / "scene.json"
+            scene.write_text(json.dumps(SCENES[name]))
+            rec, cal = d / "rec", d / "cal"
+            assert main(["simulate", str(scene), "--out", str(rec), "--frames", "1",
+                         "--export-calibration", str(cal)]) == 0
+            cache[name] = (rec, cal / "calibration.json")
+        return cache[name]
+
+    return get
+
+
+def test_cli_refine_with_the_box_mask_and_no_init(frames, recorded, tmp_path, capsys):
     """``slcapture refine --primitive cuboid --mask BOX.png`` without ``--init``: detected inside
     the mask, with the floor outside it, then refined (it used to fail: no box top found)."""
     _, sim, (truth,) = frames("box_1.5m")
-    scene = tmp_path / "scene.json"
-    scene.write_text(json.dumps(SCENES["box_1.5m"]))
-    rec, cal = tmp_path / "rec", tmp_path / "cal"
-    assert main(["simulate", str(scene), "--out", str(rec), "--frames", "1",
-                 "--export-calibration", str(cal)]) == 0
+    rec, cal = recorded("box_1.5m")
     mask = tmp_path / "box.png"
     _silhouette_png(sim, "box0", mask)
     capsys.readouterr()
-    assert main(["refine", str(rec), "--frame", "0", "--calibration",
-                 str(cal / "calibration.json"), "--primitive", "cuboid", "--mask", str(mask),
-                 "--json", "--no-progress"]) == 0
+    assert main(["refine", str(rec), "--frame", "0", "--calibration", str(cal),
+                 "--primitive", "cuboid", "--mask", str(mask), "--json", "--no-progress"]) == 0
     out = json.loads(capsys.readouterr().out)
     initial = primitive_from_json(out["initial"], "cuboid")
     assert cuboid_errors(initial, truth).dimension_m < 0.016
@@ -184,11 +199,8 @@ def test_the_rules_keep_single_boxes(frames):
     assert info.value.detection.extra["top_outline_band_px"] > 9.0
 
 
-def test_a_refused_box_exits_3_with_the_reason(frames, tmp_path, capsys):
-    scene = tmp_path / "scene.json"
-    scene.write_text(json.dumps(SCENES["touching_two_heights"]))
-    rec = tmp_path / "rec"
-    assert main(["simulate", str(scene), "--out", str(rec), "--frames", "1"]) == 0
+def test_a_refused_box_exits_3_with_the_reason(recorded, capsys):
+    rec, cal = recorded("touching_two_heights")
     capsys.readouterr()
     assert main(["detect", str(rec), "--primitive", "cuboid"]) == 3
     err = capsys.readouterr().err.strip().splitlines()
@@ -196,12 +208,48 @@ def test_a_refused_box_exits_3_with_the_reason(frames, tmp_path, capsys):
     assert main(["detect", str(rec), "--primitive", "cuboid", "--json"]) == 3
     out = json.loads(capsys.readouterr().out)
     assert out["refused"]["code"] == "several_boxes" and out["frame"] == 0
+    assert main(["refine", str(rec), "--frame", "0", "--calibration", str(cal),
+                 "--primitive", "cuboid", "--no-progress"]) == 3
+    assert "box refused (several_boxes)" in capsys.readouterr().err
 
 
-def test_the_service_answers_422_with_the_reason(frames):
-    from slcapture.service.compute import measure_box
+def test_the_service_answers_422_with_the_reason_and_uses_the_mask(frames, recorded):
+    """``POST /v1/dimensioning`` and ``/v1/refinements``: a refused box is a 422 with its code
+    and stores nothing; a cuboid refinement with the box's mask and no init is detected with
+    the floor outside the mask."""
+    import base64
+    import tempfile
 
-    frame, sim, _ = frames("cut_by_border")
-    out = measure_box(frame, sim.true_calibration(), None)
-    status, code, message = out["error"]
-    assert (status, code) == (422, "box_touches_border") and "edge of the image" in message
+    from fastapi.testclient import TestClient
+    from test_service_helpers import zip_dir
+
+    from slcapture.service import Settings, create_app
+    from slcapture.service.devices import DeviceManager
+
+    def upload(c, name):
+        rec, cal = recorded(name)
+        r = c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(rec))})
+        k = c.post("/v1/calibrations", files={"file": ("c.zip", zip_dir(cal.parent))})
+        assert r.status_code == 201 and k.status_code == 201, (r.text, k.text)
+        return r.json()["id"], k.json()["id"]
+
+    with tempfile.TemporaryDirectory() as data, TestClient(create_app(
+            Settings(data_dir=data, open_devices=False), devices=DeviceManager([]))) as c:
+        rec_id, cal_id = upload(c, "touching_two_heights")
+        body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id}
+        r = c.post("/v1/dimensioning", json=body)
+        assert r.status_code == 422 and r.json()["error"]["code"] == "several_boxes", r.text
+        r = c.post("/v1/refinements", json={**body, "primitive": "cuboid"})
+        assert r.status_code == 422 and r.json()["error"]["code"] == "several_boxes", r.text
+        assert c.get("/v1/measurements").json()["items"] == []
+        rec_id, cal_id = upload(c, "box_1.5m")
+        _, sim, (truth,) = frames("box_1.5m")
+        ok, png = cv2.imencode(".png", np.where(sim.object_mask(0, "box0"), 255, 0)
+                               .astype(np.uint8))
+        assert ok
+        r = c.post("/v1/refinements", json={
+            "recording_id": rec_id, "frame": 0, "calibration_id": cal_id,
+            "primitive": "cuboid", "mask_png_base64": base64.b64encode(png.tobytes()).decode()})
+        assert r.status_code == 200, r.text
+        initial = primitive_from_json(r.json()["initial"], "cuboid")
+        assert cuboid_errors(initial, truth).dimension_m < 0.016
