@@ -16,16 +16,20 @@ and their count.
   pixels), RANSAC with a 2.5 mm threshold and a geometric least-squares
   polish.
 - ``detect_box`` (§7.9): the top plane (the segment under a seed pixel, or the
-  segment nearest the camera among those parallel to and above the floor —
-  by their centroids' height — and not under a fifth of the largest such
-  segment; then joined by the pieces noise split off it), the floor by a
-  search with its normal fixed to the top's, length and width
+  candidate nearest the camera among the segments parallel to and above the floor —
+  by their centroids' height — and the raised regions of the height map over the
+  floor too small for the cell segmentation, each covering a minimum *area* and not
+  under a fifth of the largest candidate's; a segment then joined by the pieces noise
+  split off it; with a mask or ROI, only candidates inside it: the mask marks the box),
+  the floor by a search with its normal fixed to the top's (outside the mask), length
+  and width
   from the minimum-area rectangle of the top's points in the top plane (its
   sides then placed robustly from the top's contour, see
   ``_top_rectangle``; with holes in the top's depth its outline is closed
   first, ``solid_region``), the height as the distance between the two
   planes, and the pose by Horn's closed-form absolute orientation from the
-  eight corners.
+  eight corners. A box whose top touches the image border or another box's top, or
+  whose top is not one rectangle, is refused (``BoxRefused``, with a reason code).
 
 Holes and noise (laser speckle, dark or glossy spots) break planes into
 several segments at the 8 × 8 cell level and notch their outlines; the
