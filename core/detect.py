@@ -765,7 +765,14 @@ def detect_box(
     extra = {"top_plane": top_plane, "floor_plane": floor, "top_support": int(top_mask.sum()),
              "floor_support": floor_res.support, "top_outline_band_px": band}
     det = Detection(cuboid, support_mask, int(support_mask.sum()), rms, extra)
-    _check_whole_box(det, top, top_mask, candidates, points, depth_valid, camera, border_px,
+    neighbours = candidates
+    if region is not None:  # a box outside the mask may still touch this one
+        try:
+            neighbours = _top_candidates(seg, points, valid, None, camera, min_height_m,
+                                         parallel_cos, min_top_support, min_top_area_m2)
+        except DetectionError:
+            neighbours = []
+    _check_whole_box(det, top, top_mask, neighbours, points, depth_valid, camera, border_px,
                      touch_gap_m, max_outline_band_px)
     return det
 

@@ -187,6 +187,14 @@ def test_boxes_cut_by_the_border_or_touching_are_refused(frames, name, reason, m
     assert info.value.detection is not None and info.value.detection.kind == "cuboid"
 
 
+def test_a_mask_on_one_of_two_touching_boxes_does_not_hide_the_other(frames):
+    frame, sim, _ = frames("touching_two_heights")
+    for name in ("box0", "box1"):
+        with pytest.raises(BoxRefused, match="boxes touching each other") as info:
+            detect_box(frame.depth_m(), frame.camera, sim.object_mask(0, name))
+        assert info.value.reason == "several_boxes"
+
+
 def test_the_rules_keep_single_boxes(frames):
     """The refusal figures of single boxes stay clear of their limits."""
     for name in ("parcel_2m", "parcel_1.9m", "box_1.5m"):
