@@ -573,12 +573,14 @@ def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraMode
 # A candidate box top smaller than this share of the largest candidate is a fragment.
 _MIN_TOP_SHARE = 0.2
 # A top whose outline falls short of its minimum-area rectangle by more than this band (px)
-# is not one box's (see _outline_band_px). Measured on simulated station frames: single
-# boxes 10 x 10 cm to 60 x 40 cm at 1.2-2.2 m 1.1-3.6 px, two 30 x 20 cm tops side by side
-# at one height (offset, or turned by 15 degrees) 11.9-13.7 px.
-_MAX_OUTLINE_BAND_PX = 6.0
+# is not one box's (see _outline_band_px). Measured on simulated frames: single boxes 10 x 10
+# cm to 60 x 40 cm at 1.2-2.2 m 1.1-3.6 px, the 10 box poses of benchmarks/refine.py 2.9-4.5
+# px clean or with speckle 0.5 and up to 7.9 px with speckle 0.8 (holes notch the outline);
+# two 30 x 20 cm tops side by side at one height (offset, or turned by 15 degrees)
+# 11.6-13.7 px.
+_MAX_OUTLINE_BAND_PX = 9.0
 # ... after closing notches of missing depth in its outline up to this radius (px)
-_RECT_CLOSE_PX = 3
+_RECT_CLOSE_PX = 5
 # A raised region is a top only when its points spread this far (standard deviation, m) in
 # both directions of its plane: a box at least about 3.5 cm wide (a strip cut through a side
 # face at one level is narrower).
@@ -809,8 +811,9 @@ def _outline_band_px(top_mask, rays_on_top, origin, e1, e2, foot_m: float) -> fl
     """How far (px, on average along its perimeter) the top's outline falls short of its
     minimum-area rectangle: (rectangle area − outline area) / rectangle perimeter, in the
     top plane, over the pixel footprint ``foot_m`` (m). A box top's outline is ragged and
-    rounded by the depth's matching window, 1–4 px; where two tops of one height meet side
-    by side the step between them adds a large piece (12 px and more on 30 × 20 cm boxes)."""
+    rounded by the depth's matching window, 1–5 px (up to 8 px under strong laser speckle);
+    where two tops of one height meet side by side the step between them adds a large piece
+    (11.6 px and more on 30 × 20 cm boxes)."""
     contour = _outer_contour(solid_region(top_mask, _RECT_CLOSE_PX))
     pts = rays_on_top[contour[:, 1], contour[:, 0]] - origin
     xy = np.stack([pts @ e1, pts @ e2], axis=1)

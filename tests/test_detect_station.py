@@ -204,7 +204,7 @@ def test_the_rules_keep_single_boxes(frames):
     frame, _, _ = frames("touching_one_height")
     with pytest.raises(BoxRefused) as info:
         detect_box(frame.depth_m(), frame.camera)
-    assert info.value.detection.extra["top_outline_band_px"] > 9.0
+    assert info.value.detection.extra["top_outline_band_px"] > 10.5
 
 
 def test_a_refused_box_exits_3_with_the_reason(recorded, capsys):
