@@ -552,8 +552,8 @@ def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraMode
         taken |= c.segment.mask
     if taken.any():  # the candidates' rims are theirs too
         taken = cv2.dilate(taken.astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
-    _, floor = grow_segment(seg, floor_seg, points, parallel_cos)
-    above += _raised_tops(seg, points, valid, floor, region, taken, camera, min_height_m,
+    # the floor segment's own plane: fitted to most of the floor's pixels already
+    above += _raised_tops(seg, points, valid, floor_seg.plane, region, taken, camera, min_height_m,
                           parallel_cos, min_support, min_area_m2, len(seg.segments))
     if not above:
         raise DetectionError(
