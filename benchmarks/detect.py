@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/detect.py [--quick] [--shots N] [--units 7,11] [--seed S]
     .venv/bin/python benchmarks/detect.py --timing     # times only, on the fixture frames
+    .venv/bin/python benchmarks/detect.py --stations   # box detection at dimensioning stations
 
 For each simulated unit (``--units``: unit seeds, i.e. different factory
 calibration errors) it simulates ``--shots`` poses of each scene type with
@@ -28,6 +29,15 @@ radius < 1 cm and centre < 3 cm, box dimensions < 5 cm and centre < 5 cm),
 the share within the issue's figures
 (planes ≤ 1° and ≤ 1 cm, spheres ≤ 1 mm in radius, boxes ≤ 1 cm in the sum
 of dimension errors), mean ± std of the errors, and median / max times.
+
+``--stations`` (instead of the above): a dimensioning station, camera looking down (floor
+normal 0–12° off the optical axis) at a floor 1.0–2.2 m below, per unit: 12 parcels
+(10 × 10 × 5 and 12 × 10 × 6 cm, any yaw) and three boxes (32.4 × 26.4 × 10 to
+60 × 40 × 30 cm); then four scenes that must be refused (a box cut by the image border,
+two boxes touching side by side at one height and at two heights) and one with two boxes
+10 cm apart that must be measured. It prints, per size group, how many were found, the
+dimension error sum (mean, median, max) and the centre error, and per refusal scene the
+code returned.
 
 Baseline in the same run (the ratio column): the least-squares fit of the
 device depth inside the object's TRUE pixels eroded by 5 px (planes,
@@ -328,6 +338,113 @@ def run(units: list[int], shots: int, seed: int, speckle: bool = True,
     return stats
 
 
+def _station_box(floor_n, floor_m: float, size, yaw_deg: float, offset, name: str) -> dict:
+    up = -np.asarray(floor_n)
+    e1 = np.cross(up, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    yaw = np.deg2rad(yaw_deg)
+    l1 = np.cos(yaw) * e1 + np.sin(yaw) * e2
+    centre = (np.array([0.0, 0.0, floor_m / floor_n[2]]) + offset[0] * e1 + offset[1] * e2
+              + up * size[2] / 2)
+    return {"name": name, "type": "box", "center_m": centre.tolist(),
+            "rotation": np.stack([l1, np.cross(up, l1), up], axis=1).tolist(),
+            "size_m": list(size), "material": {"albedo": 0.8}}
+
+
+def station_scene(unit: int, tilt_deg: float, floor_m: float, boxes) -> dict:
+    """A floor ``floor_m`` below a camera ``tilt_deg`` off looking straight down, with boxes
+    ``(size_m, yaw_deg, (offset along the floor's two axes, m))`` resting on it."""
+    a = np.deg2rad(tilt_deg)
+    n = [0.0, float(np.sin(a)), float(np.cos(a))]
+    objects = [{"name": "floor", "type": "plane", "normal": n, "distance_m": floor_m,
+                "material": {"albedo": 0.6}}]
+    objects += [_station_box(n, floor_m, size, yaw, off, f"box{i}")
+                for i, (size, yaw, off) in enumerate(boxes)]
+    return {"format": "slcapture.scene/1", "name": "station", "sensor": "astra",
+            "unit": {"seed": unit}, "objects": objects}
+
+
+# (tilt deg, floor m, size m, yaw deg) of the single boxes of --stations
+STATION_BOXES = (
+    (0, 2.0, (0.10, 0.10, 0.05), 0), (0, 2.0, (0.10, 0.10, 0.05), 30),
+    (8, 2.0, (0.10, 0.10, 0.05), 10), (12, 2.2, (0.10, 0.10, 0.05), 40),
+    (0, 2.2, (0.10, 0.10, 0.05), 55), (4, 1.8, (0.10, 0.10, 0.05), 5),
+    (12, 1.0, (0.10, 0.10, 0.05), 15), (5, 1.2, (0.12, 0.10, 0.06), 20),
+    (10, 1.5, (0.12, 0.10, 0.06), 60), (3, 1.9, (0.12, 0.10, 0.06), 35),
+    (6, 1.7, (0.12, 0.10, 0.06), 80), (9, 1.4, (0.12, 0.10, 0.06), 45),
+    (5, 1.5, (0.324, 0.264, 0.10), 20), (10, 1.8, (0.45, 0.35, 0.25), 50),
+    (0, 2.2, (0.60, 0.40, 0.30), 70),
+)
+# (label, expected refusal code or None, tilt, floor m, boxes) of the other scenes
+STATION_PAIRS = (
+    ("cut by the image border", "box_touches_border", 5, 1.4,
+     [((0.4, 0.3, 0.15), 10, (0.0, 0.7))]),
+    ("touching, one height", "several_boxes", 5, 1.6,
+     [((0.3, 0.2, 0.15), 0, (0.0, -0.1)), ((0.3, 0.2, 0.15), 0, (0.1, 0.1))]),
+    ("touching, one height, turned", "several_boxes", 5, 1.6,
+     [((0.3, 0.2, 0.15), 10, (0.0, -0.1)), ((0.3, 0.2, 0.15), 25, (0.05, 0.105))]),
+    ("touching, two heights", "several_boxes", 5, 1.6,
+     [((0.3, 0.2, 0.15), 0, (0.0, -0.1)), ((0.3, 0.2, 0.10), 0, (0.0, 0.1))]),
+    ("10 cm apart", None, 5, 1.6,
+     [((0.3, 0.2, 0.15), 0, (0.0, -0.15)), ((0.3, 0.2, 0.10), 0, (0.0, 0.15))]),
+)
+
+
+def run_stations(units: list[int], seed: int) -> None:
+    """Box detection at dimensioning stations (see the module docstring, ``--stations``)."""
+    from core.detect import BoxRefused
+
+    t_start = time.perf_counter()
+    groups: dict[str, list] = {}
+    for unit in units:
+        for tilt, floor_m, size, yaw in STATION_BOXES:
+            label = ("parcel " if size[0] < 0.2 else "box ") + "x".join(
+                f"{100 * v:.4g}" for v in size) + " cm"
+            sim = Simulator(parse_scene(station_scene(unit, tilt, floor_m,
+                                                      [(size, yaw, (0.0, 0.0))])), seed)
+            frame = sim.render(0)
+            truth = _truth(sim, 0, "cuboid")[1]["primitive"]
+            t0 = time.perf_counter()
+            try:
+                e = cuboid_errors(detect_box(frame.depth_m(), frame.camera).primitive, truth)
+                groups.setdefault(label, []).append((e, time.perf_counter() - t0, floor_m))
+            except DetectionError as exc:
+                groups.setdefault(label, []).append((None, time.perf_counter() - t0, floor_m))
+                print(f"  unit {unit} {label} at {floor_m} m, tilt {tilt}: {exc}",
+                      file=sys.stderr)
+    refusals = []
+    for unit in units:
+        for label, code, tilt, floor_m, boxes in STATION_PAIRS:
+            sim = Simulator(parse_scene(station_scene(unit, tilt, floor_m, boxes)), seed)
+            frame = sim.render(0)
+            try:
+                detect_box(frame.depth_m(), frame.camera)
+                got = None
+            except BoxRefused as exc:
+                got = exc.reason
+            except DetectionError as exc:
+                got = f"not found ({exc})"
+            refusals.append((unit, label, code, got))
+    print(f"# box detection at dimensioning stations, units {units}, seed {seed} "
+          f"({time.perf_counter() - t_start:.0f} s)")
+    print(f"{'boxes':30} {'n':>3} {'found':>6}  {'floor [m]':>9}  "
+          f"{'dims sum mean / median / max [mm]':>34}  {'centre [mm]':>12}  {'time med [ms]':>13}")
+    for label, rows in groups.items():
+        errs = [e for e, _, _ in rows if e is not None]
+        dims = [1000 * e.dimension_m for e in errs]
+        dist = f"{min(r[2] for r in rows):.1f}-{max(r[2] for r in rows):.1f}"
+        figs = (f"{statistics.mean(dims):.1f} / {statistics.median(dims):.1f} / {max(dims):.1f}"
+                if dims else "-")
+        centre = f"{statistics.mean(1000 * e.center_m for e in errs):.1f}" if errs else "-"
+        print(f"{label:30} {len(rows):>3} {len(errs):>6}  {dist:>9}  {figs:>34}  {centre:>12}  "
+              f"{1000 * statistics.median(t for _, t, _ in rows):>13.0f}")
+    print(f"{'scene':30} {'unit':>4}  {'expected':>18}  {'got':>18}")
+    for unit, label, code, got in refusals:
+        mark = "" if got == code else "  <- differs"
+        print(f"{label:30} {unit:>4}  {code or 'measured':>18}  {got or 'measured':>18}{mark}")
+
+
 def timing(runs: int = 7) -> None:
     """Wall and CPU (process) time of segmentation and of each detector on the fixture frames."""
     from drivers.storage import load_recording
@@ -368,11 +485,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="skip the boxes-with-speckle rows (the refiner's 10 box poses x 3)")
     p.add_argument("--timing", action="store_true",
                    help="only time segmentation and the detectors on the fixture recordings")
+    p.add_argument("--stations", action="store_true",
+                   help="only box detection at dimensioning stations (camera looking down, "
+                        "parcels to large boxes, boxes touching each other or the border)")
     args = p.parse_args(argv)
     if args.timing:
         timing()
         return 0
     units = [int(u) for u in args.units.split(",")]
+    if args.stations:
+        run_stations(units, args.seed)
+        return 0
     shots = args.shots
     if args.quick:
         units, shots = units[:1], 2
