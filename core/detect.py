@@ -570,6 +570,10 @@ def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraMode
     return sorted(above, key=lambda c: -c.area_m2)
 
 
+# A top segment covering less than this (m², e.g. 17 x 17 cm) is measured from the raised
+# region over it instead (_as_raised): on 24 parcel frames of benchmarks/detect.py --stations
+# the dimension error sum went from 14.5 to 13.0 mm on average (none worse).
+_SMALL_TOP_M2 = 0.03
 # A candidate box top smaller than this share of the largest candidate is a fragment.
 _MIN_TOP_SHARE = 0.2
 # A top whose outline falls short of its minimum-area rectangle by more than this band (px)
@@ -704,6 +708,10 @@ def detect_box(
         top = _seeded_top(seg, seed, candidates)
     if top.label < len(seg.segments):
         top_mask, top_plane = grow_segment(seg, top, points, parallel_cos)
+        if _area_m2(points, top_mask, top_plane.normal, camera) < _SMALL_TOP_M2:
+            top, top_mask, top_plane = _as_raised(seg, top, top_mask, top_plane, points, valid,
+                                                  camera, min_height_m, parallel_cos,
+                                                  min_top_support, min_top_area_m2)
     else:  # a raised region is whole already (and its plane is not a segment's)
         top_mask, top_plane = top.mask, top.plane
     n = top_plane.normal
@@ -777,6 +785,23 @@ def detect_box(
     _check_whole_box(det, top, top_mask, neighbours, points, depth_valid, camera, border_px,
                      touch_gap_m, max_outline_band_px)
     return det
+
+
+def _as_raised(seg: Segmentation, top: PlaneSegment, top_mask, top_plane, points, valid,
+               camera: CameraModel, min_height_m: float, parallel_cos: float, min_support: int,
+               min_area_m2: float):
+    """A small top segment replaced by the raised region (``_raised_tops``) over it, when
+    there is one: a segment only a few cells across keeps to its inner cells and misses its
+    rim (12 x 10 cm parcels at 1.4-1.7 m came out 1-2 cm short); ``(top, mask, plane)``."""
+    near = cv2.dilate(top_mask.astype(np.uint8), np.ones((17, 17), np.uint8)) > 0
+    raised = _raised_tops(seg, points, valid, seg.segments[0].plane, near,
+                          np.zeros_like(near), camera, min_height_m, parallel_cos, min_support,
+                          min_area_m2, len(seg.segments) + 10_000 + top.label)
+    raised = [c for c in raised if np.any(c.segment.mask & top_mask)]
+    if not raised:
+        return top, top_mask, top_plane
+    s = raised[0].segment
+    return s, s.mask, s.plane
 
 
 def _seeded_top(seg: Segmentation, seed: tuple[int, int], candidates: list[_Candidate],
