@@ -529,6 +529,18 @@ def _stands_out(top, height, d_top: float, d_floor: float, valid, min_height_m: 
     return bool(np.median(drop) >= 0.5 * min_height_m)
 
 
+def _floor_segment(family: list[PlaneSegment], level: dict, min_height_m: float
+                   ) -> PlaneSegment:
+    """The floor for the height map, among the largest segment's parallel ``family`` with
+    their centroids' ``level`` (by label): the largest segment when it lies at the floor's
+    level (a tilted piece of the floor may have its centroid a little farther), else the
+    farthest."""
+    d_max = max(level.values())
+    if level[family[0].label] > d_max - min_height_m:
+        return family[0]
+    return max(family, key=lambda s: level[s.label])
+
+
 def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraModel,
                     min_height_m: float, parallel_cos: float, min_support: int,
                     min_area_m2: float) -> list[_Candidate]:
@@ -540,10 +552,7 @@ def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraMode
     # the floor tilted by noise has a different plane distance but its centroid on the floor
     level = {s.label: float(n0 @ s.centroid_m) for s in family}
     d_max = max(level.values())
-    # the floor for the height map: the largest segment when it lies at the floor's level
-    # (a tilted piece of the floor may have its centroid a little farther), else the farthest
-    floor_seg = family[0] if level[family[0].label] > d_max - min_height_m else max(
-        family, key=lambda s: level[s.label])
+    floor_seg = _floor_segment(family, level, min_height_m)
     above = [_Candidate(s, _area_m2(points, s.mask, s.plane.normal, camera)) for s in family
              if level[s.label] < d_max - min_height_m and _inside(s.mask, region, valid)]
     above = [c for c in above if c.area_m2 >= min_area_m2]
@@ -793,8 +802,13 @@ def _as_raised(seg: Segmentation, top: PlaneSegment, top_mask, top_plane, points
     """A small top segment replaced by the raised region (``_raised_tops``) over it, when
     there is one: a segment only a few cells across keeps to its inner cells and misses its
     rim (12 x 10 cm parcels at 1.4-1.7 m came out 1-2 cm short); ``(top, mask, plane)``."""
+    n0 = seg.segments[0].plane.normal
+    family = [s for s in seg.segments
+              if s.plane.normal @ n0 > parallel_cos and s.support >= min_support]
+    floor = _floor_segment(family, {s.label: float(n0 @ s.centroid_m) for s in family},
+                           min_height_m).plane
     near = cv2.dilate(top_mask.astype(np.uint8), np.ones((17, 17), np.uint8)) > 0
-    raised = _raised_tops(seg, points, valid, seg.segments[0].plane, near,
+    raised = _raised_tops(seg, points, valid, floor, near,
                           np.zeros_like(near), camera, min_height_m, parallel_cos, min_support,
                           min_area_m2, len(seg.segments) + 10_000 + top.label)
     raised = [c for c in raised if np.any(c.segment.mask & top_mask)]
