@@ -49,6 +49,10 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "no_ir": (422, "the frame has no IR image"),
     "no_box_found": (422, "no box on the floor in the frame (or roi)"),
     "no_floor_found": (422, "no floor plane in the frame (or roi)"),
+    "box_touches_border": (422, "the box top reaches the edge of the image's depth: part of "
+                                "it may be out of view (not measured)"),
+    "several_boxes": (422, "boxes touch each other, or the top is not one rectangle (not "
+                           "measured)"),
     "nothing_detected": (422, "no primitive of the kind asked for in the depth image"),
     "refinement_failed": (422, "the refinement did not converge to a usable result"),
     "mesh_failed": (422, "the refined primitive cannot be meshed (a plane with no depth near "

@@ -32,7 +32,8 @@ class FrameSource(StrictBody):
         None, max_length=80, description="capture now from this device (default: the "
                                          "station's device)")
     roi: Roi | None = Field(
-        None, description="pixel rectangle [x, y, w, h] to look in")
+        None, description="pixel rectangle [x, y, w, h] to look in (the box is in it, the "
+                          "floor is sought everywhere)")
 
     @model_validator(mode="after")
     def _one_source(self):
@@ -91,7 +92,8 @@ def _frame_source(services, devices, recording_id, frame_index, device_id):
 def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, who: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
     """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
-    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none.
+    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none,
+    ``box_touches_border`` / ``several_boxes`` when it is not one whole box in view.
     ``{"station_id": "st1"}`` alone measures with the station's device and roi. With
     ``Idempotency-Key`` (per station) a retry returns the first result and records nothing
     twice."""
