@@ -1235,6 +1235,11 @@ GAIN_WINDOW = 21
 """Window (px) of the per-region brightness gains of a scene level's virtual view."""
 SHADOW_LABEL = 8
 """A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
+SPHERE_SCENE = False
+"""Spheres with a background refined by the scene cost (``SPHERE_SCENE_LEVELS``) instead of
+the silhouette levels: not yet the default (README, the refiner's known gaps)."""
+SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 1.0, 1.0, 8),
+                                                                    (1.0, 0.5, 0.5, 8))
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
@@ -1425,7 +1430,8 @@ def refine(
     if levels is None:
         large = int(np.count_nonzero(region)) > FULL_RES_MAX_PIXELS
         if background is not None:
-            levels = SILHOUETTE_LEVELS["cuboid" if initial.kind == "cuboid" else "sphere"]
+            levels = (SPHERE_SCENE_LEVELS if SPHERE_SCENE and isinstance(initial, Sphere)
+                      else SILHOUETTE_LEVELS["cuboid" if initial.kind == "cuboid" else "sphere"])
         else:
             levels = tuple((s, b, 0.0, n) for s, b, n in FAST_LEVELS
                            if not (large and s == 1.0))
@@ -1507,7 +1513,9 @@ def refine(
                     # region (edges and silhouette count, on both sides). Spheres and free
                     # cuboids keep the silhouette cost of the valid pixels: on spheres the
                     # scene cost was not yet better (README, refiner's known gaps)
-                    scene = on_floor and image_sigma > 0
+                    scene = image_sigma > 0 and (on_floor or (
+                        SPHERE_SCENE and isinstance(initial, Sphere)
+                        and lev_background is not None))
                     lev_region = region
                     if scene and on_floor:  # the edges' band: where the extent is measured
                         lev_region = region & _edge_band(calibration, current, SCENE_BAND_PX)

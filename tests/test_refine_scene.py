@@ -129,3 +129,25 @@ def test_the_truth_is_a_fixed_point_of_every_primitive(scenes, name, noisy):
         r = refine(ir, cal, truth["cuboid"], background=truth["plane"])
         assert _worst_dimension_mm(r.refined, truth["cuboid"]) < 1.0
         assert cuboid_errors(r.refined, truth["cuboid"]).center_m < 1e-3
+
+
+def test_spheres_on_the_scene_cost_keep_the_truth_and_improve_a_detection(scenes, monkeypatch):
+    # the opt-in scene levels for spheres (core.refine.SPHERE_SCENE, not yet the default:
+    # README, the refiner's known gaps): the truth stays, a start 3 mm small is pulled out
+    import core.refine as R
+    from core.metrics import sphere_errors
+    from core.primitives import Sphere
+
+    monkeypatch.setattr(R, "SPHERE_SCENE", True)
+    sim = scenes["sphere_on_wall"]
+    cal = replace(sim.true_calibration(), psf_sigma_px=0.6)
+    truth = {t["kind"]: t["primitive"] for t in sim.truth(0)}
+    ir = sim.render(0).ir
+    r = refine(ir, cal, truth["sphere"], background=truth["plane"])
+    assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [True, True] or (
+        r.stop_reason == "no_improvement")
+    assert abs(sphere_errors(r.refined, truth["sphere"]).radius_m) < 5e-4
+    small = Sphere(truth["sphere"].center_m, truth["sphere"].radius_m - 0.003)
+    e = sphere_errors(refine(ir, cal, small, background=truth["plane"]).refined,
+                      truth["sphere"])
+    assert abs(e.radius_m) < 1e-3 and e.center_m < 2e-3
