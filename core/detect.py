@@ -488,7 +488,10 @@ def _raised_tops(seg: Segmentation, points, valid, floor: Plane, region, taken, 
         vv, uu = np.nonzero(comp)
         top[vv[res.inliers], uu[res.inliers]] = True
         top_pts = points[top]
-        fit = Plane.fit(top_pts)
+        try:
+            fit = Plane.fit(top_pts)
+        except ValueError:  # collinear inliers (a line of pixels): no surface, no top
+            continue
         rms = float(np.sqrt(np.mean(fit.signed_distance(top_pts) ** 2)))
         # a surface, not a strip (a level cut through a side face) or a lone rim
         spread_m = float(np.sqrt(max(np.linalg.eigvalsh(np.cov(top_pts.T))[1], 0.0)))

@@ -261,3 +261,15 @@ def test_the_service_answers_422_with_the_reason_and_uses_the_mask(frames, recor
         assert r.status_code == 200, r.text
         initial = primitive_from_json(r.json()["initial"], "cuboid")
         assert cuboid_errors(initial, truth).dimension_m < 0.016
+
+
+def test_a_raised_top_of_collinear_pixels_is_no_top():
+    # the robustness sweep's box seen through the Kinect pattern: a raised-region candidate
+    # whose inliers lie on one line made Plane.fit raise ValueError out of detect_box
+    from benchmarks.measure import depth_m
+    from benchmarks.robustness import BOX_POSES, ROWS, box_doc
+
+    sim = Simulator(parse_scene(box_doc(ROWS["Kinect pattern"], BOX_POSES[0]), "k"), seed=0)
+    truth = next(t for t in sim.truth(0) if t["kind"] == "cuboid")["primitive"]
+    det = detect_box(depth_m(sim.render(0)), sim.true_calibration().camera)
+    assert np.max(np.abs(np.sort(det.primitive.size_m) - np.sort(truth.size_m))) < 0.01
