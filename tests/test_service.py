@@ -290,6 +290,28 @@ def test_grabber_wait_times_out():
         g.stop(2.0)
 
 
+def test_grabbers_left_running_are_stopped_at_exit():
+    # the process's atexit hook stops them before daemon threads are killed mid-read (a
+    # thread killed inside native code aborts the process)
+    import subprocess
+    import sys
+
+    from slcapture.service import grabber as G
+
+    g = Grabber(FakeCamera())
+    g.start()
+    assert g in G._LIVE and g.running
+    G._stop_all_at_exit()
+    assert not g.running and g.report().reason == "stopped"
+    # and in a real process left with a reading grabber: it exits cleanly
+    code = ("import sys; sys.path.insert(0, 'tests'); from test_service import FakeCamera; "
+            "from slcapture.service.grabber import Grabber; g = Grabber(FakeCamera()); "
+            "g.start(); g.wait_frame(timeout_s=5); print('left running')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0 and "left running" in out.stdout, out.stderr
+
+
 # -- uploads -----------------------------------------------------------------------------------
 
 

@@ -15,9 +15,11 @@ so an idle service costs no CPU (a simulated camera renders each frame).
 
 from __future__ import annotations
 
+import atexit
 import logging
 import threading
 import time
+import weakref
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -27,6 +29,19 @@ from drivers.base import Camera, CaptureError, EndOfStream, Frame, StreamTimeout
 __all__ = ["Grabber", "GrabberReport"]
 
 log = logging.getLogger(__name__)
+
+# every started grabber, so that the process stops them before it ends: a daemon thread
+# still inside a device's or OpenCV's native code when the interpreter finalises is killed
+# there, and C++ code aborts the whole process ("terminate called without an active
+# exception") — seen at the end of a test run that left servers' grabbers running
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _stop_all_at_exit(timeout_s: float = 2.0) -> None:
+    """Stop every grabber still running (atexit runs before daemon threads are killed)."""
+    for grabber in list(_LIVE):
+        grabber.stop(timeout_s)
 
 
 @dataclass(frozen=True)
@@ -149,6 +164,7 @@ class Grabber:
         self._reason, self._error = "running", None
         self._thread = threading.Thread(target=self._loop, name=f"grab {self._name}", daemon=True)
         self._thread.start()
+        _LIVE.add(self)
 
     def _loop(self) -> None:
         reason, error = "stopped", None
