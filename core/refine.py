@@ -283,6 +283,18 @@ def _odd(x: float) -> int:
     return k if k % 2 == 1 else k + 1
 
 
+def _region_sums(observed: np.ndarray, virtual: np.ndarray, region: np.ndarray,
+                 window: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(B(I m), B(V m))`` float32: the ``window`` box sums of the observed and virtual
+    images inside the bool ``region`` (zero outside the image)."""
+    m = region.astype(np.float32)
+    num = cv2.boxFilter(observed * m, -1, (window, window), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(virtual * m, -1, (window, window), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    return num, den
+
+
 def _label_gains(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
                  window: int, boxes: list) -> np.ndarray:
     """``(H, W)`` float32: per region of ``labels`` (0 = none) the local ratio of the observed
@@ -292,11 +304,7 @@ def _label_gains(observed: np.ndarray, virtual: np.ndarray, labels: np.ndarray,
     for k, box in boxes:
         # within the region's bounding box: every pixel of the region is there (exact sums)
         region = labels[box] == k
-        m = region.astype(np.float32)
-        num = cv2.boxFilter(observed[box] * m, -1, (window, window), normalize=False,
-                            borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(virtual[box] * m, -1, (window, window), normalize=False,
-                            borderType=cv2.BORDER_CONSTANT)
+        num, den = _region_sums(observed[box], virtual[box], region, window)
         ok = region & (den > 1e-6)
         gains[box][ok] = num[ok] / den[ok]
     return gains
@@ -316,11 +324,7 @@ def _label_gain_fields(observed: np.ndarray, virtual: np.ndarray, labels: np.nda
         x0, x1 = max(0, xs.start - r), min(w, xs.stop + r)
         box = (slice(y0, y1), slice(x0, x1))
         region = labels[box] == k
-        m = region.astype(np.float32)
-        num = cv2.boxFilter(observed[box] * m, -1, (window, window), normalize=False,
-                            borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(virtual[box] * m, -1, (window, window), normalize=False,
-                            borderType=cv2.BORDER_CONSTANT)
+        num, den = _region_sums(observed[box], virtual[box], region, window)
         ok = den > 1e-6
         field = np.zeros(den.shape, dtype=np.float32)
         np.divide(num, den, out=field, where=ok)
