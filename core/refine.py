@@ -25,8 +25,14 @@ observed image ``I'`` and virtual view ``V'(θ)`` over the primitive's mask
   on its background (a box on a floor) is refined standing on it: the floor is
   refined first as a plane on a ring around the box and its shadow, then the
   box's six on-floor parameters on its faces (analytic Jacobian, each face
-  normalised apart), then the side faces the camera barely sees by the
-  silhouette (``ON_FLOOR_LEVELS``).
+  normalised apart), then its footprint on the *scene cost* (``ON_FLOOR_LEVELS``):
+  a fixed band of pixels around the starting silhouette's border, on which the
+  box, the floor and the box's projector shadow are rendered together, scaled per
+  region by the observed brightness, blurred in image space by the level's blur and
+  the calibration's PSF (``Calibration.psf_sigma_px``) and normalised over the one
+  fixed support — so that the edges count on both sides and a shrinking box cannot
+  lower the cost. A fast refinement that cannot lower its last level's cost from the
+  start returns the start (``stop_reason`` ``no_improvement``).
 
 ``cost_initial`` and ``cost_final`` are always the paper's cost at full
 resolution (raw pattern, raw image), so that both methods compare directly.
