@@ -79,7 +79,7 @@ def _quiet_stdout() -> None:
         os.dup2(devnull, sys.stdout.fileno())
         os.close(devnull)
     except (OSError, ValueError, AttributeError, io.UnsupportedOperation):
-        pass
+        pass  # stdout is closed or no file descriptor: the final flush has nothing to fail on
 
 
 def _internal_error_log(command: str) -> str | None:
