@@ -29,6 +29,7 @@ __all__ = [
     "check_principal_point",
     "check_range",
     "describe_range",
+    "is_finite_number",
 ]
 
 #: an image side (camera or projector), pixels
@@ -52,6 +53,17 @@ DISTANCE_M = (1e-4, 100.0)
 JSON_MAX_DEPTH = 64
 #: JSON numbers with more digits than this are refused (float64 has 17)
 JSON_MAX_DIGITS = 40
+
+
+def is_finite_number(x) -> bool:
+    """``x`` is a JSON number (an ``int`` or ``float``, not a ``bool``) with a finite value
+    (an integer too large for a float is not)."""
+    if isinstance(x, bool) or not isinstance(x, int | float):
+        return False
+    try:
+        return math.isfinite(float(x))
+    except OverflowError:
+        return False
 
 
 def describe_range(lo: float, hi: float, unit: str = "") -> str:

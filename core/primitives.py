@@ -18,12 +18,12 @@ the box axes in the camera frame) and ``size`` (full extents along them,
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import ClassVar
 
 import numpy as np
 
+from core.plausible import is_finite_number
 from core.transforms import is_rotation, matrix_to_rotvec, rotvec_to_matrix
 
 __all__ = [
@@ -286,14 +286,7 @@ class PrimitiveFieldError(ValueError):
 def _check_json_numbers(value, key: str, n: int, kind: str) -> None:
     """``value`` is a number (``n == 1``), a list of ``n`` numbers, or 3 lists of 3 (``n == 9``);
     ``ValueError`` naming ``key`` otherwise."""
-    def finite(x) -> bool:
-        if isinstance(x, bool) or not isinstance(x, int | float):
-            return False
-        try:
-            return math.isfinite(float(x))
-        except OverflowError:
-            return False
-
+    finite = is_finite_number
     if n == 1:
         ok = finite(value)
         want = "a finite number"

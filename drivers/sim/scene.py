@@ -73,7 +73,6 @@ Errors raise :class:`SceneError` naming the file and the field.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -168,15 +167,6 @@ class Scene:
 # -- parsing ------------------------------------------------------------------------------
 
 
-def _finite_number(x) -> bool:
-    if isinstance(x, bool) or not isinstance(x, int | float):
-        return False
-    try:
-        return math.isfinite(float(x))
-    except OverflowError:
-        return False
-
-
 def _shown(v) -> str:
     text = repr(v)
     return text if len(text) <= 60 else text[:57] + "..."
@@ -215,7 +205,7 @@ class _Ctx:
         if key not in d:
             raise self.fail(f"{where}.{key}", f"missing (expected {n} numbers)")
         v = d[key]
-        ok = isinstance(v, list) and len(v) == n and all(map(_finite_number, v))
+        ok = isinstance(v, list) and len(v) == n and all(map(plausible.is_finite_number, v))
         if not ok:
             raise self.fail(f"{where}.{key}",
                             f"expected a list of {n} finite numbers, got {_shown(v)}")
@@ -530,7 +520,7 @@ def _check_unit(ctx: _Ctx, unit: dict, width: int, height: int) -> None:
             values = ctx.vector(unit, key, "unit", n).tolist()
         else:
             ok = isinstance(value, list) and len(value) in (4, 5) and all(
-                map(_finite_number, value))
+                map(plausible.is_finite_number, value))
             if not ok:
                 raise ctx.fail(f"unit.{key}",
                                "expected 4 or 5 finite Brown coefficients (k1 k2 p1 p2 [k3]), "
