@@ -772,15 +772,8 @@ def _auto_region(calibration: Calibration, primitive: Primitive) -> np.ndarray:
     cam = calibration.camera
     if isinstance(primitive, Plane):
         return np.ones(cam.shape, dtype=bool)
-    corners = _bounding_corners(primitive)
-    y0, y1, x0, x1 = 0, cam.height, 0, cam.width
-    if np.all(corners[:, 2] > 1e-6):  # only the rectangle of the image that can see it
-        uv = cam.project(corners)
-        m = _SIZE_AUTO_MARGIN_PX + 2
-        x0 = min(max(0, int(np.floor(uv[:, 0].min())) - m), cam.width)
-        y0 = min(max(0, int(np.floor(uv[:, 1].min())) - m), cam.height)
-        x1 = max(min(cam.width, int(np.ceil(uv[:, 0].max())) + m + 1), x0)
-        y1 = max(min(cam.height, int(np.ceil(uv[:, 1].max())) + m + 1), y0)
+    # only the rectangle of the image that can see it
+    y0, y1, x0, x1 = _image_rect(cam, primitive, _SIZE_AUTO_MARGIN_PX + 2)
     seen = np.zeros(cam.shape, dtype=np.uint8)
     if x1 > x0 and y1 > y0:
         tr = trace_rays(calibration, primitive, camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3),
