@@ -25,31 +25,13 @@ from drivers.storage import load_recording
 from slcapture.cli import main
 
 
-def _box(floor_n, floor_m, size, yaw_deg, offset, name="box"):
-    up = -np.asarray(floor_n)
-    e1 = np.cross(up, [1.0, 0.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
-    yaw = np.deg2rad(yaw_deg)
-    l1 = np.cos(yaw) * e1 + np.sin(yaw) * e2
-    on_axis = np.array([0.0, 0.0, floor_m / floor_n[2]])
-    centre = on_axis + offset[0] * e1 + offset[1] * e2 + up * size[2] / 2
-    return {"name": name, "type": "box", "center_m": centre.tolist(),
-            "rotation": np.stack([l1, np.cross(up, l1), up], axis=1).tolist(),
-            "size_m": list(size), "material": {"albedo": 0.8}}
-
-
 def station(tilt_deg, floor_m, boxes, unit=7):
     """A scene: a floor ``floor_m`` below a camera tilted by ``tilt_deg`` from looking straight
-    down, and boxes ``(size_m, yaw_deg, (offset along the floor's two axes, m))``."""
-    a = np.deg2rad(tilt_deg)
-    n = [0.0, float(np.sin(a)), float(np.cos(a))]
-    objects = [{"name": "floor", "type": "plane", "normal": n, "distance_m": floor_m,
-                "material": {"albedo": 0.6}}]
-    objects += [_box(n, floor_m, size, yaw, off, f"box{i}")
-                for i, (size, yaw, off) in enumerate(boxes)]
-    return {"format": "slcapture.scene/1", "name": "station", "sensor": "astra",
-            "unit": {"seed": unit}, "objects": objects}
+    down, and boxes ``(size_m, yaw_deg, (offset along the floor's two axes, m))`` — the
+    scenes of ``benchmarks/detect.py --stations``."""
+    from benchmarks.detect import station_scene
+
+    return station_scene(unit, tilt_deg, floor_m, boxes)
 
 
 SCENES = {
