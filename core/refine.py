@@ -512,16 +512,8 @@ class _Level:
         if self.scene:
             return self._render_scene(primitive, tr)
         if self.background is not None:
-            b_value, b_valid, b_points, b_u, b_v, _ = self.background
-            seen = b_valid & ~tr.hit
-            idx = np.flatnonzero(seen)
-            box = _pattern_box(self.calibration, primitive)
-            if box is not None:  # only points inside the primitive's pattern box can be shaded
-                u0, u1, v0, v1 = box
-                bu, bv = b_u[idx], b_v[idx]
-                idx = idx[(bu >= u0) & (bu <= u1) & (bv >= v0) & (bv <= v1)]
-            dark = shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)
-            seen[idx[dark]] = False
+            b_value, b_valid = self.background[:2]
+            seen = self._lit_background(primitive, b_valid & ~tr.hit)
             valid = valid | seen
             value = np.where(seen, b_value, value)
             if labels is not None:
@@ -538,6 +530,21 @@ class _Level:
             return tr, labels, vimg
         return tr, self._image(valid, bool), vimg
 
+    def _lit_background(self, primitive: Primitive, seen: np.ndarray) -> np.ndarray:
+        """``seen`` (bool per ray: background points in view, overwritten) less the points in
+        the primitive's projector shadow. Only points whose pattern pixel lies inside the
+        primitive's pattern box can be shaded, so only those are tested."""
+        _, _, b_points, b_u, b_v, _ = self.background
+        idx = np.flatnonzero(seen)
+        box = _pattern_box(self.calibration, primitive)
+        if box is not None:
+            u0, u1, v0, v1 = box
+            bu, bv = b_u[idx], b_v[idx]
+            idx = idx[(bu >= u0) & (bu <= u1) & (bv >= v0) & (bv <= v1)]
+        dark = shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)
+        seen[idx[dark]] = False
+        return seen
+
     def _render_scene(self, primitive: Primitive, tr) -> tuple:
         """``(trace, labels, virtual image)`` of the scene: the primitive and the background
         with the primitive's projector shadow, each lit region scaled by its local brightness
@@ -547,7 +554,7 @@ class _Level:
 
         Labels: 0 nothing, 1 the lit background, 2 + face (a sphere: 2) the lit primitive,
         ``SHADOW_LABEL`` every surface the projector does not light."""
-        b_value, b_valid, b_points, b_u, b_v, b_hit = self.background
+        b_value, b_valid, b_hit = self.background[0], self.background[1], self.background[5]
         labels = np.zeros(len(tr.valid), dtype=np.int8)
         labels[tr.valid] = 2
         if tr.face is not None:
@@ -555,14 +562,7 @@ class _Level:
         value = np.where(tr.valid, tr.value, 0.0).astype(np.float32)
         dark = tr.hit & ~tr.valid          # the primitive's own unlit parts
         behind = b_hit & ~tr.hit           # the background where the primitive is not
-        lit = behind & b_valid
-        idx = np.flatnonzero(lit)
-        box = _pattern_box(self.calibration, primitive)
-        if box is not None:  # only points inside the primitive's pattern box can be shaded
-            u0, u1, v0, v1 = box
-            bu, bv = b_u[idx], b_v[idx]
-            idx = idx[(bu >= u0) & (bu <= u1) & (bv >= v0) & (bv <= v1)]
-        lit[idx[shadowed_by(primitive, b_points[idx], self.calibration.projector_center_c)]] = False
+        lit = self._lit_background(primitive, behind & b_valid)
         dark |= behind & ~lit
         labels[lit] = 1
         value[lit] = b_value[lit]
