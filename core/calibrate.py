@@ -52,10 +52,11 @@ from core.calib_refine import (
     update_pattern,
 )
 from core.camera import CameraModel
-from core.cost import erode_mask
+from core.cost import erode_mask, normalize_local_mean
 from core.metrics import flatness_deviation, plane_errors
 from core.primitives import Plane
 from core.refine import refine
+from core.render import render_virtual_view
 from core.sensor import Calibration
 from core.transforms import RigidTransform
 
@@ -387,9 +388,6 @@ def estimate_psf(cal: Calibration, shots: Sequence[CalibrationShot], window: int
     from elsewhere, such as a simulator's true one). The refiner's scene levels blur their
     virtual views by it (``Calibration.psf_sigma_px``). Uses up to ``PSF_MAX_SHOTS`` shots,
     spread over the sequence."""
-    from core.cost import normalize_local_mean
-    from core.render import render_virtual_view
-
     picked = list(shots)[:: max(1, len(shots) // PSF_MAX_SHOTS)][:PSF_MAX_SHOTS]
     sigmas = np.asarray(sigmas_px, dtype=np.float64)
     costs = np.zeros(len(sigmas))

@@ -83,11 +83,10 @@ def test_the_psf_a_calibration_estimates_is_the_cameras(psf):
     # the simulator's true pattern is sharp: what its views lack is the camera's blur (its
     # Gaussian PSF, a little defocus at 1.5 m: none, the focus distance)
     doc = {"format": "slcapture.scene/1", "name": "wall", "sensor": "astra",
-           "unit": {"seed": 7},
+           "unit": {"seed": 7}, "optics": {"psf_sigma_px": psf},
            "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1],
                         "distance_m": 1.5, "material": {"albedo": 0.8}}]}
     sim = Simulator(parse_scene(doc, "wall"), seed=0)
-    sim.preset = replace(sim.preset, psf_sigma_px=psf)
     cal, frame = sim.true_calibration(), sim.render(0)
     shot = CalibrationShot(frame.ir, sim.truth(0)[0]["primitive"], None, "wall")
     assert estimate_psf(cal, [shot]) == pytest.approx(psf, abs=0.1)  # measured 0.61, 0.96
