@@ -586,6 +586,21 @@ def _top_candidates(seg: Segmentation, points, valid, region, camera: CameraMode
 # region over it instead (_as_raised): on 24 parcel frames of benchmarks/detect.py --stations
 # the dimension error sum went from 14.5 to 13.0 mm on average (none worse).
 _SMALL_TOP_M2 = 0.03
+# The top's mask is completed with the pixels on its plane connected to it
+# (_plane_component), at most this share of the box's height away from the plane. On the 24
+# overhead stations of benchmarks/stations.py (realistic profile) the segmentation had left
+# out 1-68 % of a top's pixels (cells noisier than its noise model) and three large boxes were
+# refused as several_boxes (their outlines notched); completed, all 24 are measured. Without
+# the cap parcels at 2.1 m came out 25-31 mm long (the smeared edges of their 5 cm sides
+# joined the top).
+_COMPLETE_TOP_HEIGHT_SHARE = 0.25
+# ... when the pixels it would add are more than this share of the top's: a complete top
+# gains only a fringe of its smeared edge (1.5 % on the fixture box, which then came out
+# 3 mm wider), an incomplete one 11-54 % (the three refused boxes 19-54 %).
+_COMPLETE_TOP_MIN_SHARE = 0.1
+# A candidate top lying at least this share inside the box's footprint, not above the box's
+# top, is a piece of this box (its top, a band of a side face), not a box touching it.
+_SAME_TOP_OVERLAP = 0.5
 # A candidate box top smaller than this share of the largest candidate is a fragment.
 _MIN_TOP_SHARE = 0.2
 # A top whose outline falls short of its minimum-area rectangle by more than this band (px)
@@ -714,8 +729,9 @@ def detect_box(
             raise
         candidates = []
     if seed is None:
-        top = min((c.segment for c in candidates),
-                  key=lambda s: float(np.linalg.norm(s.centroid_m)))
+        top = _highest_touching(min((c.segment for c in candidates),
+                                    key=lambda s: float(np.linalg.norm(s.centroid_m))),
+                                candidates, min_height_m)
     else:
         top = _seeded_top(seg, seed, candidates)
     if top.label < len(seg.segments):
@@ -753,6 +769,10 @@ def detect_box(
         raise DetectionError(f"no floor found: {exc}") from exc
     floor = floor_res.model
     height = floor.distance_m - d_top
+    # the top's pixels the segmentation left out (cells noisier than its noise model), not
+    # reaching further than a quarter of the height towards the floor
+    top_mask = _plane_component(points, valid, top_mask, top_plane,
+                                max_offset_m=_COMPLETE_TOP_HEIGHT_SHARE * height)
 
     # length and width: minimum-area rectangle of the top's points in the top plane
     e1, e2 = _plane_basis(n)
@@ -795,7 +815,7 @@ def detect_box(
         except DetectionError:
             neighbours = []
     _check_whole_box(det, top, top_mask, neighbours, points, depth_valid, camera, border_px,
-                     touch_gap_m, max_outline_band_px)
+                     touch_gap_m, max_outline_band_px, min_height_m)
     return det
 
 
@@ -819,6 +839,47 @@ def _as_raised(seg: Segmentation, top: PlaneSegment, top_mask, top_plane, points
         return top, top_mask, top_plane
     s = raised[0].segment
     return s, s.mask, s.plane
+
+
+def _plane_component(points, valid, mask, plane: Plane, factor: float = 3.0,
+                     max_offset_m: float = np.inf) -> np.ndarray:
+    """``mask`` with the pixels of ``plane`` connected to it: the valid pixels within
+    ``factor`` times the mask's noise scale (``_noise_scale``) of the plane, and within
+    ``max_offset_m``, in the 8-connected components of such pixels that overlap ``mask``.
+    Where the depth is noisier than the segmentation's noise model (laser speckle on a top
+    0.9 m away, its depth in 2.5 mm disparity steps), the cells of a top are not planar and
+    up to two thirds of the top belong to no segment; its points still lie on its plane."""
+    scale = _noise_scale(points, mask, plane)
+    with np.errstate(invalid="ignore"):
+        near = valid & (np.abs(points @ plane.normal - plane.distance_m)
+                        < min(factor * scale, max_offset_m))
+    near |= mask
+    _, labels = cv2.connectedComponents(near.astype(np.uint8), connectivity=8)
+    keep = np.unique(labels[mask])
+    keep = keep[keep > 0]
+    # less its outermost pixel: where a top's edge is smeared towards the floor by the
+    # depth's matching window, that pixel's depth is already partly the floor's
+    comp = cv2.erode(np.isin(labels, keep).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    missing = np.count_nonzero(comp & ~mask)
+    return mask | comp if missing > _COMPLETE_TOP_MIN_SHARE * np.count_nonzero(mask) else mask
+
+
+def _highest_touching(top: PlaneSegment, candidates: list[_Candidate], min_height_m: float,
+                      gap_px: int = 8) -> PlaneSegment:
+    """``top``, or the highest candidate that stands at least ``min_height_m`` above it and
+    comes within ``gap_px`` of it. Seen obliquely, a level band across a box's side face can
+    be a candidate nearer the camera than the box's top (10 × 10 × 16 cm parcels at 45°
+    were measured 4–6 cm low); a box top has nothing of its own box above it."""
+    n = top.plane.normal
+    kernel = np.ones((2 * gap_px + 1, 2 * gap_px + 1), np.uint8)
+    while True:
+        near = cv2.dilate(top.mask.astype(np.uint8), kernel) > 0
+        above = [c.segment for c in candidates
+                 if c.segment.centroid_m @ n < top.centroid_m @ n - min_height_m
+                 and np.any(near & c.segment.mask)]
+        if not above:
+            return top
+        top = min(above, key=lambda s: float(s.centroid_m @ n))
 
 
 def _seeded_top(seg: Segmentation, seed: tuple[int, int], candidates: list[_Candidate],
@@ -888,7 +949,7 @@ def _polygon_gap_m(a: np.ndarray, b: np.ndarray, samples: int = 64) -> float:
 
 def _check_whole_box(det: Detection, top: PlaneSegment, top_mask, candidates, points,
                      depth_valid, camera: CameraModel, border_px: int, touch_gap_m: float,
-                     max_outline_band_px: float) -> None:
+                     max_outline_band_px: float, min_height_m: float) -> None:
     """Raise ``BoxRefused`` unless the top is one whole box's (see ``detect_box``)."""
     # the edge of the depth: the rows and columns of the image that have any
     rows = np.flatnonzero(depth_valid.any(axis=1))
@@ -924,6 +985,11 @@ def _check_whole_box(det: Detection, top: PlaneSegment, top_mask, candidates, po
             mine = on_floor(det.primitive.corners())
             mine = mine[_hull(mine)]
         theirs = on_floor(_top_corners(s.mask, s.plane, points, depth_valid, camera))
+        if (_overlap_share(mine, theirs) > _SAME_TOP_OVERLAP
+                and s.plane.distance_m > det.extra["top_plane"].distance_m - min_height_m):
+            # under this box's top, inside its footprint: a piece of the top (noisy depth)
+            # or a level band across its own side face, not another box
+            continue
         gap = _polygon_gap_m(mine, theirs)
         if gap < touch_gap_m:
             raise BoxRefused(
@@ -933,6 +999,17 @@ def _check_whole_box(det: Detection, top: PlaneSegment, top_mask, candidates, po
                 f"lies {gap * 100:.1f} cm from this box (expected at least "
                 f"{touch_gap_m * 100:.0f} cm): boxes touching each other are not measured; "
                 "separate them", det)
+
+
+def _overlap_share(mine: np.ndarray, theirs: np.ndarray) -> float:
+    """The share of the convex polygon ``theirs`` ``(K, 2)`` that lies inside ``mine``."""
+    a = mine.astype(np.float32)
+    b = theirs[_hull(theirs)].astype(np.float32)
+    area_b = abs(float(cv2.contourArea(b)))
+    if area_b <= 0:
+        return 0.0
+    inter, _ = cv2.intersectConvexConvex(a, b)
+    return float(inter) / area_b
 
 
 def _hull(xy: np.ndarray) -> np.ndarray:

@@ -255,3 +255,21 @@ def test_a_raised_top_of_collinear_pixels_is_no_top():
     truth = next(t for t in sim.truth(0) if t["kind"] == "cuboid")["primitive"]
     det = detect_box(depth_m(sim.render(0)), sim.true_calibration().camera)
     assert np.max(np.abs(np.sort(det.primitive.size_m) - np.sort(truth.size_m))) < 0.01
+
+
+@pytest.mark.parametrize("kind, n, k", [("overhead", 24, 8), ("overhead", 24, 11),
+                                        ("oblique", 8, 4)])
+def test_realistic_station_boxes_are_measured_not_refused(kind, n, k):
+    """Boxes of ``benchmarks/stations.py`` (realistic profile) that were refused as
+    ``several_boxes``: a 68 × 27 × 16 cm box 0.9 m below the camera whose top the cell
+    segmentation left half out (speckled depth in 2.5 mm steps: its outline notched), a
+    60 × 34 × 22 cm one (a quarter left out) and a 10 × 10 × 16 cm parcel seen at 45°, where
+    a level band across its side face was taken for its top and the real top for another
+    box. Each is one whole box: measured, its height within 5 mm."""
+    from benchmarks.stations import generate_stations, station_doc
+
+    st = generate_stations(n, kind, 0)[k]
+    frame = Simulator(parse_scene(station_doc(st, realistic=True), "station")).render(0)
+    det = detect_box(frame.depth_m(), frame.camera)
+    err = cuboid_errors(det.primitive, st.box)
+    assert max(err.dims_m[:2]) < 0.015 and err.dims_m[2] < 0.005
