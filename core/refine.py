@@ -461,6 +461,7 @@ class _Level:
         self._last_boxes: tuple | None = None
         self._last_view: tuple | None = None
         self._kept: tuple | None = None  # (primitive, trace, valid, image) of evaluate(keep=True)
+        self._fixed: np.ndarray | None = None  # the cost mask's bound (fix_support)
         self.background = None
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
@@ -595,18 +596,35 @@ class _Level:
             self._last_boxes = (labels, label_boxes(labels))
         return self._last_boxes[1]
 
+    def fix_support(self, primitive: Primitive, margin_px: int) -> None:
+        """Compare, from now on, only pixels of the cost mask at ``primitive`` eroded by a
+        further ``margin_px`` (each face apart): a fixed set, so that the cost cannot be
+        lowered by moving its worst pixels out of it (a far box's faces-only cost, its mask
+        eroded at the current estimate, had its minimum 10 mm below the true height)."""
+        self._fixed = None
+        _, valid, _ = self.render(primitive, False)
+        cmask = self._cost_mask(valid, self.erode_px + margin_px)
+        if np.count_nonzero(cmask) >= self.min_pixels:
+            self._fixed = cmask
+        self._cache = None
+
+    def _cost_mask(self, valid: np.ndarray, erode_px: int) -> np.ndarray:
+        if valid.dtype == bool or self.image_sigma > 0:
+            return erode_mask(valid != 0, erode_px)
+        # faces only (no silhouette in the analytic Jacobian): each region eroded apart
+        cmask = np.zeros(valid.shape, dtype=bool)
+        for k, box in self._boxes(valid):
+            cmask[box] |= erode_mask(valid[box] == k, erode_px)
+        return cmask
+
     def _weights(self, valid: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
         if self.scene:  # the support is fixed by the data, not by the estimate
             return self._scene_weights
         if self._cache is not None and np.array_equal(self._cache[0], valid):
             return self._cache[1:]
-        if valid.dtype == bool or self.image_sigma > 0:
-            cmask = erode_mask(valid != 0, self.erode_px)
-        else:
-            # faces only (no silhouette in the analytic Jacobian): each region eroded apart
-            cmask = np.zeros(valid.shape, dtype=bool)
-            for k, box in self._boxes(valid):
-                cmask[box] |= erode_mask(valid[box] == k, self.erode_px)
+        cmask = self._cost_mask(valid, self.erode_px)
+        if self._fixed is not None:
+            cmask &= self._fixed
         n = int(np.count_nonzero(cmask))
         if n < self.min_pixels:
             raise _TooFewPixels(n)
@@ -1230,6 +1248,11 @@ the truth, its depth a quarter of that at 0.5 px (an overhead 32.4 cm box, simul
 sharp level alone has a narrow basin when the calibration carries no PSF (a self-rendered
 box stopped 7 mm long)."""
 ON_FLOOR_REL_TOL = 3e-3
+FACE_MARGIN_PX = 3
+"""The faces level of a box on its floor compares the faces' pixels at its start eroded by
+this much more than ``erode_px`` (``_Level.fix_support``), a set that does not follow the
+estimate: eroded at the current estimate, a 35 × 24 × 15 cm box at 2.1 m had the cost's
+minimum 10 mm below its true height, and the refinement stopped there."""
 SCENE_REL_TOL = 3e-4
 """A scene level stops when an accepted step lowers its cost by less than this (relative):
 its cost is mostly the frame's noise, so an edge still moving 0.3 mm a step lowers it by
@@ -1527,6 +1550,8 @@ def refine(
                                  per_face=on_floor,
                                  gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
                                  psf_sigma_px=calibration.psf_sigma_px)
+                    if on_floor and not scene:  # the faces' pixels fixed at the level's start
+                        lev.fix_support(current, FACE_MARGIN_PX)
                     ev = None
                 refresh = complete = None
                 lparam = _Footprint(param) if scene and on_floor else param
