@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from core.calib_refine import CalibrationShot
 from core.calibrate import CalibrationOptions, calibrate, shot_mask
 from core.detect import DetectionError, detect_box
+from core.intrinsics import Checkerboard, calibrate_intrinsics, find_checkerboard
 from core.metrics import cuboid_errors
 from core.primitives import Cuboid, Plane
 from core.refine import RefineError, refine
@@ -85,32 +86,77 @@ def _plain(x):
     return np.asarray(x).tolist()
 
 
-def _key_doc(unit: dict, optics: dict | None, sensor: str, n_walls: int, seed: int) -> dict:
+def _key_doc(unit: dict, optics: dict | None, sensor: str, n_walls: int, seed: int,
+             intrinsics: str = "device") -> dict:
     cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
     return {"v": CACHE_VERSION, "sensor": sensor, "unit": cal_unit, "optics": optics or {},
-            "walls": n_walls, "seed": seed}
+            "walls": n_walls, "seed": seed} | (
+        {} if intrinsics == "device" else {"intrinsics": intrinsics, "boards": N_BOARDS})
 
 
 def calibration_key(unit: dict, optics: dict | None = None, sensor: str = "astra",
-                    n_walls: int = 10, seed: int = 0) -> str:
+                    n_walls: int = 10, seed: int = 0, intrinsics: str = "device") -> str:
     """The cache key of :func:`unit_calibration`: a hash of everything its walls depend on
-    (the unit without its temperature effects, the optics, the sensor, walls and seed)."""
-    text = json.dumps(_key_doc(unit, optics, sensor, n_walls, seed), sort_keys=True,
-                      default=_plain)
+    (the unit without its temperature effects, the optics, the sensor, walls, seed and
+    where the intrinsics come from)."""
+    text = json.dumps(_key_doc(unit, optics, sensor, n_walls, seed, intrinsics),
+                      sort_keys=True, default=_plain)
     return hashlib.sha1(text.encode()).hexdigest()[:16]
+
+
+INTRINSICS = ("device", "checkerboard")
+N_BOARDS = 16
+BOARD = Checkerboard(8, 6, 0.04)  # inner corners of the simulator's 9 × 7-square board
+
+
+def board_shots(n: int = N_BOARDS, seed: int = 5) -> list[dict]:
+    """``n`` poses of a 9 × 7-square board 0.55–0.95 m away, tilted up to ±30°: step 1 of
+    README's capture protocol (emitter off, reaching the image's corners)."""
+    rng = np.random.default_rng(seed)
+    return [{"object": "board",
+             "center_m": [rng.uniform(-0.12, 0.12), rng.uniform(-0.08, 0.08),
+                          rng.uniform(0.55, 0.95)],
+             "rotvec_deg": (rng.uniform(-30, 30, 3) * [1, 1, 0.3]).tolist()}
+            for _ in range(n)]
+
+
+def checkerboard_camera(cal_unit: dict, optics: dict | None, sensor: str, seed: int,
+                        n_boards: int = N_BOARDS):
+    """The camera ``slcapture calibrate-camera`` finds for the unit (Brown model) from
+    :func:`board_shots`' emitter-off frames of the unit (its realism effects, without the
+    temperature ones): what a user has who does not trust the device's intrinsics."""
+    board = {"name": "board", "type": "board", "center_m": [0, 0, 0.7], "size_m": [0.5, 0.4],
+             "material": {"albedo": 0.9, "texture": {"type": "checker", "square_m": 0.04,
+                                                      "squares": [9, 7], "dark_albedo": 0.05}}}
+    back = {"name": "wall", "type": "plane", "normal": [0, 0, 1], "distance_m": 2.5,
+            "material": {"albedo": 0.5}}
+    doc = {"format": "slcapture.scene/1", "name": "checkerboard", "sensor": sensor,
+           "unit": cal_unit, "objects": [back, board], "shots": board_shots(n_boards)}
+    if optics:
+        doc["optics"] = optics
+    sim = Simulator(parse_scene(doc, "checkerboard"), seed=seed)
+    corners = [find_checkerboard(sim.render(2 * k).ir, BOARD) for k in range(n_boards)]
+    found = [c for c in corners if c is not None]
+    cam = sim.camera
+    return calibrate_intrinsics(found, BOARD, (cam.width, cam.height), model="brown").camera
 
 
 def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astra",
                      n_walls: int = 10, seed: int = 0, directory: Path | None = None,
-                     log=None):
+                     log=None, intrinsics: str = "device"):
     """The calibration ``slcapture calibrate`` makes of the unit ``unit`` (a scene's
     ``unit`` block: seed, deviations, realism effects) from ``n_walls`` white walls at
     0.8–2.2 m (reference planes at checkerboard accuracy), rendered with the unit's
-    realism effects except thermal and wavelength drift, and the scene's ``optics``.
-    Cached under ``directory`` (default :func:`cache_dir`) by a hash of all of that."""
+    realism effects except thermal and wavelength drift, and the scene's ``optics``;
+    ``intrinsics`` ``device``: with the intrinsics the recording reports (off by the
+    unit's ``intrinsics_error``), ``checkerboard``: with those ``slcapture calibrate-camera``
+    finds first (:func:`checkerboard_camera`). Cached under ``directory`` (default
+    :func:`cache_dir`) by a hash of all of that."""
+    if intrinsics not in INTRINSICS:
+        raise ValueError(f"intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}")
     cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
-    key_doc = _key_doc(unit, optics, sensor, n_walls, seed)
-    key = calibration_key(unit, optics, sensor, n_walls, seed)
+    key_doc = _key_doc(unit, optics, sensor, n_walls, seed, intrinsics)
+    key = calibration_key(unit, optics, sensor, n_walls, seed, intrinsics)
     where = (directory or cache_dir()) / f"unit-{key}"
     if (where / "calibration.json").exists():
         return load_calibration(where)
@@ -123,13 +169,15 @@ def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astr
     if optics:
         doc["optics"] = optics
     sim = Simulator(parse_scene(doc, "calibration walls"), seed=seed)
+    camera = (sim.camera if intrinsics == "device"
+              else checkerboard_camera(cal_unit, optics, sensor, seed))
     shots = []
     for k in range(n_walls):
         f = sim.render(2 * k + 1)
         depth = np.where(f.depth > 0, f.depth * f.depth_unit_m, np.nan)
-        mask = shot_mask(f.ir, f.camera, f.reference_plane, depth)
+        mask = shot_mask(f.ir, camera, f.reference_plane, depth)
         shots.append(CalibrationShot(f.ir, f.reference_plane, mask, name=f"wall {k}"))
-    cal = calibrate(sim.camera, shots, CalibrationOptions())
+    cal = calibrate(camera, shots, CalibrationOptions())
     where.mkdir(parents=True, exist_ok=True)
     tmp = where.with_name(where.name + f".tmp{os.getpid()}")
     tmp.mkdir(parents=True, exist_ok=True)

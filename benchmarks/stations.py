@@ -44,6 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.measure import (
+    INTRINSICS,
     REALISTIC,
     BoxResult,
     box_on_floor,
@@ -226,10 +227,12 @@ def fixture_doc(name: str) -> dict:
         | {k: v for k, v in doc.items() if k not in ("format", "name")}
 
 
-def run(stations: list[Station], realistic: bool, seed: int, log) -> list[BoxResult]:
+def run(stations: list[Station], realistic: bool, seed: int, log,
+        intrinsics: str = "checkerboard") -> list[BoxResult]:
     results = []
     for k, st in enumerate(stations):
-        cal = (unit_calibration({"seed": st.unit_seed} | REALISTIC, log=log) if realistic
+        cal = (unit_calibration({"seed": st.unit_seed} | REALISTIC, log=log,
+                                intrinsics=intrinsics) if realistic
                else None)
         t0 = time.perf_counter()
         r = measure_box(station_doc(st, realistic), cal, seed=seed)
@@ -282,6 +285,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--boxes", type=int, default=None, help="overhead boxes (default 24)")
     ap.add_argument("--oblique", type=int, default=None, help="oblique boxes (default 8)")
     ap.add_argument("--no-ideal", action="store_true", help="only the realistic profile")
+    ap.add_argument("--intrinsics", choices=INTRINSICS, default="checkerboard",
+                    help="the realistic profile's camera intrinsics: from slcapture "
+                         "calibrate-camera on 16 emitter-off checkerboard frames (default, step "
+                         "1 of the capture protocol), or the device's (off by the unit's "
+                         "intrinsics error)")
     ap.add_argument("--write-fixtures", type=Path, default=None, metavar="DIR",
                     help="write the fixture scenes (station_overhead, station_oblique) to DIR "
                          "and exit")
@@ -307,8 +315,9 @@ def main(argv: list[str] | None = None) -> int:
         stations = generate_stations(n, kind, args.seed,
                                      units=UNIT_SEEDS[:2] if args.quick else UNIT_SEEDS)
         for realistic in (True, False) if not args.no_ideal else (True,):
-            results = run(stations, realistic, args.seed, log)
-            profile = ("realistic profile (realism effects on, self-calibrated)" if realistic
+            results = run(stations, realistic, args.seed, log, args.intrinsics)
+            profile = (f"realistic profile (realism effects on, self-calibrated, "
+                       f"{args.intrinsics} intrinsics)" if realistic
                        else "ideal simulator (no realism effects, true calibration)")
             print(f"\n{kind} set, {profile}:")
             print(table(stations, results, bands))

@@ -16,10 +16,12 @@ from benchmarks.measure import (
     REALISTIC,
     BoxResult,
     calibration_key,
+    checkerboard_camera,
     measure_box,
     summary,
 )
 from core.primitives import Cuboid, Plane, Sphere
+from drivers.sim import Simulator, parse_scene
 from tests.conftest import SCENES
 
 CAMERA = stations.nominal_camera()
@@ -100,6 +102,25 @@ def test_calibration_key_leaves_out_the_temperature_effects_only():
                                     REALISTIC["intrinsics_error"]})
     assert base != calibration_key({"seed": 6} | REALISTIC)
     assert base != calibration_key({"seed": 5} | REALISTIC, {"psf_sigma_px": 1.0})
+    # the device's intrinsics keep the key they had; the checkerboard's have their own
+    assert base == calibration_key({"seed": 5} | REALISTIC, intrinsics="device")
+    assert base != calibration_key({"seed": 5} | REALISTIC, intrinsics="checkerboard")
+
+
+def test_checkerboard_intrinsics_are_nearer_the_truth_than_the_device_reports():
+    """Step 1 of the capture protocol on the simulator: the unit reports fx 0.3 % and its
+    centre 1 px off (``intrinsics_error``); the Brown fit to 6 emitter-off board frames
+    (``slcapture calibrate-camera``'s) is within 0.1 % and 1 px of the true camera."""
+    unit = {"seed": 41, "intrinsics_error": REALISTIC["intrinsics_error"]}
+    cam = checkerboard_camera(unit, None, "astra", 0, n_boards=6)
+    doc = {"format": "slcapture.scene/1", "name": "unit", "sensor": "astra", "unit": unit,
+           "objects": [{"name": "wall", "type": "plane", "normal": [0, 0, 1],
+                        "distance_m": 1.0}]}
+    sim = Simulator(parse_scene(doc, "unit"))
+    true, reported = sim.unit.camera, sim.camera
+    assert abs(reported.fx / true.fx - 1) > 0.0025
+    assert abs(cam.fx / true.fx - 1) < 0.001 and abs(cam.fy / true.fy - 1) < 0.001
+    assert np.hypot(cam.cx - true.cx, cam.cy - true.cy) < 1.0
 
 
 @pytest.mark.parametrize("fraction", [0.25, 1.0])
