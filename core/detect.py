@@ -62,6 +62,7 @@ from core.ransac import fit_sphere, fixed_normal_plane, ransac_plane, ransac_sph
 from core.render import render_virtual_view
 from core.segment import PlaneSegment, Segmentation, depth_noise_m, segment_planes
 from core.transforms import RigidTransform
+from core.trust import Refused
 
 __all__ = [
     "BoxRefused",
@@ -83,14 +84,14 @@ class DetectionError(ValueError):
     """Nothing matching the request was found in the depth image (or the request is malformed)."""
 
 
-class BoxRefused(DetectionError):
+class BoxRefused(DetectionError, Refused):
     """A box was found but is not measured: what the depth shows is not one whole box.
 
-    ``reason`` is a machine code: ``box_touches_border`` (the box top reaches the edge of
-    the image's depth, so part of it may lie outside the view) or ``several_boxes`` (the
-    top touches another box's top, or its outline is not one rectangle: boxes side by
-    side). ``detection`` is the box as it would have been measured (for overlays and
-    debugging); never report it as a measurement.
+    ``reason`` (= ``code``, a ``core.trust.Refused``) is a machine code:
+    ``box_touches_border`` (the box top reaches the edge of the image's depth, so part of it
+    may lie outside the view) or ``several_boxes`` (the top touches another box's top, or
+    its outline is not one rectangle: boxes side by side). ``detection`` is the box as it
+    would have been measured (for overlays and debugging); never report it as a measurement.
     """
 
     REASONS = ("box_touches_border", "several_boxes")
@@ -98,9 +99,8 @@ class BoxRefused(DetectionError):
     def __init__(self, reason: str, message: str, detection: Detection | None = None) -> None:
         if reason not in self.REASONS:
             raise ValueError(f"reason must be one of {', '.join(self.REASONS)}, got {reason!r}")
-        super().__init__(message)
+        Refused.__init__(self, reason, message, detection)
         self.reason = reason
-        self.detection = detection
 
 
 @dataclass(frozen=True)

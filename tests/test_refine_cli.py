@@ -203,7 +203,7 @@ def test_detection_failure_and_frames_without_ir(wall_recording, tmp_path, capsy
     # a bare wall has no box on it
     code = main(["refine", rec, "--frame", "0", "--calibration", cal_json,
                  "--primitive", "cuboid"])
-    assert code == 2 and "could not detect the cuboid" in capsys.readouterr().err
+    assert code == 3 and "box refused (no_box)" in capsys.readouterr().err
     no_ir = Frame(ir=None, depth=frame.depth, depth_unit_m=frame.depth_unit_m,
                   device_timestamp_s=0.0, host_monotonic_ns=0, sequence=0, emitter=True,
                   camera=frame.camera)

@@ -576,7 +576,7 @@ def test_dimensioning_input_errors(tmp_path):
 
         assert err(dim("noir"), 422)["code"] == "no_ir"
         assert err(dim("nodepth"), 422)["code"] == "no_depth"
-        assert err(dim("full"), 422)["code"] == "no_box_found"  # a flat wall at 1 m
+        assert err(dim("full"), 422)["code"] == "no_box"  # a flat wall at 1 m
         body = {"recording_id": ids["full"], "calibration_id": cal_id, "primitive": "sphere"}
         assert err(c.post("/v1/refinements", json=body), 422)["code"] == "nothing_detected"
         assert err(c.post("/v1/refinements", json={**body, "recording_id": ids["noir"]}),

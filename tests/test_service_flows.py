@@ -100,7 +100,7 @@ def test_station_flow_tare_measure_list(tmp_path, box_data):
         assert img.shape == (480, 640, 3)
         # no box where there is only floor: a clear 422
         nobox = c.post("/v1/dimensioning", json={**body, "roi": FLOOR_ROI})
-        assert nobox.status_code == 422 and nobox.json()["error"]["code"] == "no_box_found"
+        assert nobox.status_code == 422 and nobox.json()["error"]["code"] == "no_box"
         assert c.post("/v1/dimensioning", json={"recording_id": rec_id}).json()["error"][
             "code"] == "no_calibration"
         assert c.post("/v1/dimensioning", json={"calibration_id": cal_id}).status_code == 422
@@ -446,6 +446,7 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
         assert made.status_code == 201, made.text
         assert made.json() | {"created_at": None, "updated_at": None} == {
             "id": "st1", "device_id": "box", "roi": list(FLOOR_ROI), "division_m": 0.001,
+            "min_size_m": None, "max_size_m": None,
             "floor": None, "tared_at": None, "created_at": None, "updated_at": None}
         # the tare: the station's device, the whole image unless a roi is given
         t = c.post("/v1/stations/st1/tare", json={"roi": list(FLOOR_ROI)})
@@ -453,7 +454,7 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
         assert c.get("/v1/stations/st1").json()["floor"] == t.json()["floor"]
         # the station's roi holds only floor: no box there — so the roi was used
         r = c.post("/v1/dimensioning", json={"station_id": "st1"})
-        assert r.status_code == 422 and r.json()["error"]["code"] == "no_box_found", r.text
+        assert r.status_code == 422 and r.json()["error"]["code"] == "no_box", r.text
         again = c.put("/v1/stations/st1", json={"device_id": "box", "division_m": 0.001})
         assert again.status_code == 200 and again.json()["roi"] is None
         assert again.json()["floor"] == t.json()["floor"]  # the tare is kept

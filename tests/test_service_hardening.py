@@ -667,8 +667,8 @@ def test_no_box_advice_is_what_the_api_can_take():
                  depth_unit_m=0.001, device_timestamp_s=0.0, host_monotonic_ns=0, sequence=0,
                  emitter=True, camera=SMALL_CAMERA)
     out = measure_box(flat, small_calibration(), None)
-    status, code, message = out["error"]
-    assert (status, code) == (422, "no_box_found")
+    code, message = out["refused"]["code"], out["refused"]["message"]
+    assert code == "no_box" and out["overlay_png"] is None
     assert "seed" not in message and "give a roi around it" in message, message
 
 

@@ -291,6 +291,14 @@ def test_page_overlay_opens_full_size(live, browser):
     dt.js("document.getElementById('station-id').value = 'overlay-test'")
     dt.js("document.getElementById('tare').click()")
     dt.wait_for("document.getElementById('tare-result').textContent.includes('floor at')")
+    # the page tares on the whole image, and the replayed station has its box in view: that
+    # tare is not the floor, and a measurement against it is refused (floor_moved_since_tare)
+    dt.js("document.getElementById('measure').click()")
+    dt.wait_for("document.getElementById('status').textContent.includes('floor moved')")
+    # tared on the floor alone (the bottom rows), the box is measured
+    with httpx.Client(base_url=live, timeout=30) as c:
+        assert c.post("/v1/stations/overlay-test/tare",
+                      json={"device_id": "station", "roi": [0, 400, 640, 80]}).status_code == 200
     dt.js("document.getElementById('measure').click()")
     dt.wait_for("document.getElementById('measure-result').textContent.startsWith('box ')")
     dt.wait_for("document.querySelectorAll('#measurements tr.measurement').length === 1")

@@ -25,9 +25,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.detect import BoxRefused, Detection, detect_primitive
+from core.detect import BoxRefused, Detection, DetectionError, detect_primitive
 from core.formats import FormatError
 from core.primitives import Plane
+from core.trust import Refused, refusal_from_detection
 from drivers.storage import atomic_write_bytes, load_recording, read_png_file_header
 from slcapture.cli import CliError
 from slcapture.cli._outputs import Outputs
@@ -116,12 +117,18 @@ def write_mask_png(path: str | Path, mask: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.tobytes())
 
 
-def refused(exc: BoxRefused, primitive: str, frame: int, as_json: bool) -> CliError:
-    """The exit-3 error for a refused box; with ``as_json`` the refusal is printed on stdout."""
+def refused(exc: Refused, primitive: str, frame: int, as_json: bool) -> CliError:
+    """The exit-3 error for a refused measurement (``core.trust.Refused``, e.g. a box the
+    detector refuses); with ``as_json`` the refusal (and the checks' verdicts, when they ran)
+    is printed on stdout."""
     if as_json:
-        print(json.dumps({"primitive": primitive, "frame": frame,
-                          "refused": {"code": exc.reason, "message": str(exc)}}))
-    return CliError(f"box refused ({exc.reason}): {exc}", exit_code=EXIT_REFUSED)
+        out = {"primitive": primitive, "frame": frame,
+               "refused": {"code": exc.code, "message": exc.message}}
+        if exc.checks:
+            out["checks"] = [c.to_json() for c in exc.checks]
+        print(json.dumps(out))
+    what = "box" if primitive == "cuboid" else primitive
+    return CliError(f"{what} refused ({exc.code}): {exc.message}", exit_code=EXIT_REFUSED)
 
 
 def _extra_json(det: Detection) -> dict:
@@ -168,6 +175,12 @@ def _run(args: argparse.Namespace, mask_out: Path | None) -> int:
                                seed_pixel=seed, roi=roi, method=args.method)
     except BoxRefused as exc:
         raise refused(exc, args.primitive, args.frame, args.json) from None
+    except DetectionError as exc:
+        if args.primitive != "cuboid":
+            raise
+        # a box is a measurement: no box (or no floor) in view is a refusal, as in the API
+        raise refused(refusal_from_detection(exc), args.primitive, args.frame,
+                      args.json) from None
     elapsed = time.perf_counter() - t0
     log.debug("detected %s with support %d in %.3f s", args.primitive, det.support, elapsed)
     if mask_out is not None:

@@ -53,6 +53,13 @@ from core.formats import FormatError
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, prepare, refine
+from core.trust import (
+    box_checks,
+    cost_reference,
+    first_refusal,
+    refinement_checks,
+    refusal_from_detection,
+)
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording, read_json
 from slcapture.cli import CliError
 from slcapture.cli._args import finite_cost, progress_enabled
@@ -204,6 +211,7 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
     mask = read_mask_png(args.mask, cam.shape) if args.mask else None
     if mask is not None and not mask.any():
         raise CliError(f"mask {args.mask}: no pixel is non-zero")
+    det = None
     if args.init:
         initial = read_init(args.init, args.primitive)
         source = args.init
@@ -219,6 +227,9 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
         except BoxRefused as exc:
             raise refused(exc, args.primitive, args.frame, args.json) from None
         except DetectionError as exc:
+            if args.primitive == "cuboid":  # a box is a measurement: no box, no floor
+                raise refused(refusal_from_detection(exc), args.primitive, args.frame,
+                              args.json) from None
             raise CliError(f"could not detect the {args.primitive} in the depth of frame "
                            f"{args.frame} ({exc}); give --init") from exc
         initial = det.primitive
@@ -249,7 +260,13 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
         bar.close()
     log.info("refined in %d iterations, %.3f s (%s); cost %.5f -> %.5f", result.iterations,
              result.elapsed_s, result.stop_reason, result.cost_initial, result.cost_final)
-    out = _finite_json(result.to_json())
+    cost_ref = cost_reference(cal.quality)[0]
+    if det is not None and result.kind == "cuboid" and "floor_plane" in det.extra:
+        checks = box_checks(frame.ir, det, result, cost_ref)
+    else:
+        pixels = mask if mask is not None else None if det is None else det.mask
+        checks = refinement_checks(frame.ir, pixels, result, cost_ref)
+    out = _finite_json(result.to_json() | {"checks": [c.to_json() for c in checks]})
     if overlay is not None:
         canvas = draw_overlay(frame.ir, cam, [(result.initial, BLUE), (result.refined, GREEN)],
                               mask)
@@ -257,6 +274,9 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
         if not ok:
             raise CliError(f"could not encode the overlay for {args.overlay}")
         atomic_write_bytes(overlay, buf.tobytes())
+    refusal = first_refusal(checks)
+    if refusal is not None:  # the overlay is written (to see why); the mesh and JSON are not
+        raise refused(refusal, args.primitive, args.frame, args.json)
     if mesh is not None:
         write_frame_mesh(mesh, result.refined, frame, mask, args, camera=cam,
                          suffix=Path(args.mesh).suffix)

@@ -19,11 +19,15 @@ from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
+import numpy as np
+
 from core.detect import BoxRefused, DetectionError, detect_box
-from core.feedback import canonical_box
+from core.feedback import canonical_box, floor_change
 from core.overlay import BLUE, GREEN, draw_overlay
+from core.primitives import Plane
 from core.refine import RefineError, refine
 from core.sensor import Calibration
+from core.trust import box_checks, cost_reference, first_refusal, refusal_from_detection
 from drivers.base import Frame
 from drivers.storage import load_calibration
 from slcapture.service.errors import ApiError
@@ -62,19 +66,29 @@ def _calibration(ref) -> Calibration:
     return cal
 
 
+def _refused(refusal, **extra) -> dict:
+    return {"refused": refusal.to_json(), "checks": [c.to_json() for c in refusal.checks],
+            **extra}
+
+
 def measure_box(frame: Frame, calibration, roi, cache_key=None,
-                refine_projector_f: bool = False) -> dict:
+                refine_projector_f: bool = False, size_range_m=None,
+                tare_floor: dict | None = None) -> dict:
     """The box on the floor of ``frame``: detection (cached by ``cache_key`` when given),
-    refinement as a cuboid and the overlay PNG. ``calibration``: a ``Calibration`` or
-    ``(calibration id, path of its calibration.json)``.
+    refinement as a cuboid, the checks (``core.trust.box_checks``) and the overlay PNG.
+    ``calibration``: a ``Calibration`` or ``(calibration id, path of its calibration.json)``;
+    ``size_range_m``: the station's ``(smallest, largest)`` box dimension (None: no bound);
+    ``tare_floor``: the station's tared floor (plane JSON, or None).
 
     Returns plain data: ``{"initial", "refined"}`` (``Cuboid`` JSON, ``l ≥ w``),
     ``support_px``, ``rms_m``, ``floor`` (plane JSON), the refinement's ``cost_initial``,
     ``cost_final``, ``iterations``, ``stop_reason``, ``method``, ``projector_f`` (the refined
-    projector focal length with ``refine_projector_f``, else None) and ``overlay_png`` bytes;
-    or ``{"error": (status, code, message)}`` when there is no box, it is refused
-    (``box_touches_border``, ``several_boxes``) or it cannot be refined. ``roi`` marks the
-    box: its top is sought inside, the floor everywhere.
+    projector focal length with ``refine_projector_f``, else None), ``checks`` (every
+    verdict) and ``overlay_png`` bytes; or ``{"refused": {"code", "message"}, "checks",
+    "overlay_png"}`` (the overlay only when a box was found) when the measurement is refused
+    (``core.trust.REFUSAL_CODES``: no box, no floor, a box not whole in view, a check that
+    failed); or ``{"error": (status, code, message)}`` when it cannot be refined. ``roi``
+    marks the box: its top is sought inside, the floor everywhere.
     """
     cal = _calibration(calibration)
     roi = None if roi is None else tuple(int(v) for v in roi)
@@ -84,13 +98,18 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         try:
             det = detect_box(frame.depth_m(), frame.camera, roi=roi)
         except BoxRefused as exc:  # box_touches_border, several_boxes: found, not measured
-            return {"error": (422, exc.reason, f"the box is not measured: {exc}")}
+            got = exc.detection
+            png = None if got is None else encode_png8(
+                draw_overlay(frame.ir, frame.camera, [(got.primitive, BLUE)]))
+            return _refused(exc, overlay_png=png)
         except DetectionError as exc:
             # the API takes no seed pixel (the CLI does): drop core's advice to give one
             why = re.sub(r"\s*\(give a seed pixel[^)]*\)", "", str(exc))
-            return {"error": (422, "no_box_found",
-                              f"no box found on the floor: {why}. Put one box fully in view on "
-                              "the floor, or give a roi around it")}
+            refusal = refusal_from_detection(exc)
+            hint = ("put one box fully in view on the floor, or give a roi around it"
+                    if refusal.code == "no_box" else "the floor must be in view around the box")
+            refusal.message = f"{refusal.code.replace('_', ' ')}: {why}; {hint}"
+            return _refused(refusal, overlay_png=None)
         if key is not None:
             _remember(_DETECTIONS, key, det, 256)
     initial = canonical_box(det.primitive)
@@ -103,14 +122,30 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         return {"error": (422, "refinement_failed", f"the box could not be refined: {exc}")}
     box = canonical_box(result.refined)
     canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (box, GREEN)])
-    return {
+    floor = det.extra["floor_plane"]
+    moved = None
+    if tare_floor is not None:
+        angle, dist = floor_change(Plane(**tare_floor), floor)
+        moved = (float(np.rad2deg(angle)), float(dist))
+    checks = box_checks(frame.ir, det, result, cost_reference(cal.quality)[0],
+                        size_range_m=size_range_m, floor_moved=moved)
+    out = {
         "initial": initial.to_json(), "refined": box.to_json(), "support_px": int(det.support),
-        "rms_m": float(det.rms_m), "floor": det.extra["floor_plane"].to_json(),
+        "rms_m": float(det.rms_m), "floor": floor.to_json(),
         "cost_initial": result.cost_initial, "cost_final": result.cost_final,
         "iterations": result.iterations, "stop_reason": result.stop_reason,
         "method": result.method, "projector_f": result.projector_f,
+        "checks": [c.to_json() for c in checks],
         "overlay_png": encode_png8(canvas),
     }
+    if moved is not None:
+        out["floor_check"] = {"angle_deg": moved[0], "distance_m": moved[1],
+                              "moved": not next(c.passed for c in checks
+                                                if c.code == "floor_moved_since_tare")}
+    refusal = first_refusal(checks)
+    if refusal is not None:
+        out["refused"] = refusal.to_json()
+    return out
 
 
 def _warm() -> bool:
@@ -147,14 +182,17 @@ class Compute:
                 pool.submit(_warm)
 
     def measure_box(self, frame: Frame, calibration: Calibration, cal_ref, roi,
-                    cache_key=None, refine_projector_f: bool = False) -> dict:
+                    cache_key=None, refine_projector_f: bool = False, size_range_m=None,
+                    tare_floor: dict | None = None) -> dict:
+        """``measure_box`` here or in the pool; an ``error`` is raised as an ``ApiError``, a
+        refusal is returned (``"refused"``) for the caller to log."""
+        args = (roi, cache_key, refine_projector_f, size_range_m, tare_floor)
         if not self.workers:
             with self._slots:
-                out = measure_box(frame, calibration, roi, cache_key, refine_projector_f)
+                out = measure_box(frame, calibration, *args)
         else:
             try:
-                out = self._executor().submit(measure_box, frame, cal_ref, roi,
-                                              cache_key, refine_projector_f).result()
+                out = self._executor().submit(measure_box, frame, cal_ref, *args).result()
             except BrokenProcessPool:
                 with self._pool_lock:
                     self._pool = None  # the next request starts a new pool

@@ -34,6 +34,7 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 
 __all__ = [
     "ApiKeyRow",
+    "AttemptRow",
     "Base",
     "CalibrationRow",
     "Database",
@@ -164,6 +165,9 @@ class StationRow(Base):
     device_id: Mapped[str | None] = mapped_column(String(80), default=None)
     roi: Mapped[list | None] = mapped_column(JSON, default=None)
     division_m: Mapped[float | None] = mapped_column(Float, default=None)
+    #: the range of box dimensions the station measures (``box_too_small`` / ``box_too_large``)
+    min_size_m: Mapped[float | None] = mapped_column(Float, default=None)
+    max_size_m: Mapped[float | None] = mapped_column(Float, default=None)
     created_at: Mapped[datetime | None] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime | None] = mapped_column(default=utcnow)
 
@@ -175,6 +179,19 @@ class MeasurementRow(Base):
     idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True, default=None)
     fingerprint: Mapped[str] = mapped_column(String(64), default="")
     result: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class AttemptRow(Base):
+    """A measurement attempt that was refused (``core.trust``): logged, never a measurement."""
+
+    __tablename__ = "attempts"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    station_id: Mapped[str | None] = mapped_column(String(80), index=True, default=None)
+    code: Mapped[str] = mapped_column(String(40))
+    message: Mapped[str] = mapped_column(Text, default="")
+    #: the request's provenance and the checks' verdicts (JSON)
+    details: Mapped[dict] = mapped_column(default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
 
 

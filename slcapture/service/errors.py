@@ -47,12 +47,30 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "calibration_mismatch": (422, "the frame's camera is not the calibration's"),
     "no_depth": (422, "the frame has no depth image"),
     "no_ir": (422, "the frame has no IR image"),
-    "no_box_found": (422, "no box on the floor in the frame (or roi)"),
-    "no_floor_found": (422, "no floor plane in the frame (or roi)"),
-    "box_touches_border": (422, "the box top reaches the edge of the image's depth: part of "
-                                "it may be out of view (not measured)"),
-    "several_boxes": (422, "boxes touch each other, or the top is not one rectangle (not "
-                           "measured)"),
+    "no_floor_found": (422, "no floor plane in the frame (or roi) to tare"),
+    # the refusals of a measurement (core.trust.REFUSAL_CODES; nothing is stored as a
+    # measurement, the attempt is logged)
+    "no_floor": (422, "refused: no floor plane under the box in the depth image"),
+    "no_box": (422, "refused: no box on the floor in the frame (or roi)"),
+    "box_touches_border": (422, "refused: the box top reaches the edge of the image's depth: "
+                                "part of it may be out of view"),
+    "several_boxes": (422, "refused: boxes touch each other, or the top is not one "
+                           "rectangle"),
+    "box_too_small": (422, "refused: a dimension is below the station's min_size_m"),
+    "box_too_large": (422, "refused: a dimension is above the station's max_size_m"),
+    "not_converged": (422, "refused: the refinement stopped at its iteration limit"),
+    "cost_too_high": (422, "refused: the refined cost is above 5 × the calibration's reference "
+                           "cost (no dots, another scene, a wrong calibration)"),
+    "refinement_worse_than_start": (422, "refused: the refinement could not improve on its "
+                                         "start, or ended above it"),
+    "floor_moved_since_tare": (422, "refused: the floor moved more than 1° or 1 cm since the "
+                                    "station's tare"),
+    "implausible_height": (422, "refused: the refined height contradicts the depth's "
+                                "top-to-floor distance, or the top would be at the camera"),
+    "too_few_dots": (422, "refused: too few projector dots in the box's faces (dark or "
+                          "reflective surface, emitter off)"),
+    "uncertainty_too_high": (422, "refused: σ of a dimension above the station's allowed share "
+                                  "of its division"),
     "nothing_detected": (422, "no primitive of the kind asked for in the depth image"),
     "refinement_failed": (422, "the refinement did not converge to a usable result"),
     "mesh_failed": (422, "the refined primitive cannot be meshed (a plane with no depth near "

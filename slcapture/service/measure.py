@@ -32,16 +32,25 @@ from core.detect import (
     detect_plane,
     detect_primitive,
 )
-from core.feedback import floor_change, plane_figures
+from core.feedback import plane_figures
 from core.formats import jsonable
 from core.mesh import frame_primitive_mesh
 from core.overlay import BLUE, GREEN, draw_overlay
-from core.primitives import Plane, primitive_from_json
+from core.primitives import primitive_from_json
 from core.refine import RefineError, refine
+from core.trust import FLOOR_MOVED_DEG, FLOOR_MOVED_M
 from drivers.base import Frame
 from drivers.export import write_mesh
 from drivers.storage import atomic_write_bytes, png_size
-from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
+from slcapture import __version__
+from slcapture.service.db import (
+    AttemptRow,
+    MeasurementRow,
+    RefinementRow,
+    StationRow,
+    new_id,
+    utcnow,
+)
 from slcapture.service.errors import ApiError
 from slcapture.service.files import check_id
 from slcapture.service.imaging import encode_png8
@@ -58,15 +67,13 @@ __all__ = [
     "dimension",
     "fingerprint",
     "get_measurement",
+    "list_attempts",
     "list_measurements",
     "refinement",
     "station_key",
     "tare",
 ]
 
-#: a floor that moved more than this since the tare is reported as moved
-FLOOR_MOVED_DEG = 1.0
-FLOOR_MOVED_M = 0.01
 
 
 def fingerprint(body: dict) -> str:
@@ -148,14 +155,34 @@ def station_key(station_id: str | None, idempotency_key: str) -> str:
     return hashlib.sha256(f"{station_id or ''}\0{idempotency_key}".encode()).hexdigest()
 
 
+def _log_attempt(services: Services, station_id, got: dict, provenance: dict) -> str:
+    """Store a refused attempt (never a measurement) and its overlay; its id."""
+    a_id = new_id("att")
+    refused = got["refused"]
+    details = {"checks": got.get("checks", []), **provenance}
+    for key in ("initial", "refined", "floor", "cost_initial", "cost_final", "stop_reason"):
+        if key in got:
+            details[key] = got[key]
+    if got.get("overlay_png") is not None:
+        atomic_write_bytes(services.data.overlay(a_id), got["overlay_png"])
+        details["overlay_url"] = f"/v1/overlays/{a_id}.png"
+    with services.db.session() as s:
+        s.add(AttemptRow(id=a_id, station_id=station_id, code=refused["code"],
+                         message=refused["message"], details=_finite(jsonable(details)),
+                         created_at=utcnow()))
+    return a_id
+
+
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
-              cache_key=None, device_id: str | None = None) -> dict:
+              cache_key=None, device_id: str | None = None, key_id: str | None = None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
     ``cache_key`` (hashable) names an immutable frame (a recorded one): its box
-    detection is then cached, and only the refinement runs per request."""
+    detection is then cached, and only the refinement runs per request. A measurement
+    that fails a check (``core.trust``) is refused: 422 with the check's code, the attempt
+    logged (``GET /v1/attempts``), nothing stored as a measurement."""
     fp = fingerprint(body)
     if idempotency_key is not None:
         idempotency_key = station_key(station_id, idempotency_key)
@@ -168,11 +195,26 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
+    station = _station(services, station_id)
+    size_range = None
+    if station is not None and (station.min_size_m is not None
+                                or station.max_size_m is not None):
+        size_range = (station.min_size_m, station.max_size_m)
+    tare_floor = None if station is None else station.floor
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
     got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
-                                       refine_projector_f=bool(body.get("refine_projector_f")))
+                                       refine_projector_f=bool(body.get("refine_projector_f")),
+                                       size_range_m=size_range, tare_floor=tare_floor)
+    provenance = {"station_id": station_id, "device_id": device_id,
+                  "calibration_id": calibration_id, "key_id": key_id,
+                  "software_version": __version__,
+                  "request": {k: body.get(k) for k in ("recording_id", "frame", "roi")}}
+    if "refused" in got:
+        a_id = _log_attempt(services, station_id, got, provenance)
+        r = got["refused"]
+        raise ApiError(422, r["code"], f"the box is not measured: {r['message']}",
+                       {"attempt_id": a_id, "checks": got.get("checks", [])})
     box = primitive_from_json(got["refined"], "cuboid")
-    floor_plane = Plane(**got["floor"])
     elapsed = time.perf_counter() - started
     m_id = new_id("meas")
     out = {
@@ -190,18 +232,15 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "elapsed_s": elapsed,
         "overlay_url": f"/v1/overlays/{m_id}.png",
         "floor": got["floor"],
+        "checks": got["checks"],
     }
-    station = _station(services, station_id)
     out["calibration_id"] = calibration_id
     if device_id is not None:
         out["device_id"] = device_id
     if station is not None and station.division_m is not None:
         out["division_m"] = station.division_m
-    if station is not None and station.floor is not None:
-        angle, dist = floor_change(Plane(**station.floor), floor_plane)
-        out["floor_check"] = {"angle_deg": float(np.rad2deg(angle)), "distance_m": dist,
-                              "moved": bool(np.rad2deg(angle) > FLOOR_MOVED_DEG
-                                            or abs(dist) > FLOOR_MOVED_M)}
+    if "floor_check" in got:
+        out["floor_check"] = got["floor_check"]
     out = _finite(jsonable(out))
     atomic_write_bytes(services.data.overlay(m_id), got["overlay_png"])
     row = MeasurementRow(id=m_id, station_id=station_id, idempotency_key=idempotency_key,
@@ -216,6 +255,18 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
             raise
         return previous
     return out
+
+
+def list_attempts(services: Services, station_id: str | None, limit: int,
+                  cursor: str | None = None) -> dict:
+    """A page of refused attempts, newest first (``{"items", "next_cursor"}``)."""
+    q = select(AttemptRow)
+    if station_id is not None:
+        q = q.where(AttemptRow.station_id == station_id)
+    return page(services.db, q, AttemptRow, limit=limit, cursor=cursor,
+                to_json=lambda r: {"id": r.id, "station_id": r.station_id, "code": r.code,
+                                   "message": r.message, **r.details,
+                                   "created_at": r.created_at})
 
 
 def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:

@@ -67,6 +67,10 @@ class Station(BaseModel):
     roi: list[int] | None = Field(description="[x, y, w, h] where the box stands")
     division_m: float | None = Field(description="the scale division: measurements are "
                                                  "rounded to it")
+    min_size_m: float | None = Field(None, description="the smallest box dimension measured "
+                                                       "(smaller: refused box_too_small)")
+    max_size_m: float | None = Field(None, description="the largest box dimension measured "
+                                                       "(larger: refused box_too_large)")
     floor: PlaneJson | None = Field(description="the tared floor plane")
     tared_at: datetime | None
     created_at: datetime | None
@@ -77,6 +81,28 @@ class FloorCheck(BaseModel):
     angle_deg: float
     distance_m: float
     moved: bool
+
+
+class CheckVerdict(BaseModel):
+    """One check of ``core.trust`` (refusal code it guards against, passed, value, limit)."""
+
+    code: str
+    passed: bool
+    value: float | str | None = None
+    limit: float | str | None = None
+    message: str
+
+
+class Attempt(BaseModel):
+    """A refused measurement attempt (logged; never a measurement)."""
+
+    model_config = ConfigDict(extra="allow")
+    id: str
+    station_id: str | None
+    code: str = Field(description="the refusal code (README: Refusals)")
+    message: str
+    checks: list[CheckVerdict] = Field(default_factory=list)
+    created_at: datetime | None = None
 
 
 class Measurement(BaseModel):
@@ -99,6 +125,8 @@ class Measurement(BaseModel):
     division_m: float | None = Field(None, description="the station's scale division")
     device_id: str | None = Field(None, description="the camera, when one captured the frame")
     calibration_id: str | None = Field(None, description="the calibration it was measured with")
+    checks: list[CheckVerdict] = Field(default_factory=list,
+                                       description="the verdicts of the checks it passed")
     created_at: datetime | None = None
 
 

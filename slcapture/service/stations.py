@@ -63,7 +63,8 @@ def station_for(principal: Principal, station_id: str | None) -> str | None:
 
 def station_json(row: StationRow) -> dict:
     return {"id": row.id, "device_id": row.device_id, "roi": row.roi,
-            "division_m": row.division_m, "floor": row.floor, "tared_at": row.tared_at,
+            "division_m": row.division_m, "min_size_m": row.min_size_m,
+            "max_size_m": row.max_size_m, "floor": row.floor, "tared_at": row.tared_at,
             "created_at": row.created_at, "updated_at": row.updated_at}
 
 
@@ -82,9 +83,17 @@ def get_station(services: Services, station_id: str) -> dict:
 
 
 def put_station(services: Services, station_id: str, device_id: str | None,
-                roi: list[int] | None, division_m: float | None) -> tuple[bool, dict]:
-    """Create or replace the station's settings (its tare is kept); ``(created, station)``."""
+                roi: list[int] | None, division_m: float | None,
+                min_size_m: float | None = None,
+                max_size_m: float | None = None) -> tuple[bool, dict]:
+    """Create or replace the station's settings (its tare is kept); ``(created, station)``.
+    ``min_size_m`` / ``max_size_m``: the range of box dimensions it measures (outside:
+    refused ``box_too_small`` / ``box_too_large``)."""
     check_station_id(station_id)
+    if min_size_m is not None and max_size_m is not None and min_size_m > max_size_m:
+        raise ApiError(422, "invalid_request",
+                       f"min_size_m {min_size_m:g} is above max_size_m {max_size_m:g}",
+                       [{"field": "min_size_m", "problem": "above max_size_m"}])
     now = utcnow()
     with services.db.session() as s:
         row = s.get(StationRow, station_id)
@@ -93,6 +102,7 @@ def put_station(services: Services, station_id: str, device_id: str | None,
             row = StationRow(id=station_id, created_at=now)
             s.add(row)
         row.device_id, row.roi, row.division_m, row.updated_at = device_id, roi, division_m, now
+        row.min_size_m, row.max_size_m = min_size_m, max_size_m
     return created, get_station(services, station_id)
 
 

@@ -16,7 +16,7 @@ from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.imaging import PNGResponse
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import Roi, StrictBody
-from slcapture.service.schemas import Measurement, Page, Station, Tare
+from slcapture.service.schemas import Attempt, Measurement, Page, Station, Tare
 
 router = APIRouter(tags=["dimensioning"], responses=ERROR_RESPONSES)
 
@@ -65,6 +65,12 @@ class StationBody(StrictBody):
     roi: Roi | None = Field(None, description="[x, y, w, h] where the box stands")
     division_m: float | None = Field(None, gt=0, le=1.0,
                                      description="the station's scale division, metres")
+    min_size_m: float | None = Field(None, gt=0, le=10.0,
+                                     description="the smallest box dimension it measures "
+                                                 "(smaller: refused box_too_small)")
+    max_size_m: float | None = Field(None, gt=0, le=10.0,
+                                     description="the largest box dimension it measures "
+                                                 "(larger: refused box_too_large)")
 
 
 def _source(devices, body: FrameSource, station) -> tuple[str | None, str | None]:
@@ -92,8 +98,11 @@ def _frame_source(services, devices, recording_id, frame_index, device_id):
 def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, who: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
     """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
-    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none,
-    ``box_touches_border`` / ``several_boxes`` when it is not one whole box in view.
+    the initial (detection) and refined boxes, the checks' verdicts. Refused (422 with the
+    code, the attempt logged in ``GET /v1/attempts``, nothing stored as a measurement):
+    ``no_box``, ``no_floor``, ``box_touches_border``, ``several_boxes``, ``too_few_dots``,
+    ``refinement_worse_than_start``, ``not_converged``, ``cost_too_high``,
+    ``implausible_height``, ``box_too_small`` / ``box_too_large``, ``floor_moved_since_tare``.
     ``{"station_id": "st1"}`` alone measures with the station's device and roi. With
     ``Idempotency-Key`` (per station) a retry returns the first result and records nothing
     twice."""
@@ -117,6 +126,7 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
         frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
         calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
         idempotency_key=idempotency_key, body=resolved, device_id=device_id,
+        key_id=who.key_id,
         cache_key=None if recording_id is None else (recording_id, body.frame))
 
 
@@ -141,7 +151,7 @@ def put_station(station_id: str, body: StationBody, services: ServicesDep, devic
     if body.device_id is not None:
         devices.get(body.device_id)  # 404 for an unknown device
     created, out = stations.put_station(services, station_id, body.device_id, body.roi,
-                                        body.division_m)
+                                        body.division_m, body.min_size_m, body.max_size_m)
     response.status_code = 201 if created else 200
     return out
 
@@ -169,6 +179,18 @@ def list_measurements(
     to a station: its own)."""
     return measure.list_measurements(services, stations.station_for(who, station_id), since,
                                      limit, cursor)
+
+
+@router.get("/v1/attempts", response_model=Page[Attempt])
+def list_attempts(
+    services: ServicesDep, who: StationKey,
+    station_id: Annotated[str | None, Query(max_length=80)] = None,
+    limit: Limit = DEFAULT_LIMIT, cursor: Cursor = None,
+) -> dict:
+    """Refused measurement attempts, newest first: the code, the message, the checks and
+    the request's provenance (never measurements; a key bound to a station: its own)."""
+    return measure.list_attempts(services, stations.station_for(who, station_id), limit,
+                                 cursor)
 
 
 @router.get("/v1/measurements/{measurement_id}", response_model=Measurement)
