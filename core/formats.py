@@ -20,7 +20,9 @@ Formats (DESIGN.md):
   the JSON), optional ``quality`` (object), optional ``pattern_scale``
   (float: pattern value = PNG value × scale; written by ``save_calibration``
   so that a save/load round trip returns the pattern up to the uint16
-  quantisation; absent means 1/65535).
+  quantisation; absent means 1/65535), optional ``device`` {``vendor``, ``model``,
+  ``serial``} (strings: the camera the calibration was solved from; absent in files written
+  before calibrations were bound to a camera, which keep loading with no device).
 """
 
 from __future__ import annotations
@@ -70,8 +72,10 @@ _RECORDING_KEYS = ("format", "device", "camera", "depth_unit_m", "frames")
 _FRAME_KEYS = ("index", "timestamp_s", "ir", "depth", "emitter", "reference_plane")
 _CALIBRATION_KEYS = (
     "format", "camera", "projector", "camera_to_projector", "pattern", "quality", "pattern_scale",
-    "camera_psf",
+    "camera_psf", "device",
 )
+#: the keys of a calibration's ``device`` (each a string)
+CALIBRATION_DEVICE_KEYS = ("vendor", "model", "serial")
 _CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "distortion")
 
 
@@ -528,8 +532,16 @@ def calibration_from_dict(d: Any, pattern: np.ndarray,
         if not 0.0 <= psf <= 10.0:
             raise _fail(source, "camera_psf.sigma_px",
                         f"expected a blur of 0 to 10 camera pixels, got {psf}")
+    device = {}
+    if "device" in d:
+        dd = _object(d["device"], source, "device")
+        for key in CALIBRATION_DEVICE_KEYS:
+            value = dd.get(key, "")
+            if not isinstance(value, str):
+                raise _fail(source, f"device.{key}", f"expected a string, got {value!r}")
+            device[key] = value
     return Calibration(camera, projector, transform, pattern.astype(np.float32),
-                       dict(quality), extra, psf)
+                       dict(quality), extra, psf, device)
 
 
 def calibration_to_dict(cal: Calibration, pattern_name: str = "pattern.png",
@@ -548,6 +560,8 @@ def calibration_to_dict(cal: Calibration, pattern_name: str = "pattern.png",
     if cal.psf_sigma_px > 0:
         out["camera_psf"] = {"model": "gaussian", "sigma_px": float(cal.psf_sigma_px)}
     out["quality"] = jsonable(cal.quality)
+    if any(cal.device.get(k) for k in CALIBRATION_DEVICE_KEYS):
+        out["device"] = {k: str(cal.device.get(k, "")) for k in CALIBRATION_DEVICE_KEYS}
     for k, v in cal.extra.items():
         if k not in _CALIBRATION_KEYS:
             out[k] = jsonable(v)

@@ -82,7 +82,8 @@ class Calibration:
     """Everything the refiner needs: camera, projector, camera→projector transform and pattern.
 
     ``quality`` holds the figures the calibration measured; ``extra`` holds
-    unknown keys of the file it was read from, so that a rewrite preserves them.
+    unknown keys of the file it was read from, so that a rewrite preserves them; ``device``
+    the camera it belongs to (``core.trust.calibration_problem`` compares it).
     """
 
     camera: CameraModel
@@ -92,6 +93,9 @@ class Calibration:
     quality: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
     psf_sigma_px: float = 0.0
+    device: dict = field(default_factory=dict)
+    """The camera the calibration belongs to: ``{"vendor", "model", "serial"}`` of the
+    recording it was solved from (empty: unknown — a file from before it was recorded)."""
     """The camera blur the pattern does not hold (Gaussian σ, camera pixels): what a virtual
     view rendered from ``pattern`` must be blurred by in image space to look like the camera's
     image (estimated by the calibration from its planes; 0: not modelled)."""

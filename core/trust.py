@@ -27,14 +27,17 @@ __all__ = [
     "DEFAULT_COST_REFERENCE",
     "FLOOR_MOVED_DEG",
     "FLOOR_MOVED_M",
+    "FOCAL_TOLERANCE_REL",
     "HEIGHT_CHANGE_M",
     "HEIGHT_CHANGE_SHARE",
     "MIN_DOT_DENSITY",
     "MIN_TOP_CLEARANCE_M",
+    "PRINCIPAL_TOLERANCE_PX",
     "REFUSAL_CODES",
     "Check",
     "Refused",
     "box_checks",
+    "calibration_problem",
     "cost_reference",
     "dot_density",
     "first_refusal",
@@ -219,12 +222,13 @@ def measurement_checks(
     # zero) is not a guess even at the cap.
     capped = stop_reason == "max_iterations" and method != "paper" and cost_final > cost_ref
     out.append(_check("not_converged", not capped, stop_reason, "converged, no_decrease",
-                      f"the refinement stopped at its iteration limit ({stop_reason})"))
+                      f"the refinement stopped with {stop_reason!r} (refused: at its iteration "
+                      "limit with a cost above the calibration's reference)"))
     limit = COST_FACTOR * cost_ref
     out.append(_check("cost_too_high", cost_final <= limit, cost_final, limit,
                       f"the final cost {cost_final:.3f} is above {limit:.3f} ({COST_FACTOR:g} × "
-                      f"the calibration's reference {cost_ref:.3f}): the IR does not match the "
-                      "box (no dots, another scene, a wrong calibration)"))
+                      f"the calibration's reference {cost_ref:.3f}) refuses it: the IR does not "
+                      "match the result (no dots, another scene, a wrong calibration)"))
     if height_m is not None and depth_height_m is not None:
         allowed = max(HEIGHT_CHANGE_M, HEIGHT_CHANGE_SHARE * depth_height_m)
         change = abs(height_m - depth_height_m)
@@ -298,3 +302,45 @@ def box_checks(ir: np.ndarray, detection, result, cost_ref: float,
         floor_distance_m=None if floor is None else float(floor.distance_m),
         size_m=[float(x) for x in box.size_m], size_range_m=size_range_m,
         floor_moved=floor_moved, method=result.method)
+
+
+# -- a calibration belongs to a camera ---------------------------------------------------------
+
+#: a recording's focal lengths may differ from its calibration's by at most this share, and
+#: its principal point by at most PRINCIPAL_TOLERANCE_PX: a calibration solved from the
+#: device's own recording holds its intrinsics exactly, while two simulated units differ by up
+#: to 1 % in focal length and 6 px in principal point (``drivers.sim.presets``: ±0.5 %, ±3 px)
+FOCAL_TOLERANCE_REL = 0.003
+PRINCIPAL_TOLERANCE_PX = 1.5
+
+
+def calibration_problem(cal_device: Mapping | None, cal_camera, device: Mapping | None,
+                        camera) -> str | None:
+    """Why a calibration (its ``device`` ``{"vendor", "model", "serial"}`` and camera model)
+    does not belong to the camera that took a frame (its device and camera model), or None.
+
+    Another serial (both known) is a problem; so are focal lengths differing by more than
+    ``FOCAL_TOLERANCE_REL`` or a principal point by more than ``PRINCIPAL_TOLERANCE_PX``. A
+    calibration or a device without a serial (files from before calibrations recorded one)
+    is compared by its intrinsics alone. Different image sizes are not compared here (that is
+    no calibration of this camera at all, whatever is forced)."""
+    theirs = str((cal_device or {}).get("serial") or "")
+    ours = str((device or {}).get("serial") or "")
+    if theirs and ours and theirs != ours:
+        return (f"the calibration belongs to the camera with serial {theirs!r}, the frame comes "
+                f"from serial {ours!r}")
+    if cal_camera is None or camera is None:
+        return None
+    for name in ("fx", "fy"):
+        a, b = float(getattr(cal_camera, name)), float(getattr(camera, name))
+        if abs(a - b) > FOCAL_TOLERANCE_REL * abs(b):
+            return (f"the calibration's {name} {a:.2f} px differs from the frame camera's "
+                    f"{b:.2f} px by more than {FOCAL_TOLERANCE_REL:.1%}: a calibration of "
+                    "another camera (or of other intrinsics)")
+    for name in ("cx", "cy"):
+        a, b = float(getattr(cal_camera, name)), float(getattr(camera, name))
+        if abs(a - b) > PRINCIPAL_TOLERANCE_PX:
+            return (f"the calibration's {name} {a:.2f} px differs from the frame camera's "
+                    f"{b:.2f} px by more than {PRINCIPAL_TOLERANCE_PX:g} px: a calibration of "
+                    "another camera (or of other intrinsics)")
+    return None

@@ -38,6 +38,7 @@ import shutil
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -250,8 +251,8 @@ def _calibrate(rec_path: Path, out: Path) -> tuple[Calibration, Path]:
     quality = {**cal.quality, "recording": str(rec_path),
                "frames": [s.position for s in sources],
                "plane_source": sorted({s.plane_from for s in sources})}
-    cal = Calibration(cal.camera, cal.projector, cal.camera_to_projector, cal.pattern,
-                      quality=quality)
+    cal = replace(cal, quality=quality,
+                  device={k: str(rec.device.get(k, "")) for k in ("vendor", "model", "serial")})
     path = save_calibration(cal, out)
     return load_calibration(path), path
 

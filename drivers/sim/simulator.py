@@ -406,7 +406,15 @@ class Simulator:
             extra={"sim": {"preset": self.preset.name, "unit_seed": u.seed,
                            "deviations": u.deviations}
                    | ({"realism": self.realism_json()} if self.realism else {})},
+            device=self.device_info(),
         )
+
+    def device_info(self) -> dict:
+        """``{"vendor", "model", "serial"}`` of this simulated unit (the serial names the
+        unit's seed, as ``slcapture simulate`` writes it into a recording)."""
+        p = self.preset
+        return {"vendor": p.vendor, "model": p.model,
+                "serial": f"SIM-{p.name.upper()}-{self.unit.seed}"}
 
     # -- rendering ------------------------------------------------------------------------
 

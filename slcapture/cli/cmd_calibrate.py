@@ -24,7 +24,7 @@ import argparse
 import json
 import logging
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ from tqdm import tqdm
 from core.calib_refine import FREE_PARAMETERS, CalibrationShot
 from core.calibrate import CalibrationError, CalibrationOptions, calibrate, shot_mask
 from core.camera import CameraModel
+from core.formats import CALIBRATION_DEVICE_KEYS
 from core.intrinsics import (
     Checkerboard,
     board_plane,
@@ -354,9 +355,9 @@ def _run(args: argparse.Namespace, staged: Path) -> int:
     quality["plane_source"] = sorted({s.plane_from for s in sources})
     if args.camera:
         quality["camera_file"] = str(args.camera)
-    cal = type(cal)(
-        cal.camera, cal.projector, cal.camera_to_projector, cal.pattern, quality=quality
-    )
+    # the calibration belongs to the camera of the recording it was solved from
+    device = {k: str(rec.device.get(k, "")) for k in CALIBRATION_DEVICE_KEYS}
+    cal = replace(cal, quality=quality, device=device)
     save_calibration(cal, staged)
     path = Path(args.out) / CALIBRATION_JSON
     if args.json:

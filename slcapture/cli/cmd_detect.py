@@ -117,16 +117,17 @@ def write_mask_png(path: str | Path, mask: np.ndarray) -> Path:
     return atomic_write_bytes(path, buf.tobytes())
 
 
-def refused(exc: Refused, primitive: str, frame: int, as_json: bool) -> CliError:
+def refused(exc: Refused, primitive: str, frame: int, as_json: bool,
+            extra: dict | None = None) -> CliError:
     """The exit-3 error for a refused measurement (``core.trust.Refused``, e.g. a box the
     detector refuses); with ``as_json`` the refusal (and the checks' verdicts, when they ran)
-    is printed on stdout."""
+    is printed on stdout, with ``extra`` keys."""
     if as_json:
         out = {"primitive": primitive, "frame": frame,
                "refused": {"code": exc.code, "message": exc.message}}
         if exc.checks:
             out["checks"] = [c.to_json() for c in exc.checks]
-        print(json.dumps(out))
+        print(json.dumps(out | (extra or {})))
     what = "box" if primitive == "cuboid" else primitive
     return CliError(f"{what} refused ({exc.code}): {exc.message}", exit_code=EXIT_REFUSED)
 

@@ -5,7 +5,7 @@
     slcapture refine REC --frame N --calibration CAL.json --primitive plane|sphere|cuboid
                      [--mask MASK.png] [--init INIT.json] [--method fast|paper]
                      [--json] [--overlay OUT.png] [--progress|--no-progress]
-                     [--refine-projector-f] [--mesh OUT.ply|OUT.obj]
+                     [--refine-projector-f] [--mesh OUT.ply|OUT.obj] [--force-calibration]
 
 Without ``--init`` the initial estimate comes from the frame's depth image
 (``core.detect``, inside ``--mask`` where given; for a cuboid the mask marks the box: its
@@ -23,7 +23,10 @@ for several seconds); ``--no-progress`` turns it off. ``--overwrite`` replaces a
 ``--overlay`` or ``--mesh`` (never an input of the command). ``--refine-projector-f``
 (``fast``; planes, and boxes on their floor) refines the projector's focal length too — a
 laser wavelength drift since the calibration scales the pattern — and adds the refined
-``projector_f`` to the JSON. ``--mesh`` writes the refined primitive as a triangle mesh (as
+``projector_f`` to the JSON. A calibration of another camera (another serial than the
+recording's, or intrinsics beyond ``core.trust``'s tolerance) is refused (exit 2) unless
+``--force-calibration``; the JSON then has ``calibration_forced`` (why). ``--mesh`` writes
+the refined primitive as a triangle mesh (as
 ``slcapture export --primitive-mesh`` does; a plane clipped to ``--mask`` or to the depth
 near it).
 """
@@ -55,6 +58,7 @@ from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, prepare, refine
 from core.trust import (
     box_checks,
+    calibration_problem,
     cost_reference,
     first_refusal,
     refinement_checks,
@@ -102,6 +106,9 @@ def register(subparsers) -> None:
                    help="also refine the projector focal length (a pattern scaled by a laser "
                         "wavelength drift since the calibration; --method fast, planes and "
                         "boxes on their floor)")
+    p.add_argument("--force-calibration", action="store_true",
+                   help="use a calibration of another camera (another serial, or intrinsics "
+                        "that differ from the recording's); the result then says so")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                    help="a counter of accepted steps and the cost on stderr (default: when "
                         "stderr is a terminal)")
@@ -208,6 +215,12 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
             f"frame {args.frame} is {frame.ir.shape[1]}x{frame.ir.shape[0]} but the calibration's "
             f"camera is {cam.width}x{cam.height}"
         )
+    forced = calibration_problem(cal.device, cal.camera, rec.device, rec.camera)
+    if forced is not None:
+        if not args.force_calibration:
+            raise CliError(f"--calibration {args.calibration}: {forced}; give "
+                           "--force-calibration to use it anyway")
+        log.warning("forced: %s", forced)
     mask = read_mask_png(args.mask, cam.shape) if args.mask else None
     if mask is not None and not mask.any():
         raise CliError(f"mask {args.mask}: no pixel is non-zero")
@@ -266,7 +279,8 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
     else:
         pixels = mask if mask is not None else None if det is None else det.mask
         checks = refinement_checks(frame.ir, pixels, result, cost_ref)
-    out = _finite_json(result.to_json() | {"checks": [c.to_json() for c in checks]})
+    out = _finite_json(result.to_json() | {"checks": [c.to_json() for c in checks]}
+                       | ({} if forced is None else {"calibration_forced": forced}))
     if overlay is not None:
         canvas = draw_overlay(frame.ir, cam, [(result.initial, BLUE), (result.refined, GREEN)],
                               mask)
@@ -276,7 +290,8 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
         atomic_write_bytes(overlay, buf.tobytes())
     refusal = first_refusal(checks)
     if refusal is not None:  # the overlay is written (to see why); the mesh and JSON are not
-        raise refused(refusal, args.primitive, args.frame, args.json)
+        raise refused(refusal, args.primitive, args.frame, args.json,
+                      None if forced is None else {"calibration_forced": forced})
     if mesh is not None:
         write_frame_mesh(mesh, result.refined, frame, mask, args, camera=cam,
                          suffix=Path(args.mesh).suffix)

@@ -83,9 +83,8 @@ def run(args: argparse.Namespace) -> int:
         if rec_dir is not None:
             n = args.frames or sim.n_frames
             p = sim.preset
-            device = {"vendor": p.vendor, "model": p.model, "serial": f"SIM-{p.name.upper()}-"
-                      f"{sim.unit.seed}", "backend": "sim", "uri": f"sim://{p.name}?scene="
-                      f"{args.scene}&seed={args.seed}"}
+            device = sim.device_info() | {"backend": "sim", "uri": f"sim://{p.name}?scene="
+                                                     f"{args.scene}&seed={args.seed}"}
             writer = RecordingWriter(rec_dir, device=device, camera=sim.camera,
                                      depth_unit_m=0.001,
                                      extra={"sim_scene": scene.name, "sim_preset": p.name})

@@ -36,6 +36,7 @@ __all__ = [
     "ApiKeyRow",
     "AttemptRow",
     "Base",
+    "CalibrationActivationRow",
     "CalibrationRow",
     "Database",
     "DeviceCalibrationRow",
@@ -120,6 +121,23 @@ class DeviceCalibrationRow(Base):
     device_id: Mapped[str] = mapped_column(String(80), primary_key=True)
     calibration_id: Mapped[str] = mapped_column(ForeignKey("calibrations.id"))
     activated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class CalibrationActivationRow(Base):
+    """One activation of a calibration on a camera, keyed by the camera's serial (not by the
+    position of its ``--device``); the newest one of a serial is its active calibration and
+    the rows are its history."""
+
+    __tablename__ = "calibration_activations"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    #: the device's serial ("" when the device reports none: then the device id keys it)
+    device_serial: Mapped[str] = mapped_column(String(200), index=True, default="")
+    device_id: Mapped[str] = mapped_column(String(80))
+    calibration_id: Mapped[str] = mapped_column(ForeignKey("calibrations.id"))
+    #: why the calibration is not this camera's, when the activation was forced
+    forced: Mapped[str | None] = mapped_column(Text, default=None)
+    #: when it was activated (``created_at``: the lists' cursor column)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
 
 
 class JobRow(Base):

@@ -44,7 +44,10 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "bad_upload": (422, "the upload is not a usable zip (paths, members, size, layout)"),
     "bad_format": (422, "a recording or calibration file breaks its format"),
     "no_calibration": (422, "no calibration given and none active for the device"),
-    "calibration_mismatch": (422, "the frame's camera is not the calibration's"),
+    "calibration_mismatch": (422, "the frame's camera is not the calibration's (image size)"),
+    "calibration_other_device": (409, "the calibration belongs to another camera (serial, or "
+                                      "intrinsics beyond the tolerance); \"force\": true uses "
+                                      "it anyway"),
     "no_depth": (422, "the frame has no depth image"),
     "no_ir": (422, "the frame has no IR image"),
     "no_floor_found": (422, "no floor plane in the frame (or roi) to tare"),

@@ -38,7 +38,15 @@ from core.mesh import frame_primitive_mesh
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import primitive_from_json
 from core.refine import RefineError, refine
-from core.trust import FLOOR_MOVED_DEG, FLOOR_MOVED_M
+from core.trust import (
+    FLOOR_MOVED_DEG,
+    FLOOR_MOVED_M,
+    box_checks,
+    cost_reference,
+    first_refusal,
+    refinement_checks,
+    refusal_from_detection,
+)
 from drivers.base import Frame
 from drivers.export import write_mesh
 from drivers.storage import atomic_write_bytes, png_size
@@ -175,7 +183,8 @@ def _log_attempt(services: Services, station_id, got: dict, provenance: dict) ->
 
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
-              cache_key=None, device_id: str | None = None, key_id: str | None = None) -> dict:
+              cache_key=None, device_id: str | None = None, key_id: str | None = None,
+              calibration_forced: str | None = None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
@@ -206,7 +215,8 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
                                        refine_projector_f=bool(body.get("refine_projector_f")),
                                        size_range_m=size_range, tare_floor=tare_floor)
     provenance = {"station_id": station_id, "device_id": device_id,
-                  "calibration_id": calibration_id, "key_id": key_id,
+                  "calibration_id": calibration_id, "calibration_forced": calibration_forced,
+                  "key_id": key_id,
                   "software_version": __version__,
                   "request": {k: body.get(k) for k in ("recording_id", "frame", "roi")}}
     if "refused" in got:
@@ -235,6 +245,8 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "checks": got["checks"],
     }
     out["calibration_id"] = calibration_id
+    if calibration_forced is not None:
+        out["calibration_forced"] = calibration_forced
     if device_id is not None:
         out["device_id"] = device_id
     if station is not None and station.division_m is not None:
@@ -367,6 +379,7 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR")
     background = None
+    det = None
     if init is not None:
         try:
             initial = primitive_from_json(init, kind)
@@ -383,6 +396,9 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
         except BoxRefused as exc:
             raise ApiError(422, exc.reason, f"the box is not measured: {exc}") from None
         except DetectionError as exc:
+            if kind == "cuboid":  # as `slcapture refine`: no box (or floor) is a refusal
+                r = refusal_from_detection(exc)
+                raise ApiError(422, r.code, f"the box is not measured: {r.message}") from None
             raise ApiError(422, "nothing_detected",
                            f"no {kind} found in the depth image: {exc}; give 'init' or a "
                            "'roi'") from None
@@ -394,8 +410,19 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
                         background=background, refine_projector_f=refine_projector_f)
     except RefineError as exc:
         raise ApiError(422, "refinement_failed", str(exc)) from None
+    # the checks of `slcapture refine` (core.trust): a refused refinement is a 422
+    cost_ref = cost_reference(calibration.quality)[0]
+    if det is not None and result.kind == "cuboid" and "floor_plane" in det.extra:
+        checks = box_checks(frame.ir, det, result, cost_ref)
+    else:
+        pixels = mask if mask is not None else None if det is None else det.mask
+        checks = refinement_checks(frame.ir, pixels, result, cost_ref)
+    refusal = first_refusal(checks)
+    if refusal is not None:
+        raise ApiError(422, refusal.code, f"the {kind} is not refined: {refusal.message}",
+                       {"checks": [c.to_json() for c in checks]})
     r_id = new_id("ref")
-    urls = {"overlay_url": f"/v1/overlays/{r_id}.png"}
+    urls = {"overlay_url": f"/v1/overlays/{r_id}.png", "checks": [c.to_json() for c in checks]}
     if mesh:
         urls["mesh_url"] = _write_mesh(services, r_id, frame, calibration, result.refined, mask)
     out = _finite(jsonable({**result.to_json(), "id": r_id, **urls}))

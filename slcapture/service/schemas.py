@@ -125,6 +125,8 @@ class Measurement(BaseModel):
     division_m: float | None = Field(None, description="the station's scale division")
     device_id: str | None = Field(None, description="the camera, when one captured the frame")
     calibration_id: str | None = Field(None, description="the calibration it was measured with")
+    calibration_forced: str | None = Field(None, description="why the calibration is not this "
+                                                             "camera's, when forced")
     checks: list[CheckVerdict] = Field(default_factory=list,
                                        description="the verdicts of the checks it passed")
     created_at: datetime | None = None
@@ -155,6 +157,19 @@ class EmitterState(BaseModel):
 class ActiveCalibration(BaseModel):
     id: str
     calibration_id: str
+    forced: str | None = Field(None, description="why the calibration is not this camera's, "
+                                                 "when the activation was forced")
+
+
+class Activation(BaseModel):
+    """One activation of a calibration on a camera (by its serial)."""
+
+    id: str
+    device_id: str
+    device_serial: str
+    calibration_id: str
+    forced: str | None = None
+    activated_at: datetime
 
 
 class RecordingCreated(BaseModel):
@@ -238,6 +253,10 @@ class Refinement(BaseModel):
     projector_f: float | None = Field(None, description="with refine_projector_f")
     mesh_url: str | None = Field(None, description="with \"mesh\": true: the refined "
                                  "primitive's PLY mesh")
+    calibration_forced: str | None = Field(None, description="why the calibration is not this "
+                                                             "camera's, when forced")
+    checks: list[CheckVerdict] = Field(default_factory=list,
+                                       description="the verdicts of the checks it passed")
 
 
 class Tare(BaseModel):

@@ -179,8 +179,10 @@ def take_shot(services: Services, handle: DeviceHandle, sid: str,
             raise ApiError(409, "no_stream", f"device {handle.id} gives no IR image")
     frames.append(replace(dots, reference_plane=plane))
     shot_id = new_id("shot")
-    with RecordingWriter(services.data.session(sid) / shot_id,
-                         device={"uri": handle.uri, "session": sid}) as writer:
+    info = handle.require()[0].info  # the calibration solved from the shots is this camera's
+    device = {"vendor": info.vendor, "model": info.model, "serial": info.serial,
+              "uri": handle.uri, "session": sid}
+    with RecordingWriter(services.data.session(sid) / shot_id, device=device) as writer:
         for f in frames:
             writer.add(f)
     distance_m, tilt_rad = plane_figures(plane)
@@ -273,29 +275,33 @@ def submit_solve(services: Services, sid: str, options: dict) -> dict:
 
 
 def _load_shots(services: Services, sid: str):
-    """``(camera, [dots Frame], [Plane])`` of a session's shots."""
+    """``(camera, [dots Frame], [Plane], device)`` of a session's shots (``device``: the
+    ``{"vendor", "model", "serial"}`` of the camera that took them)."""
     frames, planes = [], []
+    device: dict = {}
     for row in _shots(services, sid):
         rec = load_recording(services.data.session(sid) / row.id)
+        device = device or {k: str(rec.device.get(k, "")) for k in ("vendor", "model", "serial")
+                            if rec.device.get(k)}
         i = len(rec) - 1  # the dots frame is the last one
         frame = rec.load_frame(i)
         frames.append(frame)
         planes.append(frame.reference_plane or Plane(**row.reference_plane))
     if not frames:
         raise JobFailed(f"session {sid} has no shots left")
-    return frames[0].camera, frames, planes
+    return frames[0].camera, frames, planes, device
 
 
 def solve_job(services: Services, ctx: JobContext) -> dict:
     """The ``calibration_solve`` job: calibrate from the session's shots, store the result."""
     sid = ctx.params["session_id"]
     ctx.progress(0.02, "loading shots")
-    camera, frames, planes = _load_shots(services, sid)
+    camera, frames, planes, device = _load_shots(services, sid)
     if len(frames) < 2:
         raise JobFailed(f"session {sid} has {len(frames)} shot(s); at least 2 are needed")
     from slcapture.service.calibration import run_calibration
 
-    cal = run_calibration(camera, frames, planes, ctx)
+    cal = replace(run_calibration(camera, frames, planes, ctx), device=device)
     ctx.progress(0.97, "saving the calibration")
     cal_id = store_calibration(services, cal, "session", session_id=sid)
     return {"calibration_id": cal_id, "session_id": sid, "shots": len(frames),

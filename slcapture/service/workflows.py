@@ -11,12 +11,14 @@ import os
 import shutil
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
 from sqlalchemy import select
 
 from core.formats import FormatError, jsonable
+from core.trust import calibration_problem
 from drivers.storage import (
     RecordingWriter,
     load_calibration,
@@ -25,6 +27,7 @@ from drivers.storage import (
     save_calibration,
 )
 from slcapture.service.db import (
+    CalibrationActivationRow,
     CalibrationRow,
     DeviceCalibrationRow,
     JobRow,
@@ -43,11 +46,15 @@ if TYPE_CHECKING:
 
 __all__ = [
     "activate_calibration",
+    "activation_json",
     "active_calibration_id",
+    "calibration_for_frames",
     "calibration_info",
     "calibration_json",
     "capture_recording",
+    "device_identity",
     "job_kinds",
+    "list_activations",
     "list_calibrations",
     "list_jobs",
     "list_recordings",
@@ -185,19 +192,108 @@ def calibration_json(services: Services, cal_id: str) -> dict:
 # -- devices ------------------------------------------------------------------------------
 
 
+def device_identity(services: Services, device_id: str) -> tuple[dict, object | None]:
+    """``({"vendor", "model", "serial"}, camera model)`` of a configured device (empty and None
+    when it is not open)."""
+    handle = services.devices.get(device_id)
+    if handle.camera is None:
+        return {}, None
+    info = handle.camera.info
+    return ({"vendor": info.vendor, "model": info.model, "serial": info.serial},
+            handle.camera.camera_model)
+
+
+def _activations(services: Services, device_id: str):
+    """The device's activations, newest first: by its serial (any device id it had), or by
+    its id when it reports no serial."""
+    serial = device_identity(services, device_id)[0].get("serial", "")
+    q = select(CalibrationActivationRow)
+    if serial:
+        q = q.where(CalibrationActivationRow.device_serial == serial)
+    else:
+        q = q.where(CalibrationActivationRow.device_serial == "",
+                    CalibrationActivationRow.device_id == device_id)
+    return q
+
+
 def active_calibration_id(services: Services, device_id: str) -> str | None:
+    """The newest activation of the device's serial; a database from before activations were
+    keyed by serial falls back to its row keyed by the device id, unless that calibration
+    belongs to another serial."""
+    rows = services.db.scalars(_activations(services, device_id).order_by(
+        CalibrationActivationRow.created_at.desc(), CalibrationActivationRow.id.desc()).limit(1))
+    if rows:
+        return rows[0].calibration_id
     row = services.db.get(DeviceCalibrationRow, device_id)
-    return None if row is None else row.calibration_id
+    if row is None:
+        return None
+    try:
+        cal = services.caches.calibration(row.calibration_id)
+    except ApiError:
+        return None
+    device = device_identity(services, device_id)[0]
+    if calibration_problem(cal.device, None, device, None) is not None:
+        return None  # the legacy row was keyed by position: another camera's calibration
+    return row.calibration_id
 
 
-def activate_calibration(services: Services, device_id: str, cal_id: str) -> None:
-    services.caches.calibration(cal_id)  # 404 unless it exists and loads
+def activate_calibration(services: Services, device_id: str, cal_id: str,
+                         force: bool = False) -> str | None:
+    """Activate a stored calibration on the device; 409 ``calibration_other_device`` when it
+    belongs to another camera (``core.trust.calibration_problem``) unless ``force``. Returns
+    the problem that was forced (None: none)."""
+    cal = services.caches.calibration(cal_id)  # 404 unless it exists and loads
+    device, camera = device_identity(services, device_id)
+    if camera is not None and camera.shape != cal.camera.shape:
+        raise ApiError(422, "calibration_mismatch",
+                       f"the device's camera is {camera.width}x{camera.height} but the "
+                       f"calibration's is {cal.camera.width}x{cal.camera.height}")
+    problem = calibration_problem(cal.device, cal.camera, device, camera)
+    if problem is not None and not force:
+        raise ApiError(409, "calibration_other_device",
+                       f"calibration {cal_id} is not device {device_id}'s: {problem}; send "
+                       "\"force\": true to activate it anyway")
     with services.db.session() as db:
-        row = db.get(DeviceCalibrationRow, device_id)
-        if row is None:
-            db.add(DeviceCalibrationRow(device_id=device_id, calibration_id=cal_id))
-        else:
-            row.calibration_id, row.activated_at = cal_id, utcnow()
+        db.add(CalibrationActivationRow(id=new_id("act"), device_serial=device.get("serial", ""),
+                                        device_id=device_id, calibration_id=cal_id,
+                                        forced=problem, created_at=utcnow()))
+    return problem
+
+
+def calibration_for_frames(services: Services, cal_id: str, calibration,
+                           recording_id: str | None, device_id: str | None,
+                           force: bool) -> str | None:
+    """Whether the calibration belongs to the camera of the frames (a stored recording's
+    device and camera, or the capturing device's): 409 ``calibration_other_device`` unless
+    ``force``; the problem that was forced (None: none)."""
+    if recording_id is not None:
+        rec = services.caches.recording(recording_id)
+        device, camera = rec.device, rec.camera
+    elif device_id is not None:
+        device, camera = device_identity(services, device_id)
+    else:
+        return None
+    if camera is not None and camera.shape != calibration.camera.shape:
+        return None  # no calibration of this camera at all: 422 calibration_mismatch later
+    problem = calibration_problem(calibration.device, calibration.camera, device, camera)
+    if problem is not None and not force:
+        raise ApiError(409, "calibration_other_device",
+                       f"calibration {cal_id} is not this camera's: {problem}; send "
+                       "\"force\": true to use it anyway")
+    return problem
+
+
+def activation_json(row: CalibrationActivationRow) -> dict:
+    return {"id": row.id, "device_id": row.device_id, "device_serial": row.device_serial,
+            "calibration_id": row.calibration_id, "forced": row.forced,
+            "activated_at": row.created_at}
+
+
+def list_activations(services: Services, device_id: str, limit: int,
+                     cursor: str | None) -> dict:
+    """The device's calibration activations (its serial's), newest first."""
+    return page(services.db, _activations(services, device_id), CalibrationActivationRow,
+                limit=limit, cursor=cursor, to_json=activation_json)
 
 
 def register_simulator_calibrations(services: Services) -> list[str]:
@@ -212,8 +308,11 @@ def register_simulator_calibrations(services: Services) -> list[str]:
             continue
         if active_calibration_id(services, dev_id) is not None:
             continue
-        cal_id = store_calibration(services, handle.camera.simulator.true_calibration(),
-                                   "simulator")
+        cal = handle.camera.simulator.true_calibration()
+        # the simulated device's serial names its noise seed, the unit's its unit seed: the
+        # true calibration is this device's
+        cal = replace(cal, device=device_identity(services, dev_id)[0])
+        cal_id = store_calibration(services, cal, "simulator")
         activate_calibration(services, dev_id, cal_id)
         done.append(dev_id)
     return done

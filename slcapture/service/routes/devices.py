@@ -20,10 +20,22 @@ from slcapture.service.imaging import (
     encode_png16,
     preview_with_board,
 )
+from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import StrictBody
-from slcapture.service.schemas import ActiveCalibration, Device, EmitterState, RecordingCreated
+from slcapture.service.schemas import (
+    Activation,
+    ActiveCalibration,
+    Device,
+    EmitterState,
+    Page,
+    RecordingCreated,
+)
 
 router = APIRouter(tags=["devices"], responses=ERROR_RESPONSES)
+
+Limit = Annotated[int, Query(ge=1, le=MAX_LIMIT, description="items per page")]
+Cursor = Annotated[str | None, Query(max_length=200,
+                                     description="next_cursor of the previous page")]
 
 
 class EmitterBody(StrictBody):
@@ -32,6 +44,8 @@ class EmitterBody(StrictBody):
 
 class ActivateBody(StrictBody):
     calibration_id: str = Field(max_length=40)
+    force: bool = Field(False, description="activate a calibration of another camera (another "
+                                           "serial, or other intrinsics) anyway")
 
 
 class CaptureBody(StrictBody):
@@ -149,10 +163,23 @@ def set_emitter(device_id: str, body: EmitterBody, devices: DevicesDep,
 @router.put("/v1/devices/{device_id}/calibration", response_model=ActiveCalibration)
 def activate_calibration(device_id: str, body: ActivateBody, services: ServicesDep,
                          devices: DevicesDep, _: OperatorKey) -> dict:
-    """Make a stored calibration the device's active one (used when a request names none)."""
+    """Make a stored calibration the device's active one (used when a request names none),
+    keyed by the device's serial. 409 ``calibration_other_device`` when it belongs to another
+    camera, unless ``force`` (the answer's ``forced`` then says why)."""
     devices.get(device_id)
-    workflows.activate_calibration(services, device_id, body.calibration_id)
-    return {"id": device_id, "calibration_id": body.calibration_id}
+    forced = workflows.activate_calibration(services, device_id, body.calibration_id,
+                                            body.force)
+    return {"id": device_id, "calibration_id": body.calibration_id, "forced": forced}
+
+
+@router.get("/v1/devices/{device_id}/calibrations", response_model=Page[Activation])
+def list_activations(device_id: str, services: ServicesDep, devices: DevicesDep,
+                     _: StationKey, limit: Limit = DEFAULT_LIMIT,
+                     cursor: Cursor = None) -> dict:
+    """The history of the device's calibration activations, newest first (keyed by the
+    device's serial: the first is the active one)."""
+    devices.get(device_id)
+    return workflows.list_activations(services, device_id, limit, cursor)
 
 
 @router.post("/v1/devices/{device_id}/recordings", status_code=201,

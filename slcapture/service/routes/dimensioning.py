@@ -52,6 +52,10 @@ class DimensionBody(FrameSource):
     refine_projector_f: bool = Field(
         False, description="refine the projector focal length from the floor too (a laser "
                            "wavelength drift since the calibration)")
+    force: bool = Field(
+        False, description="measure with a calibration of another camera (another serial, "
+                           "or other intrinsics) anyway; the result's calibration_forced "
+                           "says why")
 
 
 class TareBody(FrameSource):
@@ -119,6 +123,8 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
                        "no calibration: give calibration_id, or activate one for the device "
                        "with PUT /v1/devices/{id}/calibration")
     calibration = services.caches.calibration(cal_id)
+    forced = workflows.calibration_for_frames(services, cal_id, calibration, recording_id,
+                                              device_id, body.force)
     resolved = body.model_dump() | {"calibration_id": cal_id, "station_id": station_id,
                                     "device_id": device_id, "roi": roi}
     return measure.dimension(
@@ -126,7 +132,7 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
         frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
         calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
         idempotency_key=idempotency_key, body=resolved, device_id=device_id,
-        key_id=who.key_id,
+        key_id=who.key_id, calibration_forced=forced,
         cache_key=None if recording_id is None else (recording_id, body.frame))
 
 

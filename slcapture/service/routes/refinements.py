@@ -8,7 +8,7 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse, Response
 from pydantic import Field
 
-from slcapture.service import measure
+from slcapture.service import measure, workflows
 from slcapture.service.db import RefinementRow
 from slcapture.service.deps import ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
@@ -40,6 +40,9 @@ class RefineBody(StrictBody):
     mesh: bool = Field(
         False, description="also write the refined primitive as a PLY mesh (camera frame, "
                            "metres); the answer then has 'mesh_url'")
+    force: bool = Field(
+        False, description="refine with a calibration of another camera (another serial, or "
+                           "other intrinsics) anyway; the answer's calibration_forced says why")
 
 
 @router.post("/v1/refinements", response_model=Refinement, response_model_exclude_none=True)
@@ -48,12 +51,15 @@ def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) ->
     ``mesh_url`` with ``"mesh": true``)."""
     frame = services.caches.frame(body.recording_id, body.frame)
     calibration = services.caches.calibration(body.calibration_id)
+    forced = workflows.calibration_for_frames(services, body.calibration_id, calibration,
+                                              body.recording_id, None, body.force)
     mask = (None if body.mask_png_base64 is None
             else measure.decode_mask(body.mask_png_base64, frame.camera.shape))
-    return measure.refinement(services, frame=frame, calibration=calibration,
-                              kind=body.primitive, init=body.init, mask=mask, roi=body.roi,
-                              method=body.method,
-                              refine_projector_f=body.refine_projector_f, mesh=body.mesh)
+    out = measure.refinement(services, frame=frame, calibration=calibration,
+                             kind=body.primitive, init=body.init, mask=mask, roi=body.roi,
+                             method=body.method,
+                             refine_projector_f=body.refine_projector_f, mesh=body.mesh)
+    return out if forced is None else {**out, "calibration_forced": forced}
 
 
 @router.get("/v1/meshes/{mesh_id}.ply", response_class=PLYResponse,
