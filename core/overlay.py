@@ -17,7 +17,7 @@ import numpy as np
 from core.camera import CameraModel
 from core.primitives import Cuboid, Plane, Sphere
 
-__all__ = ["BLUE", "GREEN", "draw_overlay", "ir_to_bgr8", "primitive_outline"]
+__all__ = ["BLUE", "GREEN", "draw_overlay", "ir_to_bgr8", "label_box", "primitive_outline"]
 
 BLUE = (255, 64, 0)   # BGR, the initial estimate
 GREEN = (0, 220, 0)   # BGR, the refined estimate
@@ -187,4 +187,17 @@ def draw_overlay(
         if pts:
             cv2.polylines(canvas, pts, False, tuple(int(c) for c in colour), thickness,
                           cv2.LINE_AA, shift=4)
+    return canvas
+
+
+def label_box(canvas: np.ndarray, size_m, sigma_m=None) -> np.ndarray:
+    """Write a box's ``size_m`` ``(l, w, h)`` (and its σ per dimension, when given) in mm in
+    the top-left corner of ``canvas`` (BGR uint8, drawn in place; returned)."""
+    size = [1e3 * float(v) for v in size_m]
+    text = " x ".join(f"{v:.0f}" for v in size) + " mm"
+    if sigma_m is not None:
+        text += "  sigma " + " / ".join(f"{1e3 * float(v):.1f}" for v in sigma_m) + " mm"
+    for colour, width in (((0, 0, 0), 3), ((0, 255, 0), 1)):
+        cv2.putText(canvas, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, width,
+                    cv2.LINE_AA)
     return canvas

@@ -23,7 +23,7 @@ import numpy as np
 
 from core.detect import BoxRefused, DetectionError, detect_box
 from core.feedback import canonical_box, floor_change
-from core.overlay import BLUE, GREEN, draw_overlay
+from core.overlay import BLUE, GREEN, draw_overlay, label_box
 from core.primitives import Plane
 from core.refine import RefineError, refine
 from core.sensor import Calibration
@@ -121,7 +121,10 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
     except RefineError as exc:
         return {"error": (422, "refinement_failed", f"the box could not be refined: {exc}")}
     box = canonical_box(result.refined)
+    # σ of the refinement when the refiner gives one (the uncertainty work): passed through
+    sigma = getattr(result, "sigma", None)
     canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (box, GREEN)])
+    label_box(canvas, box.size_m, None if not isinstance(sigma, dict) else sigma.get("size_m"))
     floor = det.extra["floor_plane"]
     moved = None
     if tare_floor is not None:
@@ -138,6 +141,8 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         "checks": [c.to_json() for c in checks],
         "overlay_png": encode_png8(canvas),
     }
+    if sigma is not None:
+        out["sigma"] = sigma
     if moved is not None:
         out["floor_check"] = {"angle_deg": moved[0], "distance_m": moved[1],
                               "moved": not next(c.passed for c in checks

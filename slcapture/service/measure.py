@@ -51,6 +51,7 @@ from drivers.base import Frame
 from drivers.export import write_mesh
 from drivers.storage import atomic_write_bytes, png_size
 from slcapture import __version__
+from slcapture.service import workflows
 from slcapture.service.db import (
     AttemptRow,
     MeasurementRow,
@@ -181,6 +182,33 @@ def _log_attempt(services: Services, station_id, got: dict, provenance: dict) ->
     return a_id
 
 
+def _provenance(services: Services, frame: Frame, body: dict, station_id, device_id,
+                calibration_id: str, calibration_forced, key_id, got: dict) -> dict:
+    """Where a measurement (or refused attempt) comes from: the camera (id, vendor, model,
+    serial), the calibration, the recording and frame(s) (a capture-now frame is kept as a
+    recording), the key that asked, the software version, σ (when the refinement gives one)
+    and the checks' verdicts."""
+    recording_id, frames = body.get("recording_id"), [int(body.get("frame") or 0)]
+    if recording_id is not None:
+        device = dict(services.caches.recording(recording_id).device)
+    elif device_id is not None:
+        device = workflows.device_identity(services, device_id)[0]
+        recording_id, frames = workflows.keep_measurement_frame(services, frame, device_id), [0]
+        if recording_id is None:
+            frames = []
+    else:
+        device = {}
+    out = {"device": {"id": device_id, **{k: str(device.get(k, "")) for k in
+                                          ("vendor", "model", "serial")}},
+           "calibration_id": calibration_id, "calibration_forced": calibration_forced,
+           "recording_id": recording_id, "frames": frames, "station_id": station_id,
+           "key_id": key_id, "software_version": __version__,
+           "roi": body.get("roi"), "checks": got.get("checks", [])}
+    if got.get("sigma") is not None:
+        out["sigma"] = got["sigma"]
+    return out
+
+
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
               cache_key=None, device_id: str | None = None, key_id: str | None = None,
@@ -214,11 +242,8 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
                                        refine_projector_f=bool(body.get("refine_projector_f")),
                                        size_range_m=size_range, tare_floor=tare_floor)
-    provenance = {"station_id": station_id, "device_id": device_id,
-                  "calibration_id": calibration_id, "calibration_forced": calibration_forced,
-                  "key_id": key_id,
-                  "software_version": __version__,
-                  "request": {k: body.get(k) for k in ("recording_id", "frame", "roi")}}
+    provenance = _provenance(services, frame, body, station_id, device_id, calibration_id,
+                             calibration_forced, key_id, got)
     if "refused" in got:
         a_id = _log_attempt(services, station_id, got, provenance)
         r = got["refused"]
@@ -243,7 +268,10 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "overlay_url": f"/v1/overlays/{m_id}.png",
         "floor": got["floor"],
         "checks": got["checks"],
+        "provenance": provenance,
     }
+    if got.get("sigma") is not None:
+        out["sigma"] = got["sigma"]
     out["calibration_id"] = calibration_id
     if calibration_forced is not None:
         out["calibration_forced"] = calibration_forced

@@ -42,7 +42,7 @@ class CalibrationInfo(BaseModel):
 class RecordingInfo(BaseModel):
     id: str
     frames: int
-    source: Literal["upload", "capture", "session"]
+    source: Literal["upload", "capture", "session", "measurement"]
     device_id: str | None
     created_at: datetime
 
@@ -93,6 +93,31 @@ class CheckVerdict(BaseModel):
     message: str
 
 
+class ProvenanceDevice(BaseModel):
+    id: str | None = Field(None, description="the device id that captured (None: a recording)")
+    vendor: str = ""
+    model: str = ""
+    serial: str = ""
+
+
+class Provenance(BaseModel):
+    """Where a measurement comes from (README: Provenance)."""
+
+    model_config = ConfigDict(extra="allow")
+    device: ProvenanceDevice
+    calibration_id: str
+    calibration_forced: str | None = None
+    recording_id: str | None = Field(None, description="the recording of the frame(s); a "
+                                                       "capture-now frame is kept as one")
+    frames: list[int] = Field(default_factory=list)
+    station_id: str | None = None
+    key_id: str | None = Field(None, description="the API key that asked (None: open mode)")
+    software_version: str
+    roi: list[int] | None = None
+    checks: list[CheckVerdict] = Field(default_factory=list)
+    sigma: dict | None = None
+
+
 class Attempt(BaseModel):
     """A refused measurement attempt (logged; never a measurement)."""
 
@@ -129,6 +154,8 @@ class Measurement(BaseModel):
                                                              "camera's, when forced")
     checks: list[CheckVerdict] = Field(default_factory=list,
                                        description="the verdicts of the checks it passed")
+    provenance: Provenance | None = Field(None, description="where it comes from")
+    sigma: dict | None = Field(None, description="the refinement's σ, when it gives one")
     created_at: datetime | None = None
 
 

@@ -69,6 +69,10 @@ class Settings(BaseSettings):
     compute_slots: int = Field(
         default_factory=lambda: os.cpu_count() or 1, gt=0,
         description="heavy computations at once in the server process; more wait their turn")
+    measurement_frames_days: float | None = Field(
+        30.0, ge=0, description="keep the frame a capture-now measurement (or refused attempt) "
+                                "was measured on as a recording (source 'measurement') this "
+                                "many days (None: for ever, 0: not at all)")
     open_devices: bool = Field(True, description="open the configured devices at start-up")
     start_jobs: bool = Field(True, description="run the job worker thread")
 

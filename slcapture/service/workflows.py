@@ -12,6 +12,7 @@ import shutil
 import time
 from contextlib import contextmanager
 from dataclasses import replace
+from datetime import timedelta
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
@@ -54,10 +55,12 @@ __all__ = [
     "capture_recording",
     "device_identity",
     "job_kinds",
+    "keep_measurement_frame",
     "list_activations",
     "list_calibrations",
     "list_jobs",
     "list_recordings",
+    "prune_measurement_frames",
     "recording_info",
     "recording_json",
     "store_calibration",
@@ -340,6 +343,43 @@ def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -
     with services.db.session() as db:
         db.add(RecordingRow(id=rec_id, frames=n_frames, source="capture", device_id=handle.id))
     return {"id": rec_id, "frames": n_frames}
+
+
+def keep_measurement_frame(services: Services, frame, device_id: str | None) -> str | None:
+    """Keep a capture-now frame a measurement was made on as a recording (source
+    ``measurement``; its device block the device's vendor, model and serial) and prune those
+    older than ``Settings.measurement_frames_days``; the recording's id (None: not kept)."""
+    days = services.settings.measurement_frames_days
+    if days is not None and days <= 0:
+        return None
+    rec_id = new_id("rec")
+    device = device_identity(services, device_id)[0] if device_id is not None else {}
+    tmp = services.data.tmpdir()
+    try:
+        with RecordingWriter(tmp / "rec", device=device | {"device_id": device_id}) as writer:
+            writer.add(frame)
+        move_into_place(tmp / "rec", services.data.recording(rec_id))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    with services.db.session() as db:
+        db.add(RecordingRow(id=rec_id, frames=1, source="measurement", device_id=device_id))
+    if days is not None:
+        prune_measurement_frames(services, days)
+    return rec_id
+
+
+def prune_measurement_frames(services: Services, days: float) -> int:
+    """Delete the kept measurement frames older than ``days``; how many."""
+    cutoff = utcnow() - timedelta(days=days)
+    old = services.db.scalars(select(RecordingRow).where(
+        RecordingRow.source == "measurement", RecordingRow.created_at < cutoff))
+    for row in old:
+        shutil.rmtree(services.data.recording(row.id), ignore_errors=True)
+        with services.db.session() as db:
+            gone = db.get(RecordingRow, row.id)
+            if gone is not None:
+                db.delete(gone)
+    return len(old)
 
 
 def dumps(value) -> str:

@@ -27,7 +27,7 @@ def upload_recording(
 @router.get("/v1/recordings", response_model=Page[RecordingInfo])
 def list_recordings(
     services: ServicesDep, _: StationKey,
-    source: Literal["upload", "capture", "session"] | None = None,
+    source: Literal["upload", "capture", "session", "measurement"] | None = None,
     device_id: Annotated[str | None, Query(max_length=80)] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
     cursor: Annotated[str | None, Query(max_length=200)] = None,
