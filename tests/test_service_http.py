@@ -314,6 +314,21 @@ def test_page_overlay_opens_full_size(live, browser):
     dt.wait_for("document.getElementById('viewer-img').naturalWidth === 640")
     width = dt.js("document.getElementById('viewer-img').getBoundingClientRect().width")
     assert width >= 640, width  # full size, not the 160 px thumbnail
+    # a verification of the station (two captured frames of the replayed box) shows in the
+    # panel with the division it met
+    with httpx.Client(base_url=live, timeout=60) as c:
+        assert c.put("/v1/stations/overlay-test", json={"device_id": "station"}
+                     ).status_code == 200
+        v = c.post("/v1/stations/overlay-test/verify",
+                   json={"reference_m": [0.324, 0.264, 0.1], "count": 2})
+        assert v.status_code == 200, v.text
+        division = v.json()["division_m"]
+    dt.js("document.getElementById('viewer').close()")
+    dt.js("document.getElementById('measure').click()")  # reloads the station's lists
+    dt.wait_for("document.querySelectorAll('#verifications tr.verification').length === 1")
+    row = dt.js("document.querySelector('#verifications tr.verification').textContent")
+    assert ("none" if division is None else f"d = {division * 1000:g} mm") in row, row
+    assert "2 of 2" in row, row
 
 
 def test_docs_render_offline_in_chromium(live, browser):

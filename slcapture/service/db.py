@@ -48,6 +48,7 @@ __all__ = [
     "ShotRow",
     "StationRow",
     "UTCDateTime",
+    "VerificationRow",
     "new_id",
     "utcnow",
 ]
@@ -210,6 +211,18 @@ class AttemptRow(Base):
     message: Mapped[str] = mapped_column(Text, default="")
     #: the request's provenance and the checks' verdicts (JSON)
     details: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class VerificationRow(Base):
+    """A verification of a station against a reference box (``core.verify``)."""
+
+    __tablename__ = "verifications"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    station_id: Mapped[str] = mapped_column(String(80), index=True)
+    #: the smallest division met (None: none)
+    division_m: Mapped[float | None] = mapped_column(Float, default=None)
+    result: Mapped[dict] = mapped_column(default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
 
 

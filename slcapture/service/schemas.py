@@ -118,6 +118,35 @@ class Provenance(BaseModel):
     sigma: dict | None = None
 
 
+class VerificationDivision(BaseModel):
+    division_m: float
+    max_error_m: list[float | None]
+    spread_m: list[float | None]
+    meets: bool
+
+
+class VerificationOut(BaseModel):
+    """A verification against a reference box (``core.verify``; README "Verification")."""
+
+    model_config = ConfigDict(extra="allow")
+    id: str
+    station_id: str
+    reference_m: list[float]
+    n: int
+    measured: int
+    refused: int
+    sizes_m: list[list[float]]
+    error_m: list[float | None] = Field(description="mean error (bias) per [l, w, h]")
+    max_error_m: list[float | None]
+    repeatability_m: list[float | None] = Field(description="standard deviation per [l, w, h]")
+    divisions: list[VerificationDivision]
+    division_m: float | None = Field(description="the smallest division met (null: none)")
+    rule: str
+    refusals: list[dict]
+    provenance: dict
+    created_at: datetime
+
+
 class Attempt(BaseModel):
     """A refused measurement attempt (logged; never a measurement)."""
 

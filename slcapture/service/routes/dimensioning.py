@@ -10,13 +10,13 @@ from fastapi import APIRouter, Header, Query, Response
 from fastapi.responses import FileResponse
 from pydantic import Field, model_validator
 
-from slcapture.service import measure, stations, workflows
+from slcapture.service import measure, stations, verification, workflows
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.imaging import PNGResponse
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import Roi, StrictBody
-from slcapture.service.schemas import Attempt, Measurement, Page, Station, Tare
+from slcapture.service.schemas import Attempt, Measurement, Page, Station, Tare, VerificationOut
 
 router = APIRouter(tags=["dimensioning"], responses=ERROR_RESPONSES)
 
@@ -172,6 +172,47 @@ def tare(station_id: str, services: ServicesDep, devices: DevicesDep, who: Stati
     recording_id, device_id = _source(devices, body, stations.station_row(services, station_id))
     frame = _frame_source(services, devices, recording_id, body.frame, device_id)()
     return measure.tare(services, station_id, frame, body.roi)
+
+
+class VerifyBody(StrictBody):
+    reference_m: list[float] = Field(min_length=3, max_length=3,
+                                     description="the reference box's [l, w, h], metres")
+    recording_id: str | None = Field(None, max_length=40,
+                                     description="frames of the reference box (default: "
+                                                 "capture `count` now from the station's "
+                                                 "device)")
+    frames: list[int] | None = Field(None, max_length=1000,
+                                     description="positions in the recording (default all)")
+    count: int = Field(5, ge=1, le=100, description="frames to capture (without recording_id)")
+    calibration_id: str | None = Field(None, max_length=40,
+                                       description="default: the device's active calibration")
+    force: bool = Field(False, description="use a calibration of another camera anyway")
+
+    @model_validator(mode="after")
+    def _lengths(self):
+        if any(not (0 < v <= 10) for v in self.reference_m):
+            raise ValueError("reference_m: each length must be above 0 and at most 10 m")
+        return self
+
+
+@router.post("/v1/stations/{station_id}/verify", response_model=VerificationOut)
+def verify(station_id: str, body: VerifyBody, services: ServicesDep, who: OperatorKey) -> dict:
+    """Verify the station against a reference box of known dimensions: N measurements, the
+    error and repeatability per dimension and the smallest division (2, 5, 10, 20 mm) met
+    (README "Verification"); stored for the station."""
+    stations.check_station_id(station_id)
+    return verification.verify_station(
+        services, station_id, reference_m=body.reference_m, recording_id=body.recording_id,
+        frames=body.frames, count=body.count, calibration_id=body.calibration_id,
+        force=body.force, key_id=who.key_id)
+
+
+@router.get("/v1/stations/{station_id}/verifications", response_model=Page[VerificationOut])
+def list_verifications(station_id: str, services: ServicesDep, who: StationKey,
+                       limit: Limit = DEFAULT_LIMIT, cursor: Cursor = None) -> dict:
+    """The station's verifications, newest first."""
+    return verification.list_verifications(services, stations.station_for(who, station_id),
+                                           limit, cursor)
 
 
 @router.get("/v1/measurements", response_model=Page[Measurement])

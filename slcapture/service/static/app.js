@@ -338,6 +338,7 @@ async function measureNow() {
       (r.floor_check && r.floor_check.moved ? "\n⚠ the floor moved since the tare" : "");
     status("measured " + r.id);
     await loadMeasurements();
+    await loadVerifications();
   } finally {
     $("measure").disabled = false;
   }
@@ -386,6 +387,31 @@ async function loadMeasurements() {
   }
 }
 
+async function loadVerifications() {
+  const st = $("station-id").value.trim();
+  const tbody = $("verifications").querySelector("tbody");
+  // a station that does not exist yet has none: no error on the status line
+  const resp = await fetch("/v1/stations/" + encodeURIComponent(st) + "/verifications?limit=5",
+                           { headers: headers(false) });
+  tbody.innerHTML = "";
+  if (!resp.ok) return;
+  const r = await resp.json();
+  const mm = (xs) => xs.map((v) => (v === null ? "–" : (v * 1000).toFixed(1))).join(" / ");
+  for (const v of r.items) {
+    const tr = document.createElement("tr");
+    tr.className = "verification";
+    const cells = [new Date(v.created_at).toLocaleTimeString(), mm(v.reference_m),
+                   v.measured + " of " + v.n, mm(v.max_error_m), mm(v.repeatability_m),
+                   v.division_m === null ? "none" : "d = " + (v.division_m * 1000) + " mm"];
+    for (const c of cells) {
+      const td = document.createElement("td");
+      td.textContent = c;
+      tr.appendChild(td);
+    }
+    tbody.appendChild(tr);
+  }
+}
+
 async function whoAmI(keysRequired) {
   $("apikey").placeholder = keysRequired ? "required by this server"
                                          : "optional here (loopback, keys not required)";
@@ -416,7 +442,7 @@ window.addEventListener("DOMContentLoaded", () => {
   $("activate").onclick = guard(activate);
   $("tare").onclick = guard(tare);
   $("measure").onclick = guard(measureNow);
-  $("station-id").onchange = guard(loadMeasurements);
+  $("station-id").onchange = guard(async () => { await loadMeasurements(); await loadVerifications(); });
   guard(start)();
 });
 
@@ -433,4 +459,5 @@ async function start() {
   const job = localStorage.getItem(STORE.job);
   if (job && !state.job) { state.job = job; pollJob().catch(() => localStorage.removeItem(STORE.job)); }
   await loadMeasurements();
+  await loadVerifications();
 }
