@@ -292,3 +292,21 @@ def test_api_station_range_and_moved_floor(station, tmp_path):
         assert r.json()["floor_check"]["moved"] is False
         assert len(c.get("/v1/measurements").json()["items"]) == 1
         assert len(c.get("/v1/attempts").json()["items"]) == 3
+
+
+def test_cli_detect_refuses_no_floor(tmp_path, capsys):
+    """A box top chosen on a bare wall (a seed pixel) has no floor beyond it: ``no_floor``."""
+    from test_service_helpers import SMALL_CAMERA
+
+    frame = Frame(ir=np.full((48, 64), 300, np.uint16), depth=np.full((48, 64), 1000, np.uint16),
+                  depth_unit_m=0.001, device_timestamp_s=0.0, host_monotonic_ns=0, sequence=0,
+                  emitter=True, camera=SMALL_CAMERA)
+    rec = tmp_path / "wall"
+    with RecordingWriter(rec, device={"serial": "W"}, camera=SMALL_CAMERA,
+                         depth_unit_m=0.001) as w:
+        w.add(frame)
+    assert main(["detect", str(rec), "--frame", "0", "--primitive", "cuboid",
+                 "--seed-pixel", "32,24", "--json"]) == 3
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["refused"]["code"] == "no_floor", captured
+    assert "box refused (no_floor)" in captured.err

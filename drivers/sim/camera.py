@@ -90,10 +90,14 @@ class SimCamera(Camera):
 
     @property
     def info(self) -> DeviceInfo:
+        """Open, the serial names the simulated unit (``SIM-ASTRA-<unit seed>``, as ``slcapture
+        simulate`` writes it and the unit's true calibration holds it: calibrations are bound
+        to serials); before opening, when the scene is not read yet, the URI's seed."""
         p = PRESETS[self._preset]
+        serial = (f"SIM-{self._preset.upper()}-{self._seed}" if self._sim is None
+                  else self._sim.device_info()["serial"])
         return DeviceInfo(uri=self.uri, backend="sim", vendor=p.vendor, model=p.model,
-                          serial=f"SIM-{self._preset.upper()}-{self._seed}",
-                          note=f"scene {self._scene_spec or 'default wall'}")
+                          serial=serial, note=f"scene {self._scene_spec or 'default wall'}")
 
     @property
     def camera_model(self) -> CameraModel:

@@ -11,7 +11,6 @@ import os
 import shutil
 import time
 from contextlib import contextmanager
-from dataclasses import replace
 from datetime import timedelta
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
@@ -311,11 +310,9 @@ def register_simulator_calibrations(services: Services) -> list[str]:
             continue
         if active_calibration_id(services, dev_id) is not None:
             continue
-        cal = handle.camera.simulator.true_calibration()
-        # the simulated device's serial names its noise seed, the unit's its unit seed: the
-        # true calibration is this device's
-        cal = replace(cal, device=device_identity(services, dev_id)[0])
-        cal_id = store_calibration(services, cal, "simulator")
+        # the true calibration holds the unit's serial, which the open device reports
+        cal_id = store_calibration(services, handle.camera.simulator.true_calibration(),
+                                   "simulator")
         activate_calibration(services, dev_id, cal_id)
         done.append(dev_id)
     return done
