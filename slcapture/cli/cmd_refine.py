@@ -10,8 +10,12 @@
 Without ``--init`` the initial estimate comes from the frame's depth image
 (``core.detect``, inside ``--mask`` where given; for a cuboid the mask marks the box: its
 top is sought inside, the floor outside): plane segmentation and a least-squares fit,
-sphere RANSAC, box on a floor. A box the detector refuses (touching the image border,
-several boxes: ``core.detect.BoxRefused``) exits 3 with the reason. For spheres and cuboids the
+sphere RANSAC, box on a floor. A box the detector refuses (no box, no floor, touching the
+image border, several boxes: ``core.trust.Refused``) exits 3 with the reason, and so does a
+result that fails a check of ``core.trust`` (too few dots, no better than its start, not
+converged, a cost far above the calibration's, an implausible height); ``--json`` then prints
+``{"primitive", "frame", "refused": {"code", "message"}, "checks"}``, and a result carries its
+``"checks"``. For spheres and cuboids the
 background plane (the detector's, or with ``--init`` the largest plane of the
 depth outside the primitive) is rendered too, so that the silhouette counts
 (``fast`` only; ``paper`` renders the primitive alone). ``--json`` prints exactly
