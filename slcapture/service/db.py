@@ -34,7 +34,9 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sess
 
 __all__ = [
     "ApiKeyRow",
+    "AttemptRow",
     "Base",
+    "CalibrationActivationRow",
     "CalibrationRow",
     "Database",
     "DeviceCalibrationRow",
@@ -46,6 +48,7 @@ __all__ = [
     "ShotRow",
     "StationRow",
     "UTCDateTime",
+    "VerificationRow",
     "new_id",
     "utcnow",
 ]
@@ -121,6 +124,23 @@ class DeviceCalibrationRow(Base):
     activated_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class CalibrationActivationRow(Base):
+    """One activation of a calibration on a camera, keyed by the camera's serial (not by the
+    position of its ``--device``); the newest one of a serial is its active calibration and
+    the rows are its history."""
+
+    __tablename__ = "calibration_activations"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    #: the device's serial ("" when the device reports none: then the device id keys it)
+    device_serial: Mapped[str] = mapped_column(String(200), index=True, default="")
+    device_id: Mapped[str] = mapped_column(String(80))
+    calibration_id: Mapped[str] = mapped_column(ForeignKey("calibrations.id"))
+    #: why the calibration is not this camera's, when the activation was forced
+    forced: Mapped[str | None] = mapped_column(Text, default=None)
+    #: when it was activated (``created_at``: the lists' cursor column)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
 class JobRow(Base):
     __tablename__ = "jobs"
     id: Mapped[str] = mapped_column(String(40), primary_key=True)
@@ -164,6 +184,9 @@ class StationRow(Base):
     device_id: Mapped[str | None] = mapped_column(String(80), default=None)
     roi: Mapped[list | None] = mapped_column(JSON, default=None)
     division_m: Mapped[float | None] = mapped_column(Float, default=None)
+    #: the range of box dimensions the station measures (``box_too_small`` / ``box_too_large``)
+    min_size_m: Mapped[float | None] = mapped_column(Float, default=None)
+    max_size_m: Mapped[float | None] = mapped_column(Float, default=None)
     created_at: Mapped[datetime | None] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime | None] = mapped_column(default=utcnow)
 
@@ -174,6 +197,31 @@ class MeasurementRow(Base):
     station_id: Mapped[str | None] = mapped_column(String(80), index=True, default=None)
     idempotency_key: Mapped[str | None] = mapped_column(String(200), unique=True, default=None)
     fingerprint: Mapped[str] = mapped_column(String(64), default="")
+    result: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class AttemptRow(Base):
+    """A measurement attempt that was refused (``core.trust``): logged, never a measurement."""
+
+    __tablename__ = "attempts"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    station_id: Mapped[str | None] = mapped_column(String(80), index=True, default=None)
+    code: Mapped[str] = mapped_column(String(40))
+    message: Mapped[str] = mapped_column(Text, default="")
+    #: the request's provenance and the checks' verdicts (JSON)
+    details: Mapped[dict] = mapped_column(default=dict)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class VerificationRow(Base):
+    """A verification of a station against a reference box (``core.verify``)."""
+
+    __tablename__ = "verifications"
+    id: Mapped[str] = mapped_column(String(40), primary_key=True)
+    station_id: Mapped[str] = mapped_column(String(80), index=True)
+    #: the smallest division met (None: none)
+    division_m: Mapped[float | None] = mapped_column(Float, default=None)
     result: Mapped[dict] = mapped_column(default=dict)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
 

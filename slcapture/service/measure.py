@@ -32,16 +32,34 @@ from core.detect import (
     detect_plane,
     detect_primitive,
 )
-from core.feedback import floor_change, plane_figures
+from core.feedback import plane_figures
 from core.formats import jsonable
 from core.mesh import frame_primitive_mesh
 from core.overlay import BLUE, GREEN, draw_overlay
-from core.primitives import Plane, primitive_from_json
+from core.primitives import primitive_from_json
 from core.refine import RefineError, refine
+from core.trust import (
+    FLOOR_MOVED_DEG,
+    FLOOR_MOVED_M,
+    box_checks,
+    cost_reference,
+    first_refusal,
+    refinement_checks,
+    refusal_from_detection,
+)
 from drivers.base import Frame
 from drivers.export import write_mesh
 from drivers.storage import atomic_write_bytes, png_size
-from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
+from slcapture import __version__
+from slcapture.service import workflows
+from slcapture.service.db import (
+    AttemptRow,
+    MeasurementRow,
+    RefinementRow,
+    StationRow,
+    new_id,
+    utcnow,
+)
 from slcapture.service.errors import ApiError
 from slcapture.service.files import check_id
 from slcapture.service.imaging import encode_png8
@@ -58,15 +76,13 @@ __all__ = [
     "dimension",
     "fingerprint",
     "get_measurement",
+    "list_attempts",
     "list_measurements",
     "refinement",
     "station_key",
     "tare",
 ]
 
-#: a floor that moved more than this since the tare is reported as moved
-FLOOR_MOVED_DEG = 1.0
-FLOOR_MOVED_M = 0.01
 
 
 def fingerprint(body: dict) -> str:
@@ -148,14 +164,62 @@ def station_key(station_id: str | None, idempotency_key: str) -> str:
     return hashlib.sha256(f"{station_id or ''}\0{idempotency_key}".encode()).hexdigest()
 
 
+def _log_attempt(services: Services, station_id, got: dict, provenance: dict) -> str:
+    """Store a refused attempt (never a measurement) and its overlay; its id."""
+    a_id = new_id("att")
+    refused = got["refused"]
+    details = {"checks": got.get("checks", []), **provenance}
+    for key in ("initial", "refined", "floor", "cost_initial", "cost_final", "stop_reason"):
+        if key in got:
+            details[key] = got[key]
+    if got.get("overlay_png") is not None:
+        atomic_write_bytes(services.data.overlay(a_id), got["overlay_png"])
+        details["overlay_url"] = f"/v1/overlays/{a_id}.png"
+    with services.db.session() as s:
+        s.add(AttemptRow(id=a_id, station_id=station_id, code=refused["code"],
+                         message=refused["message"], details=_finite(jsonable(details)),
+                         created_at=utcnow()))
+    return a_id
+
+
+def _provenance(services: Services, frame: Frame, body: dict, station_id, device_id,
+                calibration_id: str, calibration_forced, key_id, got: dict) -> dict:
+    """Where a measurement (or refused attempt) comes from: the camera (id, vendor, model,
+    serial), the calibration, the recording and frame(s) (a capture-now frame is kept as a
+    recording), the key that asked, the software version, σ (when the refinement gives one)
+    and the checks' verdicts."""
+    recording_id, frames = body.get("recording_id"), [int(body.get("frame") or 0)]
+    if recording_id is not None:
+        device = dict(services.caches.recording(recording_id).device)
+    elif device_id is not None:
+        device = workflows.device_identity(services, device_id)[0]
+        recording_id, frames = workflows.keep_measurement_frame(services, frame, device_id), [0]
+        if recording_id is None:
+            frames = []
+    else:
+        device = {}
+    out = {"device": {"id": device_id, **{k: str(device.get(k, "")) for k in
+                                          ("vendor", "model", "serial")}},
+           "calibration_id": calibration_id, "calibration_forced": calibration_forced,
+           "recording_id": recording_id, "frames": frames, "station_id": station_id,
+           "key_id": key_id, "software_version": __version__,
+           "roi": body.get("roi"), "checks": got.get("checks", [])}
+    if got.get("sigma") is not None:
+        out["sigma"] = got["sigma"]
+    return out
+
+
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
-              cache_key=None, device_id: str | None = None) -> dict:
+              cache_key=None, device_id: str | None = None, key_id: str | None = None,
+              calibration_forced: str | None = None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
     ``cache_key`` (hashable) names an immutable frame (a recorded one): its box
-    detection is then cached, and only the refinement runs per request."""
+    detection is then cached, and only the refinement runs per request. A measurement
+    that fails a check (``core.trust``) is refused: 422 with the check's code, the attempt
+    logged (``GET /v1/attempts``), nothing stored as a measurement."""
     fp = fingerprint(body)
     if idempotency_key is not None:
         idempotency_key = station_key(station_id, idempotency_key)
@@ -168,11 +232,24 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
+    station = _station(services, station_id)
+    size_range = None
+    if station is not None and (station.min_size_m is not None
+                                or station.max_size_m is not None):
+        size_range = (station.min_size_m, station.max_size_m)
+    tare_floor = None if station is None else station.floor
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
     got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
-                                       refine_projector_f=bool(body.get("refine_projector_f")))
+                                       refine_projector_f=bool(body.get("refine_projector_f")),
+                                       size_range_m=size_range, tare_floor=tare_floor)
+    provenance = _provenance(services, frame, body, station_id, device_id, calibration_id,
+                             calibration_forced, key_id, got)
+    if "refused" in got:
+        a_id = _log_attempt(services, station_id, got, provenance)
+        r = got["refused"]
+        raise ApiError(422, r["code"], f"the box is not measured: {r['message']}",
+                       {"attempt_id": a_id, "checks": got.get("checks", [])})
     box = primitive_from_json(got["refined"], "cuboid")
-    floor_plane = Plane(**got["floor"])
     elapsed = time.perf_counter() - started
     m_id = new_id("meas")
     out = {
@@ -190,18 +267,20 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "elapsed_s": elapsed,
         "overlay_url": f"/v1/overlays/{m_id}.png",
         "floor": got["floor"],
+        "checks": got["checks"],
+        "provenance": provenance,
     }
-    station = _station(services, station_id)
+    if got.get("sigma") is not None:
+        out["sigma"] = got["sigma"]
     out["calibration_id"] = calibration_id
+    if calibration_forced is not None:
+        out["calibration_forced"] = calibration_forced
     if device_id is not None:
         out["device_id"] = device_id
     if station is not None and station.division_m is not None:
         out["division_m"] = station.division_m
-    if station is not None and station.floor is not None:
-        angle, dist = floor_change(Plane(**station.floor), floor_plane)
-        out["floor_check"] = {"angle_deg": float(np.rad2deg(angle)), "distance_m": dist,
-                              "moved": bool(np.rad2deg(angle) > FLOOR_MOVED_DEG
-                                            or abs(dist) > FLOOR_MOVED_M)}
+    if "floor_check" in got:
+        out["floor_check"] = got["floor_check"]
     out = _finite(jsonable(out))
     atomic_write_bytes(services.data.overlay(m_id), got["overlay_png"])
     row = MeasurementRow(id=m_id, station_id=station_id, idempotency_key=idempotency_key,
@@ -216,6 +295,18 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
             raise
         return previous
     return out
+
+
+def list_attempts(services: Services, station_id: str | None, limit: int,
+                  cursor: str | None = None) -> dict:
+    """A page of refused attempts, newest first (``{"items", "next_cursor"}``)."""
+    q = select(AttemptRow)
+    if station_id is not None:
+        q = q.where(AttemptRow.station_id == station_id)
+    return page(services.db, q, AttemptRow, limit=limit, cursor=cursor,
+                to_json=lambda r: {"id": r.id, "station_id": r.station_id, "code": r.code,
+                                   "message": r.message, **r.details,
+                                   "created_at": r.created_at})
 
 
 def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
@@ -316,6 +407,7 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR")
     background = None
+    det = None
     if init is not None:
         try:
             initial = primitive_from_json(init, kind)
@@ -332,6 +424,9 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
         except BoxRefused as exc:
             raise ApiError(422, exc.reason, f"the box is not measured: {exc}") from None
         except DetectionError as exc:
+            if kind == "cuboid":  # as `slcapture refine`: no box (or floor) is a refusal
+                r = refusal_from_detection(exc)
+                raise ApiError(422, r.code, f"the box is not measured: {r.message}") from None
             raise ApiError(422, "nothing_detected",
                            f"no {kind} found in the depth image: {exc}; give 'init' or a "
                            "'roi'") from None
@@ -343,8 +438,19 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
                         background=background, refine_projector_f=refine_projector_f)
     except RefineError as exc:
         raise ApiError(422, "refinement_failed", str(exc)) from None
+    # the checks of `slcapture refine` (core.trust): a refused refinement is a 422
+    cost_ref = cost_reference(calibration.quality)[0]
+    if det is not None and result.kind == "cuboid" and "floor_plane" in det.extra:
+        checks = box_checks(frame.ir, det, result, cost_ref)
+    else:
+        pixels = mask if mask is not None else None if det is None else det.mask
+        checks = refinement_checks(frame.ir, pixels, result, cost_ref)
+    refusal = first_refusal(checks)
+    if refusal is not None:
+        raise ApiError(422, refusal.code, f"the {kind} is not refined: {refusal.message}",
+                       {"checks": [c.to_json() for c in checks]})
     r_id = new_id("ref")
-    urls = {"overlay_url": f"/v1/overlays/{r_id}.png"}
+    urls = {"overlay_url": f"/v1/overlays/{r_id}.png", "checks": [c.to_json() for c in checks]}
     if mesh:
         urls["mesh_url"] = _write_mesh(services, r_id, frame, calibration, result.refined, mask)
     out = _finite(jsonable({**result.to_json(), "id": r_id, **urls}))

@@ -42,7 +42,7 @@ class CalibrationInfo(BaseModel):
 class RecordingInfo(BaseModel):
     id: str
     frames: int
-    source: Literal["upload", "capture", "session"]
+    source: Literal["upload", "capture", "session", "measurement"]
     device_id: str | None
     created_at: datetime
 
@@ -67,6 +67,10 @@ class Station(BaseModel):
     roi: list[int] | None = Field(description="[x, y, w, h] where the box stands")
     division_m: float | None = Field(description="the scale division: measurements are "
                                                  "rounded to it")
+    min_size_m: float | None = Field(None, description="the smallest box dimension measured "
+                                                       "(smaller: refused box_too_small)")
+    max_size_m: float | None = Field(None, description="the largest box dimension measured "
+                                                       "(larger: refused box_too_large)")
     floor: PlaneJson | None = Field(description="the tared floor plane")
     tared_at: datetime | None
     created_at: datetime | None
@@ -77,6 +81,82 @@ class FloorCheck(BaseModel):
     angle_deg: float
     distance_m: float
     moved: bool
+
+
+class CheckVerdict(BaseModel):
+    """One check of ``core.trust`` (refusal code it guards against, passed, value, limit)."""
+
+    code: str
+    passed: bool
+    value: float | str | None = None
+    limit: float | str | None = None
+    message: str
+
+
+class ProvenanceDevice(BaseModel):
+    id: str | None = Field(None, description="the device id that captured (None: a recording)")
+    vendor: str = ""
+    model: str = ""
+    serial: str = ""
+
+
+class Provenance(BaseModel):
+    """Where a measurement comes from (README: Provenance)."""
+
+    model_config = ConfigDict(extra="allow")
+    device: ProvenanceDevice
+    calibration_id: str
+    calibration_forced: str | None = None
+    recording_id: str | None = Field(None, description="the recording of the frame(s); a "
+                                                       "capture-now frame is kept as one")
+    frames: list[int] = Field(default_factory=list)
+    station_id: str | None = None
+    key_id: str | None = Field(None, description="the API key that asked (None: open mode)")
+    software_version: str
+    roi: list[int] | None = None
+    checks: list[CheckVerdict] = Field(default_factory=list)
+    sigma: dict | None = None
+
+
+class VerificationDivision(BaseModel):
+    division_m: float
+    max_error_m: list[float | None]
+    spread_m: list[float | None]
+    meets: bool
+
+
+class VerificationOut(BaseModel):
+    """A verification against a reference box (``core.verify``; README "Verification")."""
+
+    model_config = ConfigDict(extra="allow")
+    id: str
+    station_id: str
+    reference_m: list[float]
+    n: int
+    measured: int
+    refused: int
+    sizes_m: list[list[float]]
+    error_m: list[float | None] = Field(description="mean error (bias) per [l, w, h]")
+    max_error_m: list[float | None]
+    repeatability_m: list[float | None] = Field(description="standard deviation per [l, w, h]")
+    divisions: list[VerificationDivision]
+    division_m: float | None = Field(description="the smallest division met (null: none)")
+    rule: str
+    refusals: list[dict]
+    provenance: dict
+    created_at: datetime
+
+
+class Attempt(BaseModel):
+    """A refused measurement attempt (logged; never a measurement)."""
+
+    model_config = ConfigDict(extra="allow")
+    id: str
+    station_id: str | None
+    code: str = Field(description="the refusal code (README: Refusals)")
+    message: str
+    checks: list[CheckVerdict] = Field(default_factory=list)
+    created_at: datetime | None = None
 
 
 class Measurement(BaseModel):
@@ -99,6 +179,12 @@ class Measurement(BaseModel):
     division_m: float | None = Field(None, description="the station's scale division")
     device_id: str | None = Field(None, description="the camera, when one captured the frame")
     calibration_id: str | None = Field(None, description="the calibration it was measured with")
+    calibration_forced: str | None = Field(None, description="why the calibration is not this "
+                                                             "camera's, when forced")
+    checks: list[CheckVerdict] = Field(default_factory=list,
+                                       description="the verdicts of the checks it passed")
+    provenance: Provenance | None = Field(None, description="where it comes from")
+    sigma: dict | None = Field(None, description="the refinement's σ, when it gives one")
     created_at: datetime | None = None
 
 
@@ -127,6 +213,19 @@ class EmitterState(BaseModel):
 class ActiveCalibration(BaseModel):
     id: str
     calibration_id: str
+    forced: str | None = Field(None, description="why the calibration is not this camera's, "
+                                                 "when the activation was forced")
+
+
+class Activation(BaseModel):
+    """One activation of a calibration on a camera (by its serial)."""
+
+    id: str
+    device_id: str
+    device_serial: str
+    calibration_id: str
+    forced: str | None = None
+    activated_at: datetime
 
 
 class RecordingCreated(BaseModel):
@@ -210,6 +309,10 @@ class Refinement(BaseModel):
     projector_f: float | None = Field(None, description="with refine_projector_f")
     mesh_url: str | None = Field(None, description="with \"mesh\": true: the refined "
                                  "primitive's PLY mesh")
+    calibration_forced: str | None = Field(None, description="why the calibration is not this "
+                                                             "camera's, when forced")
+    checks: list[CheckVerdict] = Field(default_factory=list,
+                                       description="the verdicts of the checks it passed")
 
 
 class Tare(BaseModel):

@@ -10,13 +10,13 @@ from fastapi import APIRouter, Header, Query, Response
 from fastapi.responses import FileResponse
 from pydantic import Field, model_validator
 
-from slcapture.service import measure, stations, workflows
+from slcapture.service import measure, stations, verification, workflows
 from slcapture.service.deps import DevicesDep, OperatorKey, ServicesDep, StationKey
 from slcapture.service.errors import ERROR_RESPONSES, ApiError
 from slcapture.service.imaging import PNGResponse
 from slcapture.service.listing import DEFAULT_LIMIT, MAX_LIMIT
 from slcapture.service.models import Roi, StrictBody
-from slcapture.service.schemas import Measurement, Page, Station, Tare
+from slcapture.service.schemas import Attempt, Measurement, Page, Station, Tare, VerificationOut
 
 router = APIRouter(tags=["dimensioning"], responses=ERROR_RESPONSES)
 
@@ -52,6 +52,10 @@ class DimensionBody(FrameSource):
     refine_projector_f: bool = Field(
         False, description="refine the projector focal length from the floor too (a laser "
                            "wavelength drift since the calibration)")
+    force: bool = Field(
+        False, description="measure with a calibration of another camera (another serial, "
+                           "or other intrinsics) anyway; the result's calibration_forced "
+                           "says why")
 
 
 class TareBody(FrameSource):
@@ -65,6 +69,12 @@ class StationBody(StrictBody):
     roi: Roi | None = Field(None, description="[x, y, w, h] where the box stands")
     division_m: float | None = Field(None, gt=0, le=1.0,
                                      description="the station's scale division, metres")
+    min_size_m: float | None = Field(None, gt=0, le=10.0,
+                                     description="the smallest box dimension it measures "
+                                                 "(smaller: refused box_too_small)")
+    max_size_m: float | None = Field(None, gt=0, le=10.0,
+                                     description="the largest box dimension it measures "
+                                                 "(larger: refused box_too_large)")
 
 
 def _source(devices, body: FrameSource, station) -> tuple[str | None, str | None]:
@@ -92,8 +102,11 @@ def _frame_source(services, devices, recording_id, frame_index, device_id):
 def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, who: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
     """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
-    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none,
-    ``box_touches_border`` / ``several_boxes`` when it is not one whole box in view.
+    the initial (detection) and refined boxes, the checks' verdicts. Refused (422 with the
+    code, the attempt logged in ``GET /v1/attempts``, nothing stored as a measurement):
+    ``no_box``, ``no_floor``, ``box_touches_border``, ``several_boxes``, ``too_few_dots``,
+    ``refinement_worse_than_start``, ``not_converged``, ``cost_too_high``,
+    ``implausible_height``, ``box_too_small`` / ``box_too_large``, ``floor_moved_since_tare``.
     ``{"station_id": "st1"}`` alone measures with the station's device and roi. With
     ``Idempotency-Key`` (per station) a retry returns the first result and records nothing
     twice."""
@@ -110,6 +123,8 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
                        "no calibration: give calibration_id, or activate one for the device "
                        "with PUT /v1/devices/{id}/calibration")
     calibration = services.caches.calibration(cal_id)
+    forced = workflows.calibration_for_frames(services, cal_id, calibration, recording_id,
+                                              device_id, body.force)
     resolved = body.model_dump() | {"calibration_id": cal_id, "station_id": station_id,
                                     "device_id": device_id, "roi": roi}
     return measure.dimension(
@@ -117,6 +132,7 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
         frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
         calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
         idempotency_key=idempotency_key, body=resolved, device_id=device_id,
+        key_id=who.key_id, calibration_forced=forced,
         cache_key=None if recording_id is None else (recording_id, body.frame))
 
 
@@ -141,7 +157,7 @@ def put_station(station_id: str, body: StationBody, services: ServicesDep, devic
     if body.device_id is not None:
         devices.get(body.device_id)  # 404 for an unknown device
     created, out = stations.put_station(services, station_id, body.device_id, body.roi,
-                                        body.division_m)
+                                        body.division_m, body.min_size_m, body.max_size_m)
     response.status_code = 201 if created else 200
     return out
 
@@ -158,6 +174,47 @@ def tare(station_id: str, services: ServicesDep, devices: DevicesDep, who: Stati
     return measure.tare(services, station_id, frame, body.roi)
 
 
+class VerifyBody(StrictBody):
+    reference_m: list[float] = Field(min_length=3, max_length=3,
+                                     description="the reference box's [l, w, h], metres")
+    recording_id: str | None = Field(None, max_length=40,
+                                     description="frames of the reference box (default: "
+                                                 "capture `count` now from the station's "
+                                                 "device)")
+    frames: list[int] | None = Field(None, max_length=1000,
+                                     description="positions in the recording (default all)")
+    count: int = Field(5, ge=1, le=100, description="frames to capture (without recording_id)")
+    calibration_id: str | None = Field(None, max_length=40,
+                                       description="default: the device's active calibration")
+    force: bool = Field(False, description="use a calibration of another camera anyway")
+
+    @model_validator(mode="after")
+    def _lengths(self):
+        if any(not (0 < v <= 10) for v in self.reference_m):
+            raise ValueError("reference_m: each length must be above 0 and at most 10 m")
+        return self
+
+
+@router.post("/v1/stations/{station_id}/verify", response_model=VerificationOut)
+def verify(station_id: str, body: VerifyBody, services: ServicesDep, who: OperatorKey) -> dict:
+    """Verify the station against a reference box of known dimensions: N measurements, the
+    error and repeatability per dimension and the smallest division (2, 5, 10, 20 mm) met
+    (README "Verification"); stored for the station."""
+    stations.check_station_id(station_id)
+    return verification.verify_station(
+        services, station_id, reference_m=body.reference_m, recording_id=body.recording_id,
+        frames=body.frames, count=body.count, calibration_id=body.calibration_id,
+        force=body.force, key_id=who.key_id)
+
+
+@router.get("/v1/stations/{station_id}/verifications", response_model=Page[VerificationOut])
+def list_verifications(station_id: str, services: ServicesDep, who: StationKey,
+                       limit: Limit = DEFAULT_LIMIT, cursor: Cursor = None) -> dict:
+    """The station's verifications, newest first."""
+    return verification.list_verifications(services, stations.station_for(who, station_id),
+                                           limit, cursor)
+
+
 @router.get("/v1/measurements", response_model=Page[Measurement])
 def list_measurements(
     services: ServicesDep, who: StationKey,
@@ -169,6 +226,18 @@ def list_measurements(
     to a station: its own)."""
     return measure.list_measurements(services, stations.station_for(who, station_id), since,
                                      limit, cursor)
+
+
+@router.get("/v1/attempts", response_model=Page[Attempt])
+def list_attempts(
+    services: ServicesDep, who: StationKey,
+    station_id: Annotated[str | None, Query(max_length=80)] = None,
+    limit: Limit = DEFAULT_LIMIT, cursor: Cursor = None,
+) -> dict:
+    """Refused measurement attempts, newest first: the code, the message, the checks and
+    the request's provenance (never measurements; a key bound to a station: its own)."""
+    return measure.list_attempts(services, stations.station_for(who, station_id), limit,
+                                 cursor)
 
 
 @router.get("/v1/measurements/{measurement_id}", response_model=Measurement)
