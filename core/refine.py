@@ -71,6 +71,13 @@ from core.render import (
 )
 from core.sensor import Calibration
 from core.transforms import matrix_to_rotvec, rotvec_to_matrix
+from core.uncertainty import (
+    NOISE_FACTOR,
+    Uncertainty,
+    model_floor,
+    named_sigma,
+    sandwich_covariance,
+)
 
 __all__ = [
     "FAST_LEVELS",
@@ -166,6 +173,12 @@ class RefineResult:
     n_pixels: int
     levels: tuple[dict, ...] = field(default=())
     projector_f: float | None = None  # the refined projector focal length (refine_projector_f)
+    uncertainty: Uncertainty | None = None  # None when it could not be evaluated
+
+    @property
+    def sigma(self) -> dict | None:
+        """The named σ of the refined primitive (``core.uncertainty.named_sigma``), or None."""
+        return None if self.uncertainty is None else self.uncertainty.sigma
 
     def to_json(self) -> dict:
         """The ``slcapture refine --json`` object."""
@@ -179,7 +192,8 @@ class RefineResult:
             "method": self.method,
             "stop_reason": self.stop_reason,
             "n_pixels": self.n_pixels,
-        } | ({} if self.projector_f is None else {"projector_f": self.projector_f})
+        } | ({} if self.projector_f is None else {"projector_f": self.projector_f}) | (
+            {} if self.uncertainty is None else {"sigma": self.uncertainty.sigma})
 
 
 # -- one resolution level ---------------------------------------------------------------------
@@ -192,7 +206,8 @@ class _Eval:
     n: int
     normal: np.ndarray | None = None    # JᵀJ (P, P) over the cost mask
     gradient: np.ndarray | None = None  # Jᵀr (P,), r = I' − V'
-    jac: np.ndarray | None = None       # J (P, pixels) of a finite-difference evaluation
+    jac: np.ndarray | None = None       # J (P, pixels) over the level's crop, 0 off the mask
+    residual: np.ndarray | None = None  # r (pixels,) of an evaluation with a Jacobian
 
 
 class _TooFewPixels(Exception):
@@ -645,7 +660,7 @@ class _Level:
                 jac[k] = ((self._normalize(vk, valid) - v_n) * w).reshape(-1) / h
         finally:
             self._frozen_gains = None
-        return _Eval(primitive, _dot(res, res) / n, n, _gram(jac), _matvec(jac, res), jac)
+        return _Eval(primitive, _dot(res, res) / n, n, _gram(jac), _matvec(jac, res), jac, res)
 
     def evaluate_chord(self, primitive: Primitive, jac: np.ndarray) -> _Eval:
         """Cost, and ``JᵀJ``, ``Jᵀr`` with a Jacobian ``J`` kept from an earlier evaluation
@@ -709,7 +724,7 @@ class _Level:
                                                             boxes=self._boxes(valid))
         res = ((obs_n - v_n) * w).reshape(-1)
         jw = (j_n * w).reshape(len(jac), -1)
-        return _Eval(primitive, _dot(res, res) / n, n, _gram(jw), _matvec(jw, res))
+        return _Eval(primitive, _dot(res, res) / n, n, _gram(jw), _matvec(jw, res), jw, res)
 
 
 # -- input checks ----------------------------------------------------------------------------
@@ -1499,6 +1514,7 @@ def refine(
             current = param.canonical(initial)
             levels = ON_FLOOR_LEVELS if levels_default else levels
         first, last_level = current, None  # the start as the levels see it; the last level
+        ran: list = []  # (level, parametrisation) of every level run: for the uncertainty
         for scale, sigma, image_sigma, max_it in levels:
             scene = on_floor = False
             try:
@@ -1558,6 +1574,7 @@ def refine(
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it
+            ran.append((lev, lparam))
             current = ev.primitive
             final, final_is_reference = ev, lev is ref
             last_level = lev
@@ -1578,6 +1595,9 @@ def refine(
         projector_f = final.primitive.f
     if not np.all(np.isfinite(refined.to_params())) or not np.isfinite(final.cost):
         raise RefineError(f"the refinement of the {initial.kind} diverged")
+    at = first if method == "fast" and final is start and isinstance(param, _OnFloor) else None
+    uncertainty = _uncertainty(ran if method == "fast" else [(ref, None)],
+                               final.primitive if at is None else at, refined)
     return RefineResult(
         kind=initial.kind,
         initial=initial,
@@ -1592,4 +1612,58 @@ def refine(
         n_pixels=final.n,
         levels=tuple(level_log),
         projector_f=projector_f,
+        uncertainty=uncertainty,
     )
+
+
+def _level_covariance(lev: _Level, primitive, param) -> tuple[np.ndarray, float, int]:
+    """``core.uncertainty.sandwich_covariance`` of ``primitive`` on level ``lev`` in the step
+    parameters of ``param`` (default the primitive's own), with the level's own Jacobian
+    (forward differences on an image-blurred level), and the pixels it ran over."""
+    if lev.image_sigma > 0:
+        prm = _Free(primitive.kind) if param is None else param
+        ev = lev.evaluate_fd(primitive, steps=prm.fd_steps(primitive, lev.camera.fx),
+                             step=prm.step)
+    else:
+        ev = lev.evaluate(primitive, jacobian=True, param=param)
+    cov, ratio = sandwich_covariance(ev.jac, ev.residual, lev.shape)
+    return cov, ratio, ev.n
+
+
+def _uncertainty(ran: list, primitive, refined: Primitive) -> Uncertainty | None:
+    """The covariance of the result (``core.uncertainty``) from the last level that ran, at
+    ``primitive`` (as the levels see it: a ``_WithFocal``, an on-floor box); a box's height,
+    frozen by its scene levels, from the last face level (``_OnFloor``) that estimated it.
+    None when there is no level or the evaluation fails."""
+    if not ran:
+        return None
+    lev, lparam = ran[-1]
+    try:
+        cov, ratio, n = _level_covariance(lev, primitive, lparam)
+        if isinstance(lparam, _Footprint):
+            faces = [(lv, p) for lv, p in ran if isinstance(p, _OnFloor)]
+            if not faces:
+                return None
+            full, _, _ = _level_covariance(faces[-1][0], primitive, faces[-1][1])
+            keep = _Footprint._KEEP
+            height = full[2, 2] * NOISE_FACTOR["faces"] ** 2
+            full = np.zeros((6, 6))
+            full[np.ix_(keep, keep)] = cov * NOISE_FACTOR["scene"] ** 2
+            full[2, 2] = height
+            cov, lparam = full, lparam.on_floor
+        else:
+            source = ("faces" if isinstance(lparam, _OnFloor) else
+                      refined.kind if isinstance(refined, Plane | Sphere) else "cuboid")
+            cov = cov * NOISE_FACTOR[source] ** 2
+        if isinstance(lparam, _OnFloor):
+            m = lparam.free_map(primitive)
+            cov = m @ cov @ m.T
+    except (ValueError, _TooFewPixels, np.linalg.LinAlgError):
+        return None
+    p = refined.n_params
+    cov = cov[:p, :p]  # a _WithFocal plane: the plane's block (the focal length marginalised)
+    if not np.all(np.isfinite(cov)):
+        return None
+    base = _unwrap(primitive)
+    return Uncertainty(cov, named_sigma(refined, cov, base if isinstance(base, Cuboid)
+                                        else None), model_floor(refined), ratio, n)

@@ -442,11 +442,12 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
         assert c.put("/v1/devices/box/calibration",
                      json={"calibration_id": cal_id}).status_code == 200
         made = c.put("/v1/stations/st1", json={"device_id": "box", "roi": list(FLOOR_ROI),
-                                               "division_m": 0.001})
+                                               "division_m": 0.001, "sigma_share": 4.0})
         assert made.status_code == 201, made.text
         assert made.json() | {"created_at": None, "updated_at": None} == {
             "id": "st1", "device_id": "box", "roi": list(FLOOR_ROI), "division_m": 0.001,
-            "floor": None, "tared_at": None, "created_at": None, "updated_at": None}
+            "sigma_share": 4.0, "floor": None, "tared_at": None, "created_at": None,
+            "updated_at": None}
         # the tare: the station's device, the whole image unless a roi is given
         t = c.post("/v1/stations/st1/tare", json={"roi": list(FLOOR_ROI)})
         assert t.status_code == 200, t.text
@@ -454,7 +455,8 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
         # the station's roi holds only floor: no box there — so the roi was used
         r = c.post("/v1/dimensioning", json={"station_id": "st1"})
         assert r.status_code == 422 and r.json()["error"]["code"] == "no_box_found", r.text
-        again = c.put("/v1/stations/st1", json={"device_id": "box", "division_m": 0.001})
+        again = c.put("/v1/stations/st1", json={"device_id": "box", "division_m": 0.001,
+                                                "sigma_share": 4.0})
         assert again.status_code == 200 and again.json()["roi"] is None
         assert again.json()["floor"] == t.json()["floor"]  # the tare is kept
         r = c.post("/v1/dimensioning", json={"station_id": "st1"})

@@ -269,6 +269,8 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
               f"over {result.n_pixels} pixels")
         print(f"  initial  {json.dumps(out['initial'])}")
         print(f"  refined  {json.dumps(out['refined'])}")
+        if "sigma" in out:
+            print(f"  sigma    {json.dumps(out['sigma'])}")
         if result.projector_f is not None:
             print(f"  projector f {cal.projector.f:.3f} -> {result.projector_f:.3f} px "
                   f"({result.projector_f / cal.projector.f - 1:+.2e})")

@@ -19,11 +19,14 @@ from collections import OrderedDict
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 
+import numpy as np
+
 from core.detect import BoxRefused, DetectionError, detect_box
 from core.feedback import canonical_box
 from core.overlay import BLUE, GREEN, draw_overlay
 from core.refine import RefineError, refine
 from core.sensor import Calibration
+from core.uncertainty import match_axes
 from drivers.base import Frame
 from drivers.storage import load_calibration
 from slcapture.service.errors import ApiError
@@ -62,16 +65,33 @@ def _calibration(ref) -> Calibration:
     return cal
 
 
+def mean_ir(frames: list[Frame]):
+    """The mean IR image (float32) of several frames of one static scene: refining it is the
+    joint refinement against all of them (the least-squares cost over N frames is N times
+    that of their mean, to the normalisation's first order)."""
+    if len(frames) == 1:
+        return frames[0].ir
+    acc = np.zeros(frames[0].ir.shape, dtype=np.float64)
+    for f in frames:
+        if f.ir is None or f.ir.shape != acc.shape:
+            raise ValueError("every frame of a measurement needs an IR image of one size")
+        acc += f.ir
+    return (acc / len(frames)).astype(np.float32)
+
+
 def measure_box(frame: Frame, calibration, roi, cache_key=None,
-                refine_projector_f: bool = False) -> dict:
+                refine_projector_f: bool = False, more: tuple[Frame, ...] = ()) -> dict:
     """The box on the floor of ``frame``: detection (cached by ``cache_key`` when given),
     refinement as a cuboid and the overlay PNG. ``calibration``: a ``Calibration`` or
-    ``(calibration id, path of its calibration.json)``.
+    ``(calibration id, path of its calibration.json)``. ``more``: further frames of the same
+    scene: the box is detected in ``frame``'s depth and refined against the mean IR of all
+    (one joint refinement; ``sigma_m`` then is the combined σ).
 
     Returns plain data: ``{"initial", "refined"}`` (``Cuboid`` JSON, ``l ≥ w``),
     ``support_px``, ``rms_m``, ``floor`` (plane JSON), the refinement's ``cost_initial``,
     ``cost_final``, ``iterations``, ``stop_reason``, ``method``, ``projector_f`` (the refined
-    projector focal length with ``refine_projector_f``, else None) and ``overlay_png`` bytes;
+    projector focal length with ``refine_projector_f``, else None), ``sigma_m`` (the σ of
+    ``[l, w, h]`` of the refined box, or None) and ``overlay_png`` bytes;
     or ``{"error": (status, code, message)}`` when there is no box, it is refused
     (``box_touches_border``, ``several_boxes``) or it cannot be refined. ``roi`` marks the
     box: its top is sought inside, the floor everywhere.
@@ -96,19 +116,22 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
     initial = canonical_box(det.primitive)
     try:
         # the floor rendered behind the box, as `slcapture refine` does for a detected cuboid
-        result = refine(frame.ir, cal, initial, method="fast",
+        result = refine(mean_ir([frame, *more]), cal, initial, method="fast",
                         background=det.extra.get("floor_plane"),
                         refine_projector_f=refine_projector_f)
     except RefineError as exc:
         return {"error": (422, "refinement_failed", f"the box could not be refined: {exc}")}
     box = canonical_box(result.refined)
+    sigma = result.sigma
+    sigma_m = (None if sigma is None else
+               [float(sigma["size_m"][j]) for j in match_axes(box, result.refined)])
     canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (box, GREEN)])
     return {
         "initial": initial.to_json(), "refined": box.to_json(), "support_px": int(det.support),
         "rms_m": float(det.rms_m), "floor": det.extra["floor_plane"].to_json(),
         "cost_initial": result.cost_initial, "cost_final": result.cost_final,
         "iterations": result.iterations, "stop_reason": result.stop_reason,
-        "method": result.method, "projector_f": result.projector_f,
+        "method": result.method, "projector_f": result.projector_f, "sigma_m": sigma_m,
         "overlay_png": encode_png8(canvas),
     }
 
@@ -147,14 +170,15 @@ class Compute:
                 pool.submit(_warm)
 
     def measure_box(self, frame: Frame, calibration: Calibration, cal_ref, roi,
-                    cache_key=None, refine_projector_f: bool = False) -> dict:
+                    cache_key=None, refine_projector_f: bool = False,
+                    more: tuple[Frame, ...] = ()) -> dict:
         if not self.workers:
             with self._slots:
-                out = measure_box(frame, calibration, roi, cache_key, refine_projector_f)
+                out = measure_box(frame, calibration, roi, cache_key, refine_projector_f, more)
         else:
             try:
                 out = self._executor().submit(measure_box, frame, cal_ref, roi,
-                                              cache_key, refine_projector_f).result()
+                                              cache_key, refine_projector_f, more).result()
             except BrokenProcessPool:
                 with self._pool_lock:
                     self._pool = None  # the next request starts a new pool

@@ -164,6 +164,8 @@ class StationRow(Base):
     device_id: Mapped[str | None] = mapped_column(String(80), default=None)
     roi: Mapped[list | None] = mapped_column(JSON, default=None)
     division_m: Mapped[float | None] = mapped_column(Float, default=None)
+    #: the share of the division a dimension's σ may reach (None: the service's default)
+    sigma_share: Mapped[float | None] = mapped_column(Float, default=None)
     created_at: Mapped[datetime | None] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime | None] = mapped_column(default=utcnow)
 

@@ -55,6 +55,8 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
                            "measured)"),
     "nothing_detected": (422, "no primitive of the kind asked for in the depth image"),
     "refinement_failed": (422, "the refinement did not converge to a usable result"),
+    "uncertainty_too_high": (422, "at a station: a dimension's σ is above the station's "
+                                  "sigma_share of its division (not measured)"),
     "mesh_failed": (422, "the refined primitive cannot be meshed (a plane with no depth near "
                          "it inside the mask)"),
     "non_finite_result": (422, "the computation produced a non-finite number"),

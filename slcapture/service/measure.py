@@ -54,6 +54,7 @@ if TYPE_CHECKING:
 __all__ = [
     "FLOOR_MOVED_DEG",
     "FLOOR_MOVED_M",
+    "SIGMA_SHARE",
     "decode_mask",
     "dimension",
     "fingerprint",
@@ -67,6 +68,11 @@ __all__ = [
 #: a floor that moved more than this since the tare is reported as moved
 FLOOR_MOVED_DEG = 1.0
 FLOOR_MOVED_M = 0.01
+
+#: a station refuses a box whose σ of a dimension exceeds this share of its division
+#: (``StationRow.sigma_share`` replaces it), the division 5 mm when the station sets none
+SIGMA_SHARE = 0.5
+DEFAULT_DIVISION_M = 0.005
 
 
 def fingerprint(body: dict) -> str:
@@ -124,6 +130,37 @@ def _finite(value):
     return value
 
 
+def sigma_limit_m(station: StationRow | None) -> float | None:
+    """The largest σ of a dimension a station accepts: its ``sigma_share`` (default
+    ``SIGMA_SHARE``) of its division (default ``DEFAULT_DIVISION_M``); None without a
+    station."""
+    if station is None:
+        return None
+    share = SIGMA_SHARE if station.sigma_share is None else station.sigma_share
+    division = DEFAULT_DIVISION_M if station.division_m is None else station.division_m
+    return share * division
+
+
+def _check_sigma(station: StationRow | None, sigma_m) -> None:
+    """422 ``uncertainty_too_high`` when a dimension's σ is above the station's limit (or
+    unknown at a station)."""
+    limit = sigma_limit_m(station)
+    if limit is None:
+        return
+    if sigma_m is None:
+        raise ApiError(422, "uncertainty_too_high",
+                       "the box is not measured: its uncertainty could not be evaluated")
+    worst = max(sigma_m)
+    if not worst <= limit:
+        names = ("length", "width", "height")
+        k = int(np.argmax(sigma_m))
+        raise ApiError(422, "uncertainty_too_high",
+                       f"the box is not measured: the σ of its {names[k]} is "
+                       f"{1000 * worst:.2f} mm, above the station's limit of {1000 * limit:.2f} "
+                       "mm (sigma_share × division_m); measure with more frames "
+                       "(\"frames\": N), nearer, or raise the station's sigma_share")
+
+
 def _station(services: Services, station_id: str | None) -> StationRow | None:
     if station_id is None:
         return None
@@ -151,8 +188,9 @@ def station_key(station_id: str | None, idempotency_key: str) -> str:
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
               cache_key=None, device_id: str | None = None) -> dict:
-    """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
-    so that a retried request with a known Idempotency-Key captures nothing).
+    """Measure the box on the floor in a frame; ``frame_source()`` gives the frame, or a list
+    of frames of one scene (lazily, so that a retried request with a known Idempotency-Key
+    captures nothing): the box is detected in the first and refined against all.
 
     ``cache_key`` (hashable) names an immutable frame (a recorded one): its box
     detection is then cached, and only the refinement runs per request."""
@@ -163,14 +201,21 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         if previous is not None:
             return previous
     started = time.perf_counter()
-    frame = frame_source()
-    _check_camera(frame, calibration)
-    if frame.ir is None:
-        raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
+    frames = frame_source()
+    frames = list(frames) if isinstance(frames, list | tuple) else [frames]
+    frame = frames[0]
+    for f in frames:
+        _check_camera(f, calibration)
+        if f.ir is None:
+            raise ApiError(422, "no_ir",
+                           "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
     got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
-                                       refine_projector_f=bool(body.get("refine_projector_f")))
+                                       refine_projector_f=bool(body.get("refine_projector_f")),
+                                       more=tuple(frames[1:]))
+    station = _station(services, station_id)
+    _check_sigma(station, got.get("sigma_m"))
     box = primitive_from_json(got["refined"], "cuboid")
     floor_plane = Plane(**got["floor"])
     elapsed = time.perf_counter() - started
@@ -179,6 +224,8 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "id": m_id,
         "station_id": station_id,
         "size_m": box.size_m.tolist(),
+        "sigma_m": got.get("sigma_m"),
+        "frames": len(frames),
         "center_m": box.center_m.tolist(),
         "rotation": box.rotation.tolist(),
         "initial": {**got["initial"], "support_px": got["support_px"], "rms_m": got["rms_m"]},
@@ -191,7 +238,6 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         "overlay_url": f"/v1/overlays/{m_id}.png",
         "floor": got["floor"],
     }
-    station = _station(services, station_id)
     out["calibration_id"] = calibration_id
     if device_id is not None:
         out["device_id"] = device_id

@@ -67,6 +67,8 @@ class Station(BaseModel):
     roi: list[int] | None = Field(description="[x, y, w, h] where the box stands")
     division_m: float | None = Field(description="the scale division: measurements are "
                                                  "rounded to it")
+    sigma_share: float | None = Field(None, description="the share of the division a "
+                                                        "dimension's σ may reach (null: 0.5)")
     floor: PlaneJson | None = Field(description="the tared floor plane")
     tared_at: datetime | None
     created_at: datetime | None
@@ -86,6 +88,10 @@ class Measurement(BaseModel):
     station_id: str | None
     size_m: list[float] = Field(description="[l, w, h], l ≥ w, h the height", min_length=3,
                                 max_length=3)
+    sigma_m: list[float] | None = Field(None, description="the σ of [l, w, h] (core."
+                                        "uncertainty: noise and the model's floor)",
+                                        min_length=3, max_length=3)
+    frames: int | None = Field(None, description="the frames it was refined against")
     center_m: list[float] = Field(min_length=3, max_length=3)
     rotation: list[list[float]] = Field(description="columns: the box axes, camera frame")
     initial: dict = Field(description="the detected box (cuboid JSON), support_px, rms_m")

@@ -63,7 +63,8 @@ def station_for(principal: Principal, station_id: str | None) -> str | None:
 
 def station_json(row: StationRow) -> dict:
     return {"id": row.id, "device_id": row.device_id, "roi": row.roi,
-            "division_m": row.division_m, "floor": row.floor, "tared_at": row.tared_at,
+            "division_m": row.division_m, "sigma_share": row.sigma_share,
+            "floor": row.floor, "tared_at": row.tared_at,
             "created_at": row.created_at, "updated_at": row.updated_at}
 
 
@@ -82,7 +83,8 @@ def get_station(services: Services, station_id: str) -> dict:
 
 
 def put_station(services: Services, station_id: str, device_id: str | None,
-                roi: list[int] | None, division_m: float | None) -> tuple[bool, dict]:
+                roi: list[int] | None, division_m: float | None,
+                sigma_share: float | None = None) -> tuple[bool, dict]:
     """Create or replace the station's settings (its tare is kept); ``(created, station)``."""
     check_station_id(station_id)
     now = utcnow()
@@ -93,6 +95,7 @@ def put_station(services: Services, station_id: str, device_id: str | None,
             row = StationRow(id=station_id, created_at=now)
             s.add(row)
         row.device_id, row.roi, row.division_m, row.updated_at = device_id, roi, division_m, now
+        row.sigma_share = sigma_share
     return created, get_station(services, station_id)
 
 

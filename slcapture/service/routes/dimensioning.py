@@ -25,6 +25,9 @@ Cursor = Annotated[str | None, Query(max_length=200,
                                      description="next_cursor of the previous page")]
 
 
+MAX_FRAMES = 16
+
+
 class FrameSource(StrictBody):
     recording_id: str | None = Field(None, max_length=40)
     frame: int = Field(0, ge=0)
@@ -52,6 +55,12 @@ class DimensionBody(FrameSource):
     refine_projector_f: bool = Field(
         False, description="refine the projector focal length from the floor too (a laser "
                            "wavelength drift since the calibration)")
+    frames: int = Field(
+        1, ge=1, le=MAX_FRAMES,
+        description="frames of one measurement: captured one after another from the device, "
+                    "or the recording's frames frame … frame + frames − 1; the box is refined "
+                    "against all of them jointly (their mean IR image) and sigma_m is the "
+                    "combined σ")
 
 
 class TareBody(FrameSource):
@@ -65,6 +74,10 @@ class StationBody(StrictBody):
     roi: Roi | None = Field(None, description="[x, y, w, h] where the box stands")
     division_m: float | None = Field(None, gt=0, le=1.0,
                                      description="the station's scale division, metres")
+    sigma_share: float | None = Field(
+        None, gt=0, le=10.0, description="a box is refused (uncertainty_too_high) when a "
+                                         "dimension's σ exceeds this share of the division "
+                                         "(default 0.5; the division 5 mm when unset)")
 
 
 def _source(devices, body: FrameSource, station) -> tuple[str | None, str | None]:
@@ -88,12 +101,32 @@ def _frame_source(services, devices, recording_id, frame_index, device_id):
     return lambda: handle.capture(emitter=True, timeout_s=services.settings.frame_timeout_s)
 
 
+def _frames_source(services, devices, recording_id, frame_index, device_id, n: int):
+    """A function giving the request's ``n`` frames: the recording's frames from
+    ``frame_index`` on, or ``n`` captures one after another (each newer than the last)."""
+    if recording_id is not None:
+        def recorded():
+            size = len(services.caches.recording(recording_id))
+            if frame_index + n > size:
+                raise ApiError(422, "invalid_request",
+                               f"frames {frame_index}…{frame_index + n - 1} are out of range: "
+                               f"recording {recording_id} has {size} frame(s), numbered from 0",
+                               [{"field": "frames", "problem": "beyond the recording"}])
+            return [services.caches.frame(recording_id, frame_index + k) for k in range(n)]
+        return recorded
+    one = _frame_source(services, devices, recording_id, frame_index, device_id)
+    return lambda: [one() for _ in range(n)]
+
+
 @router.post("/v1/dimensioning", response_model=Measurement)
 def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, who: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
-    """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
-    the initial (detection) and refined boxes. 422 ``no_box_found`` when there is none,
-    ``box_touches_border`` / ``several_boxes`` when it is not one whole box in view.
+    """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height) and its σ
+    ``sigma_m``, its pose, the initial (detection) and refined boxes; with ``frames`` > 1
+    refined against several frames at once. 422 ``no_box_found`` when there is none,
+    ``box_touches_border`` / ``several_boxes`` when it is not one whole box in view,
+    ``uncertainty_too_high`` when at a station its σ exceeds the station's share of its
+    division.
     ``{"station_id": "st1"}`` alone measures with the station's device and roi. With
     ``Idempotency-Key`` (per station) a retry returns the first result and records nothing
     twice."""
@@ -114,7 +147,8 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
                                     "device_id": device_id, "roi": roi}
     return measure.dimension(
         services,
-        frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
+        frame_source=_frames_source(services, devices, recording_id, body.frame, device_id,
+                                    body.frames),
         calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
         idempotency_key=idempotency_key, body=resolved, device_id=device_id,
         cache_key=None if recording_id is None else (recording_id, body.frame))
@@ -141,7 +175,7 @@ def put_station(station_id: str, body: StationBody, services: ServicesDep, devic
     if body.device_id is not None:
         devices.get(body.device_id)  # 404 for an unknown device
     created, out = stations.put_station(services, station_id, body.device_id, body.roi,
-                                        body.division_m)
+                                        body.division_m, body.sigma_share)
     response.status_code = 201 if created else 200
     return out
 
