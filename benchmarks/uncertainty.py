@@ -98,30 +98,34 @@ def box_case(rng: np.random.Generator, k: int):
 CASES = {"plane": wall_case, "sphere": sphere_case, "box": box_case}
 
 
-def errors_and_sigmas(kind: str, result, truth) -> list[tuple[str, float, float]]:
-    """``(quantity, error, σ)`` rows of one refinement (errors signed, in metres or
-    degrees)."""
+def errors_and_sigmas(kind: str, result, truth) -> list[tuple[str, float, tuple]]:
+    """``(quantity, error, (σ, noise σ))`` rows of one refinement (errors signed, in metres
+    or degrees; σ the total, noise σ without the model's floor)."""
     est, unc = result.refined, result.uncertainty
-    sig = unc.sigma
+    sig, noise = unc.sigma, unc.noise
     if kind == "plane":
         s, axes = plane_tilt_axes(est, unc.covariance)
+        s = np.rad2deg(s)
+        floor = unc.model["normal_deg"]
         tilt = truth.normal - est.normal
         return [("normal tilt, axis 1 [deg]", float(np.rad2deg(axes[0] @ tilt)),
-                 float(np.rad2deg(s[0]))),
+                 (float(np.hypot(s[0], floor)), float(s[0]))),
                 ("normal tilt, axis 2 [deg]", float(np.rad2deg(axes[1] @ tilt)),
-                 float(np.rad2deg(s[1]))),
-                ("distance [m]", est.distance_m - truth.distance_m, sig["distance_m"])]
+                 (float(np.hypot(s[1], floor)), float(s[1]))),
+                ("distance [m]", est.distance_m - truth.distance_m,
+                 (sig["distance_m"], noise["distance_m"]))]
     if kind == "sphere":
         return ([(f"center {a} [m]", float(est.center_m[i] - truth.center_m[i]),
-                  sig["center_m"][i]) for i, a in enumerate("xyz")]
-                + [("radius [m]", est.radius_m - truth.radius_m, sig["radius_m"])])
+                  (sig["center_m"][i], noise["center_m"][i])) for i, a in enumerate("xyz")]
+                + [("radius [m]", est.radius_m - truth.radius_m,
+                    (sig["radius_m"], noise["radius_m"]))])
     from core.uncertainty import match_axes
 
     order = match_axes(est, truth)  # est axis i is truth axis order[i]
-    rows = [(f"size {a} [m]", float(est.size_m[i] - truth.size_m[order[i]]), sig["size_m"][i])
-            for i, a in enumerate(("l", "w", "h"))]
+    rows = [(f"size {a} [m]", float(est.size_m[i] - truth.size_m[order[i]]),
+             (sig["size_m"][i], noise["size_m"][i])) for i, a in enumerate(("l", "w", "h"))]
     return rows + [(f"center {a} [m]", float(est.center_m[i] - truth.center_m[i]),
-                    sig["center_m"][i]) for i, a in enumerate("xyz")]
+                    (sig["center_m"][i], noise["center_m"][i])) for i, a in enumerate("xyz")]
 
 
 def _noise_draw(sim: Simulator, rend, seed: int, pose: int, draw: int) -> np.ndarray:
@@ -137,8 +141,8 @@ def _distance(primitive) -> float:
 
 
 def coverage_rows(kind: str, poses: int, draws: int, seed: int, log) -> dict:
-    """``{quantity: (errors (poses, draws), σ (poses, draws), distance (poses, 1))}`` (NaN
-    where refused)."""
+    """``{quantity: (errors (poses, draws), σ (poses, draws), distance (poses, 1), noise σ
+    (poses, draws))}`` (NaN where refused)."""
     rng = np.random.default_rng([seed, list(CASES).index(kind)])
     out: dict[str, list] = {}
     dist = np.zeros((poses, 1))
@@ -165,20 +169,24 @@ def coverage_rows(kind: str, poses: int, draws: int, seed: int, log) -> dict:
         log(f"  {kind} pose {k}: {draws} draws, {time.perf_counter() - t0:.1f} s")
     table = {}
     for name, grid in out.items():
-        e = np.array([[c[0] if isinstance(c, tuple) else np.nan for c in row] for row in grid])
-        s = np.array([[c[1] if isinstance(c, tuple) else np.nan for c in row] for row in grid])
-        table[name] = (e, s, dist)
+        def part(f, grid=grid):
+            return np.array([[f(c) if isinstance(c, tuple) else np.nan for c in row]
+                             for row in grid])
+        table[name] = (part(lambda c: c[0]), part(lambda c: c[1][0]), dist,
+                       part(lambda c: c[1][1]))
     return table
 
 
-def coverage(e: np.ndarray, s: np.ndarray) -> dict:
-    """Figures of errors ``e`` and σ ``s`` ``(poses, draws)``."""
-    ok = np.isfinite(e) & np.isfinite(s) & (s > 0)
+def coverage(e: np.ndarray, s: np.ndarray, noise: np.ndarray | None = None) -> dict:
+    """Figures of errors ``e`` and σ ``s`` ``(poses, draws)``: about the truth with ``s``,
+    about each pose's mean with ``noise`` (the σ without the model's floor; default ``s``)."""
+    noise = s if noise is None else noise
+    ok = np.isfinite(e) & np.isfinite(s) & (s > 0) & (noise > 0)
     z = np.where(ok, e / np.where(ok, s, 1.0), np.nan)
     mean = np.nanmean(np.where(ok, e, np.nan), axis=1, keepdims=True)
     n_pose = np.sum(ok, axis=1, keepdims=True)
     # about the pose's mean: the draws' spread; scaled by √(n/(n−1)) (the mean is estimated)
-    zm = np.where(ok & (n_pose > 1), (e - mean) / np.where(ok, s, 1.0)
+    zm = np.where(ok & (n_pose > 1), (e - mean) / np.where(ok, noise, 1.0)
                   * np.sqrt(n_pose / np.maximum(n_pose - 1, 1)), np.nan)
     zs, zms = z[ok], zm[np.isfinite(zm)]
     return {"n": int(ok.sum()),
@@ -188,7 +196,7 @@ def coverage(e: np.ndarray, s: np.ndarray) -> dict:
             "rms_z": float(np.sqrt(np.mean(zs**2))),
             "rms_zm": float(np.sqrt(np.mean(zms**2))) if zms.size else np.nan,
             "bias_z": float(np.mean(zs)),
-            "sigma_med": float(np.median(s[ok]))}
+            "sigma_med": float(np.median(s[ok])), "noise_med": float(np.median(noise[ok]))}
 
 
 def _unit(name: str) -> tuple[float, str]:
@@ -197,14 +205,15 @@ def _unit(name: str) -> tuple[float, str]:
 
 def print_coverage(kind: str, table: dict) -> None:
     print(f"\n{kind}:")
-    print("| quantity | n | median σ | within 1σ of truth | 2σ | within 1σ of mean | 2σ | "
-          "rms(err/σ) truth | mean | bias/σ |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for name, (e, s, _) in table.items():
-        c = coverage(e, s)
+    print("| quantity | n | median σ | of which noise | within 1σ of truth | 2σ | "
+          "within 1σ (noise) of mean | 2σ | rms(err/σ) truth | mean | bias/σ |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, (e, s, _, noise) in table.items():
+        c = coverage(e, s, noise)
         f, u = _unit(name)
         label = name.split(" [")[0]
-        print(f"| {label} | {c['n']} | {f * c['sigma_med']:.3g} {u} | {100 * c['truth1']:.0f} % "
+        print(f"| {label} | {c['n']} | {f * c['sigma_med']:.3g} {u} | "
+              f"{f * c['noise_med']:.3g} {u} | {100 * c['truth1']:.0f} % "
               f"| {100 * c['truth2']:.0f} % | {100 * c['mean1']:.0f} % | "
               f"{100 * c['mean2']:.0f} % | {c['rms_z']:.2f} | {c['rms_zm']:.2f} | "
               f"{c['bias_z']:+.2f} |")
@@ -347,7 +356,7 @@ def calibrate(kinds: list[str], poses: int, draws: int, seed: int, log) -> None:
     tables = {kind: coverage_rows(kind, poses, draws, seed, log) for kind in kinds}
     for kind, table in tables.items():
         print_coverage(f"{kind} (raw sandwich, no floor)", table)
-        for name, (e, s, _) in table.items():
+        for name, (e, s, _, _) in table.items():
             c = coverage(e, s)
             factors.setdefault(SOURCES[kind](name), []).append(c["rms_zm"] ** 2)
     f = {k: float(np.sqrt(np.mean(v))) for k, v in factors.items()}
@@ -355,7 +364,7 @@ def calibrate(kinds: list[str], poses: int, draws: int, seed: int, log) -> None:
     print({k: round(v, 2) for k, v in f.items()})
     floors: dict[tuple, list] = {}
     for kind, table in tables.items():
-        for name, (e, s, dist) in table.items():
+        for name, (e, s, dist, _) in table.items():
             group, key = FLOORS[kind](name)
             scale = np.ones_like(e) if key == "normal_deg" else np.broadcast_to(dist, e.shape)
             floors.setdefault((group, key), []).append(

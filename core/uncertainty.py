@@ -179,12 +179,13 @@ def _flat_top(lag_px: int) -> np.ndarray:
 
 
 def _inverse(a: np.ndarray) -> np.ndarray:
-    try:
-        inv = np.linalg.inv(a)
-    except np.linalg.LinAlgError:
-        inv = np.linalg.pinv(a)
-    if not np.all(np.isfinite(inv)):
-        inv = np.linalg.pinv(a)
+    """The (pseudo-)inverse of a symmetric positive semi-definite matrix: directions whose
+    eigenvalue is below 1e-10 of the largest are left out (a box on its floor has a
+    rank-6 covariance in its 9 step parameters)."""
+    vals, vecs = np.linalg.eigh(0.5 * (a + a.T))
+    top = float(np.max(vals)) if vals.size else 0.0
+    keep = vals > max(top, 0.0) * 1e-10
+    inv = (vecs[:, keep] / vals[keep]) @ vecs[:, keep].T
     return 0.5 * (inv + inv.T)
 
 

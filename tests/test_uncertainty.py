@@ -153,6 +153,16 @@ def test_combine_weights_by_the_inverse_covariances():
     merged, _ = combine([box, box2], [np.eye(9) * 1e-6] * 2)
     np.testing.assert_allclose(merged.size_m, [0.301, 0.2, 0.1])
     np.testing.assert_allclose(merged.center_m, [0, 0.001, 1], atol=1e-12)
+    # a box on its floor: a rank-6 covariance in the 9 step parameters (the tilts held)
+    m = np.zeros((9, 6))
+    m[0:3, 0:3] = np.eye(3)
+    m[5, 3] = 1.0
+    m[6, 4] = m[7, 5] = 1.0
+    m[8, 2] = 0.5
+    low = m @ (np.eye(6) * 1e-6) @ m.T
+    merged, cov = combine([box, box2], [low, low])
+    np.testing.assert_allclose(merged.size_m, [0.301, 0.2, 0.1])
+    assert np.all(np.isfinite(cov)) and cov[0, 0] == pytest.approx(0.5e-6)
     with pytest.raises(ValueError, match="one kind"):
         combine([a, box], [ca, np.eye(9)])
     with pytest.raises(ValueError, match="one covariance per estimate"):
@@ -168,7 +178,7 @@ def test_refined_sigma_covers_the_truth_on_simulated_draws():
 
     for kind in ("plane", "sphere", "box"):
         table = coverage_rows(kind, poses=2, draws=2, seed=5, log=lambda m: None)
-        z = np.concatenate([(e / s).ravel() for e, s, _ in table.values()])
+        z = np.concatenate([(e / s).ravel() for e, s, _, _ in table.values()])
         z = z[np.isfinite(z)]
         assert z.size >= 6, kind
         assert np.mean(np.abs(z) <= 2) >= 0.7, (kind, np.round(z, 2))
