@@ -74,6 +74,7 @@ from core.transforms import matrix_to_rotvec, rotvec_to_matrix
 from core.uncertainty import (
     NOISE_FACTOR,
     Uncertainty,
+    match_axes,
     model_floor,
     named_sigma,
     sandwich_covariance,
@@ -1665,5 +1666,8 @@ def _uncertainty(ran: list, primitive, refined: Primitive) -> Uncertainty | None
     if not np.all(np.isfinite(cov)):
         return None
     base = _unwrap(primitive)
-    return Uncertainty(cov, named_sigma(refined, cov, base if isinstance(base, Cuboid)
-                                        else None), model_floor(refined), ratio, n)
+    if isinstance(refined, Cuboid) and base is not refined:
+        # taken at the start stood on the floor: its sizes in ``refined``'s axis order
+        idx = np.r_[match_axes(refined, base), 3:9]
+        cov = cov[np.ix_(idx, idx)]
+    return Uncertainty(cov, named_sigma(refined, cov), model_floor(refined), ratio, n)

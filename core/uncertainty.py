@@ -100,6 +100,11 @@ self-made calibration adds its own error on top (``benchmarks/uncertainty.py --f
 shows how much)."""
 
 
+COMBINE_RCOND = 1e-4
+"""``combine`` leaves out the directions whose summed information is below this share of the
+largest (what no estimate determines)."""
+
+
 @dataclass(frozen=True)
 class Uncertainty:
     """A refinement's uncertainty.
@@ -178,13 +183,13 @@ def _flat_top(lag_px: int) -> np.ndarray:
     return np.outer(t, t)
 
 
-def _inverse(a: np.ndarray) -> np.ndarray:
+def _inverse(a: np.ndarray, rcond: float = 1e-10) -> np.ndarray:
     """The (pseudo-)inverse of a symmetric positive semi-definite matrix: directions whose
-    eigenvalue is below 1e-10 of the largest are left out (a box on its floor has a
+    eigenvalue is below ``rcond`` of the largest are left out (a box on its floor has a
     rank-6 covariance in its 9 step parameters)."""
     vals, vecs = np.linalg.eigh(0.5 * (a + a.T))
     top = float(np.max(vals)) if vals.size else 0.0
-    keep = vals > max(top, 0.0) * 1e-10
+    keep = vals > max(top, 0.0) * rcond
     inv = (vecs[:, keep] / vals[keep]) @ vecs[:, keep].T
     return 0.5 * (inv + inv.T)
 
@@ -305,17 +310,28 @@ def _moved(reference, delta: np.ndarray):
 def combine(primitives: list, covariances: list[np.ndarray]) -> tuple[object, np.ndarray]:
     """``(primitive, covariance)``: independent estimates of one primitive merged by their
     covariances (``Σ = (Σ Σ_k⁻¹)⁻¹``, ``θ = Σ Σ_k⁻¹ θ_k`` in the step parameters about the
-    first). Cuboids must carry the same axis labels (``match_axes`` tells them)."""
+    first). Cuboids must carry the same axis labels (``match_axes`` tells them); their sizes
+    and centre are merged and the rotation is the first's (a box on its floor has no
+    rotation but its yaw, and each frame's floor tilts its null space a little differently:
+    merged in 9 parameters those slivers amplified the differences into nonsense)."""
     if not primitives or len(primitives) != len(covariances):
         raise ValueError("combine needs one covariance per estimate, and at least one")
     ref = primitives[0]
-    info = np.zeros_like(np.asarray(covariances[0], dtype=np.float64))
-    vec = np.zeros(len(info))
+    p = len(np.asarray(covariances[0]))
+    sel = np.r_[0:3, 6:9] if isinstance(ref, Cuboid) else np.arange(p)
+    info = np.zeros((len(sel), len(sel)))
+    vec = np.zeros(len(sel))
     for prim, cov in zip(primitives, covariances, strict=True):
         if type(prim) is not type(ref):
             raise ValueError("combine takes estimates of one kind of primitive")
-        w = _inverse(np.asarray(cov, dtype=np.float64))
+        w = _inverse(np.asarray(cov, dtype=np.float64)[np.ix_(sel, sel)], COMBINE_RCOND)
         info += w
-        vec += w @ _offset(prim, ref)
-    cov = _inverse(info)
-    return _moved(ref, cov @ vec), cov
+        vec += w @ _offset(prim, ref)[sel]
+    # directions no estimate determines (a standing box's height against its centre's
+    # height) are left where the first estimate has them
+    merged = _inverse(info, COMBINE_RCOND)
+    delta = np.zeros(p)
+    delta[sel] = merged @ vec
+    cov = np.zeros((p, p))
+    cov[np.ix_(sel, sel)] = merged
+    return _moved(ref, delta), cov

@@ -226,3 +226,30 @@ def test_unencodable_overlay_and_non_finite_output(wall_recording, monkeypatch, 
     code = main(["refine", rec, "--frame", "0", "--calibration", cal_json, "--primitive",
                  "plane", "--overlay", str(tmp / "x.png")])
     assert code == 2 and "could not encode the overlay" in capsys.readouterr().err
+
+
+def test_sigma_and_several_frames(simulate, tmp_path, capsys):
+    """``"sigma"`` in the JSON, against the truth; ``--frames 2`` refines against two frames
+    (a noise σ no larger), ``--frames`` beyond the recording exits 2."""
+    frames, cal, _ = simulate("white_wall_1.2m", frames=2)
+    rec = tmp_path / "wall2"
+    with RecordingWriter(rec, device={"vendor": "sim"}, camera=cal.camera,
+                         depth_unit_m=frames[0].depth_unit_m) as w:
+        for f in frames:
+            w.add(f)
+    cal_json = str(save_calibration(cal, tmp_path / "cal"))
+    truth = frames[0].extra["sim_truth"][0]["primitive"]
+    args = ["refine", str(rec), "--frame", "0", "--calibration", cal_json, "--primitive",
+            "plane", "--json"]
+    outs = []
+    for extra in ([], ["--frames", "2"]):
+        assert main(args + extra) == 0
+        outs.append(json.loads(capsys.readouterr().out))
+    for out in outs:
+        sig = out["sigma"]
+        assert set(sig) == {"normal_deg", "distance_m"} and 0 < sig["distance_m"] < 0.005
+        err = abs(out["refined"]["distance_m"] - truth["distance_m"])
+        assert err <= 4 * sig["distance_m"], (err, sig)
+    assert outs[1]["sigma"]["distance_m"] <= 1.05 * outs[0]["sigma"]["distance_m"]
+    assert main([*args, "--frames", "3"]) == 2
+    assert "are not all in" in capsys.readouterr().err

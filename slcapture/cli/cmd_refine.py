@@ -73,6 +73,9 @@ def register(subparsers) -> None:
     )
     p.add_argument("recording", metavar="REC", help="recording directory (or its recording.json)")
     p.add_argument("--frame", type=int, required=True, metavar="N", help="frame index")
+    p.add_argument("--frames", type=int, default=1, metavar="K",
+                   help="refine against frames N … N+K-1 of a static scene at once (their mean "
+                        "IR image; the initial estimate from frame N's depth); default 1")
     p.add_argument("--calibration", required=True, metavar="CAL.json",
                    help="calibration file (calibration.json with its pattern beside it)")
     p.add_argument("--primitive", required=True, choices=tuple(PRIMITIVE_KINDS))
@@ -194,6 +197,20 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
     frame = rec.load_frame(args.frame)
     if frame.ir is None:
         raise CliError(f"frame {args.frame} of {args.recording} has no IR image")
+    if not 1 <= args.frames <= n - args.frame:
+        raise CliError(f"--frames {args.frames}: frames {args.frame}…{args.frame + args.frames - 1}"
+                       f" are not all in {args.recording} ({n} frames); give 1 to "
+                       f"{n - args.frame}")
+    ir = frame.ir
+    if args.frames > 1:
+        acc = frame.ir.astype(np.float64)
+        for k in range(args.frame + 1, args.frame + args.frames):
+            other = rec.load_frame(k).ir
+            if other is None or other.shape != acc.shape:
+                raise CliError(f"frame {k} of {args.recording} has no IR image of frame "
+                               f"{args.frame}'s size")
+            acc += other
+        ir = (acc / args.frames).astype(np.float32)
     cal = load_calibration(args.calibration)
     cam = cal.camera
     if frame.ir.shape != cam.shape:
@@ -242,7 +259,7 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
     if args.init and args.method == "fast":
         prepare(cal, args.primitive, background is not None)
     try:
-        result: RefineResult = refine(frame.ir, cal, initial, mask=mask, method=args.method,
+        result: RefineResult = refine(ir, cal, initial, mask=mask, method=args.method,
                                       background=background, on_iterate=step,
                                       refine_projector_f=args.refine_projector_f)
     finally:
