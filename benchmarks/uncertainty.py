@@ -229,9 +229,11 @@ def _box_errors_mm(box: Cuboid, truth: Cuboid) -> np.ndarray:
     return 1000 * np.abs(box.size_m - truth.size_m[match_axes(box, truth)])
 
 
-def frames_rows(n_stations: int, seed: int, log) -> dict:
+def frames_rows(n_stations: int, seed: int, log, realistic: bool = True) -> dict:
     """Per N of ``FRAME_COUNTS``: ``{"joint" | "combined": [(worst error mm, worst σ mm,
-    worst noise σ mm, refine s)]}`` over ``n_stations`` realistic overhead stations."""
+    worst noise σ mm, refine s)]}`` over ``n_stations`` overhead stations (``realistic``:
+    the realistic profile and self-made calibrations, else the ideal simulator and the
+    true calibration)."""
     from benchmarks.measure import REALISTIC, depth_m, unit_calibration
     from benchmarks.stations import UNIT_SEEDS, generate_stations, station_doc
     from core.detect import DetectionError, detect_box
@@ -240,8 +242,9 @@ def frames_rows(n_stations: int, seed: int, log) -> dict:
     out: dict = {n: {"joint": [], "combined": []} for n in FRAME_COUNTS}
     stations = generate_stations(n_stations, "overhead", seed, units=UNIT_SEEDS)
     for i, st in enumerate(stations):
-        cal = unit_calibration({"seed": st.unit_seed} | REALISTIC, log=log)
-        sim = Simulator(parse_scene(station_doc(st, True), "station"), seed=seed)
+        sim = Simulator(parse_scene(station_doc(st, realistic), "station"), seed=seed)
+        cal = (unit_calibration({"seed": st.unit_seed} | REALISTIC, log=log) if realistic
+               else sim.true_calibration())
         first = sim.render(0)
         try:
             det = detect_box(depth_m(first), cal.camera)
@@ -302,8 +305,10 @@ def frames_rows(n_stations: int, seed: int, log) -> dict:
     return out
 
 
-def print_frames(rows: dict) -> None:
-    print("\nseveral frames of one box (realistic overhead stations, self-calibrated units):")
+def print_frames(rows: dict, realistic: bool) -> None:
+    what = ("realistic overhead stations, self-calibrated units" if realistic
+            else "ideal simulator, true calibration")
+    print(f"\nseveral frames of one box ({what}):")
     print("| frames | way | boxes | median worst error [mm] | p90 [mm] | median σ [mm] | "
           "median noise σ [mm] | error ≤ 2σ | refine s |")
     print("|---|---|---|---|---|---|---|---|---|")
@@ -403,8 +408,9 @@ def main(argv: list[str] | None = None) -> int:
         if kind not in CASES:
             ap.error(f"--kinds: unknown primitive {kind!r} (plane, sphere, box)")
     if args.frames:
-        print_frames(frames_rows(QUICK_FRAME_STATIONS if args.quick else FRAME_STATIONS,
-                                 args.seed, log))
+        for realistic in (True, False):
+            print_frames(frames_rows(QUICK_FRAME_STATIONS if args.quick else FRAME_STATIONS,
+                                     args.seed, log, realistic), realistic)
         print(f"\n{time.perf_counter() - t0:.0f} s in all (seed {args.seed}).")
         return 0
     if args.calibrate:

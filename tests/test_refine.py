@@ -96,7 +96,8 @@ def test_background_and_silhouette_levels_on_self_rendered_frames():
 def test_paper_renders_nine_views_per_iteration_for_four_parameters(synthetic_plane,
                                                                     monkeypatch):
     # the paper: two views per parameter (central differences) and one at the update; a
-    # plane has three parameters here, so seven per iteration (plus the start's one)
+    # plane has three parameters here, so seven per iteration (plus the start's one, and one
+    # at the result for its σ's Jacobian)
     cal, truth, ir = synthetic_plane
     renders = []
     original = _Level.render
@@ -104,7 +105,7 @@ def test_paper_renders_nine_views_per_iteration_for_four_parameters(synthetic_pl
                         lambda self, p, g: renders.append(p) or original(self, p, g))
     r = refine(ir, cal, _tilted(truth, 0.5, 4.0), method="paper", max_iterations=5)
     assert r.iterations == 5 and r.stop_reason == "max_iterations"
-    assert len(renders) == 1 + 5 * 7
+    assert len(renders) == 1 + 5 * 7 + 1
     assert len(r.cost_history) == 5  # every step taken, none searched
 
 
