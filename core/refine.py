@@ -1421,6 +1421,10 @@ def refine(
     (``benchmarks/refine.py``). It should return quickly: its time counts in
     ``elapsed_s``.
 
+    The result carries its uncertainty (``RefineResult.uncertainty``, ``.sigma``): the
+    covariance at the result from the last level's Jacobian and residual
+    (``core.uncertainty``; a standing box's height from its face level), one Jacobian more.
+
     Raises ``RefineError`` (a ``ValueError``) for an image whose size differs
     from the calibration's, an empty or tiny mask, a primitive not in view or
     behind the camera, non-finite input, or an unknown method.

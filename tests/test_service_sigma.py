@@ -46,3 +46,43 @@ def test_sigma_frames_and_uncertainty_refusal(tmp_path, box_data):  # noqa: F811
         r = c.post("/v1/dimensioning", json=body | {"station_id": "easy"})
         assert r.status_code == 200, r.text
         assert c.get("/v1/stations/tight").json()["sigma_share"] == 0.01
+
+
+def test_frames_captured_from_a_device(tmp_path, box_data):  # noqa: F811
+    """``"frames": 2`` with a device: two captures, one after the other, one measurement."""
+    from drivers.replay import ReplayCamera
+    from slcapture.service.devices import DeviceManager
+
+    cam = ReplayCamera(f"replay://{box_data['rec']}?loop=1", box_data["rec"], loop=True)
+    devices = DeviceManager.from_cameras({"dev0": cam}, rate_hz=20)
+    with _client(tmp_path, devices) as c:
+        _, cal_id = _upload(c, box_data)
+        assert c.put("/v1/devices/dev0/calibration",
+                     json={"calibration_id": cal_id}).status_code == 200
+        r = c.post("/v1/dimensioning", json={"device_id": "dev0", "frames": 2})
+        assert r.status_code == 200, r.text
+        m = r.json()
+        assert m["frames"] == 2 and len(m["sigma_m"]) == 3
+        assert np.abs(np.array(m["size_m"]) - BOX_TRUTH_SIZE_M).sum() < 0.03
+    devices.close()
+
+
+def test_station_refuses_a_box_without_sigma(tmp_path, box_data, monkeypatch):  # noqa: F811
+    """A refinement whose σ could not be evaluated: no sigma_m, and a station refuses it."""
+    from dataclasses import replace
+
+    from slcapture.service import compute
+
+    real = compute.refine
+    monkeypatch.setattr(compute, "refine",
+                        lambda *a, **k: replace(real(*a, **k), uncertainty=None))
+    with _client(tmp_path) as c:
+        rec_id, cal_id = _upload(c, box_data)
+        body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id}
+        r = c.post("/v1/dimensioning", json=body)
+        assert r.status_code == 200 and r.json()["sigma_m"] is None, r.text
+        assert c.put("/v1/stations/s1", json={}).status_code == 201
+        r = c.post("/v1/dimensioning", json=body | {"station_id": "s1"})
+        assert r.status_code == 422, r.text
+        assert r.json()["error"]["code"] == "uncertainty_too_high"
+        assert "could not be evaluated" in r.json()["error"]["message"]

@@ -214,6 +214,9 @@ class Refinement(BaseModel):
     stop_reason: str
     n_pixels: int
     projector_f: float | None = Field(None, description="with refine_projector_f")
+    sigma: dict | None = Field(None, description="the refined primitive's 1σ (plane "
+                               "{normal_deg, distance_m}, sphere {center_m, radius_m}, cuboid "
+                               "{size_m, center_m})")
     mesh_url: str | None = Field(None, description="with \"mesh\": true: the refined "
                                  "primitive's PLY mesh")
 
