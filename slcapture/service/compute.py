@@ -28,6 +28,7 @@ from core.primitives import Plane
 from core.refine import RefineError, refine
 from core.sensor import Calibration
 from core.trust import box_checks, cost_reference, first_refusal, refusal_from_detection
+from core.uncertainty import match_axes
 from drivers.base import Frame
 from drivers.storage import load_calibration
 from slcapture.service.errors import ApiError
@@ -71,19 +72,36 @@ def _refused(refusal, **extra) -> dict:
             **extra}
 
 
+def mean_ir(frames: list[Frame]):
+    """The mean IR image (float32) of several frames of one static scene: refining it is the
+    joint refinement against all of them (the least-squares cost over N frames is N times
+    that of their mean, to the normalisation's first order)."""
+    if len(frames) == 1:
+        return frames[0].ir
+    acc = np.zeros(frames[0].ir.shape, dtype=np.float64)
+    for f in frames:
+        if f.ir is None or f.ir.shape != acc.shape:
+            raise ValueError("every frame of a measurement needs an IR image of one size")
+        acc += f.ir
+    return (acc / len(frames)).astype(np.float32)
+
+
 def measure_box(frame: Frame, calibration, roi, cache_key=None,
                 refine_projector_f: bool = False, size_range_m=None,
-                tare_floor: dict | None = None) -> dict:
+                tare_floor: dict | None = None, more: tuple[Frame, ...] = ()) -> dict:
     """The box on the floor of ``frame``: detection (cached by ``cache_key`` when given),
     refinement as a cuboid, the checks (``core.trust.box_checks``) and the overlay PNG.
     ``calibration``: a ``Calibration`` or ``(calibration id, path of its calibration.json)``;
     ``size_range_m``: the station's ``(smallest, largest)`` box dimension (None: no bound);
-    ``tare_floor``: the station's tared floor (plane JSON, or None).
+    ``tare_floor``: the station's tared floor (plane JSON, or None); ``more``: further
+    frames of the same scene: the box is detected in ``frame``'s depth and refined against
+    the mean IR of all (one joint refinement; ``sigma_m`` then is the combined σ).
 
     Returns plain data: ``{"initial", "refined"}`` (``Cuboid`` JSON, ``l ≥ w``),
     ``support_px``, ``rms_m``, ``floor`` (plane JSON), the refinement's ``cost_initial``,
     ``cost_final``, ``iterations``, ``stop_reason``, ``method``, ``projector_f`` (the refined
-    projector focal length with ``refine_projector_f``, else None), ``checks`` (every
+    projector focal length with ``refine_projector_f``, else None), ``sigma_m`` (the σ of
+    ``[l, w, h]`` of the refined box, or None), ``checks`` (every
     verdict) and ``overlay_png`` bytes; or ``{"refused": {"code", "message"}, "checks",
     "overlay_png"}`` (the overlay only when a box was found) when the measurement is refused
     (``core.trust.REFUSAL_CODES``: no box, no floor, a box not whole in view, a check that
@@ -115,16 +133,17 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
     initial = canonical_box(det.primitive)
     try:
         # the floor rendered behind the box, as `slcapture refine` does for a detected cuboid
-        result = refine(frame.ir, cal, initial, method="fast",
+        result = refine(mean_ir([frame, *more]), cal, initial, method="fast",
                         background=det.extra.get("floor_plane"),
                         refine_projector_f=refine_projector_f)
     except RefineError as exc:
         return {"error": (422, "refinement_failed", f"the box could not be refined: {exc}")}
     box = canonical_box(result.refined)
-    # σ of the refinement when the refiner gives one (the uncertainty work): passed through
-    sigma = getattr(result, "sigma", None)
+    sigma = result.sigma
+    sigma_m = (None if sigma is None else
+               [float(sigma["size_m"][j]) for j in match_axes(box, result.refined)])
     canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (box, GREEN)])
-    label_box(canvas, box.size_m, None if not isinstance(sigma, dict) else sigma.get("size_m"))
+    label_box(canvas, box.size_m, sigma_m)
     floor = det.extra["floor_plane"]
     moved = None
     if tare_floor is not None:
@@ -137,7 +156,7 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         "rms_m": float(det.rms_m), "floor": floor.to_json(),
         "cost_initial": result.cost_initial, "cost_final": result.cost_final,
         "iterations": result.iterations, "stop_reason": result.stop_reason,
-        "method": result.method, "projector_f": result.projector_f,
+        "method": result.method, "projector_f": result.projector_f, "sigma_m": sigma_m,
         "checks": [c.to_json() for c in checks],
         "overlay_png": encode_png8(canvas),
     }
@@ -188,10 +207,10 @@ class Compute:
 
     def measure_box(self, frame: Frame, calibration: Calibration, cal_ref, roi,
                     cache_key=None, refine_projector_f: bool = False, size_range_m=None,
-                    tare_floor: dict | None = None) -> dict:
+                    tare_floor: dict | None = None, more: tuple[Frame, ...] = ()) -> dict:
         """``measure_box`` here or in the pool; an ``error`` is raised as an ``ApiError``, a
         refusal is returned (``"refused"``) for the caller to log."""
-        args = (roi, cache_key, refine_projector_f, size_range_m, tare_floor)
+        args = (roi, cache_key, refine_projector_f, size_range_m, tare_floor, more)
         if not self.workers:
             with self._slots:
                 out = measure_box(frame, calibration, *args)

@@ -187,6 +187,8 @@ class StationRow(Base):
     #: the range of box dimensions the station measures (``box_too_small`` / ``box_too_large``)
     min_size_m: Mapped[float | None] = mapped_column(Float, default=None)
     max_size_m: Mapped[float | None] = mapped_column(Float, default=None)
+    #: the share of the division a dimension's σ may reach (None: the service's default)
+    sigma_share: Mapped[float | None] = mapped_column(Float, default=None)
     created_at: Mapped[datetime | None] = mapped_column(default=utcnow)
     updated_at: Mapped[datetime | None] = mapped_column(default=utcnow)
 

@@ -71,6 +71,8 @@ class Station(BaseModel):
                                                        "(smaller: refused box_too_small)")
     max_size_m: float | None = Field(None, description="the largest box dimension measured "
                                                        "(larger: refused box_too_large)")
+    sigma_share: float | None = Field(None, description="the share of the division a "
+                                                        "dimension's σ may reach (null: 0.5)")
     floor: PlaneJson | None = Field(description="the tared floor plane")
     tared_at: datetime | None
     created_at: datetime | None
@@ -166,6 +168,10 @@ class Measurement(BaseModel):
     station_id: str | None
     size_m: list[float] = Field(description="[l, w, h], l ≥ w, h the height", min_length=3,
                                 max_length=3)
+    sigma_m: list[float] | None = Field(None, description="the σ of [l, w, h] (core."
+                                        "uncertainty: noise and the model's floor)",
+                                        min_length=3, max_length=3)
+    frames: int | None = Field(None, description="the frames it was refined against")
     center_m: list[float] = Field(min_length=3, max_length=3)
     rotation: list[list[float]] = Field(description="columns: the box axes, camera frame")
     initial: dict = Field(description="the detected box (cuboid JSON), support_px, rms_m")
@@ -307,6 +313,9 @@ class Refinement(BaseModel):
     stop_reason: str
     n_pixels: int
     projector_f: float | None = Field(None, description="with refine_projector_f")
+    sigma: dict | None = Field(None, description="the refined primitive's 1σ (plane "
+                               "{normal_deg, distance_m}, sphere {center_m, radius_m}, cuboid "
+                               "{size_m, center_m})")
     mesh_url: str | None = Field(None, description="with \"mesh\": true: the refined "
                                  "primitive's PLY mesh")
     calibration_forced: str | None = Field(None, description="why the calibration is not this "

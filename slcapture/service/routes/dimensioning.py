@@ -25,6 +25,9 @@ Cursor = Annotated[str | None, Query(max_length=200,
                                      description="next_cursor of the previous page")]
 
 
+MAX_FRAMES = 16
+
+
 class FrameSource(StrictBody):
     recording_id: str | None = Field(None, max_length=40)
     frame: int = Field(0, ge=0)
@@ -56,6 +59,12 @@ class DimensionBody(FrameSource):
         False, description="measure with a calibration of another camera (another serial, "
                            "or other intrinsics) anyway; the result's calibration_forced "
                            "says why")
+    frames: int = Field(
+        1, ge=1, le=MAX_FRAMES,
+        description="frames of one measurement: captured one after another from the device, "
+                    "or the recording's frames frame … frame + frames − 1; the box is refined "
+                    "against all of them jointly (their mean IR image) and sigma_m is the "
+                    "combined σ")
 
 
 class TareBody(FrameSource):
@@ -75,6 +84,10 @@ class StationBody(StrictBody):
     max_size_m: float | None = Field(None, gt=0, le=10.0,
                                      description="the largest box dimension it measures "
                                                  "(larger: refused box_too_large)")
+    sigma_share: float | None = Field(
+        None, gt=0, le=10.0, description="a box is refused (uncertainty_too_high) when a "
+                                         "dimension's σ exceeds this share of the division "
+                                         "(default 0.5; the division 5 mm when unset)")
 
 
 def _source(devices, body: FrameSource, station) -> tuple[str | None, str | None]:
@@ -98,15 +111,34 @@ def _frame_source(services, devices, recording_id, frame_index, device_id):
     return lambda: handle.capture(emitter=True, timeout_s=services.settings.frame_timeout_s)
 
 
+def _frames_source(services, devices, recording_id, frame_index, device_id, n: int):
+    """A function giving the request's ``n`` frames: the recording's frames from
+    ``frame_index`` on, or ``n`` captures one after another (each newer than the last)."""
+    if recording_id is not None:
+        def recorded():
+            size = len(services.caches.recording(recording_id))
+            if frame_index + n > size:
+                raise ApiError(422, "invalid_request",
+                               f"frames {frame_index}…{frame_index + n - 1} are out of range: "
+                               f"recording {recording_id} has {size} frame(s), numbered from 0",
+                               [{"field": "frames", "problem": "beyond the recording"}])
+            return [services.caches.frame(recording_id, frame_index + k) for k in range(n)]
+        return recorded
+    one = _frame_source(services, devices, recording_id, frame_index, device_id)
+    return lambda: [one() for _ in range(n)]
+
+
 @router.post("/v1/dimensioning", response_model=Measurement)
 def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, who: StationKey,
               idempotency_key: Annotated[str | None, Header(max_length=200)] = None) -> dict:
-    """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height), its pose,
-    the initial (detection) and refined boxes, the checks' verdicts. Refused (422 with the
+    """Measure the box on the floor: ``size_m`` = [l, w, h] (l ≥ w, h the height) and its σ
+    ``sigma_m``, its pose, the initial (detection) and refined boxes, the checks' verdicts;
+    with ``frames`` > 1 refined against several frames at once. Refused (422 with the
     code, the attempt logged in ``GET /v1/attempts``, nothing stored as a measurement):
     ``no_box``, ``no_floor``, ``box_touches_border``, ``several_boxes``, ``too_few_dots``,
     ``refinement_worse_than_start``, ``not_converged``, ``cost_too_high``,
-    ``implausible_height``, ``box_too_small`` / ``box_too_large``, ``floor_moved_since_tare``.
+    ``implausible_height``, ``box_too_small`` / ``box_too_large``, ``floor_moved_since_tare``,
+    ``uncertainty_too_high`` (at a station: σ above the station's share of its division).
     ``{"station_id": "st1"}`` alone measures with the station's device and roi. With
     ``Idempotency-Key`` (per station) a retry returns the first result and records nothing
     twice."""
@@ -129,7 +161,8 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
                                     "device_id": device_id, "roi": roi}
     return measure.dimension(
         services,
-        frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
+        frame_source=_frames_source(services, devices, recording_id, body.frame, device_id,
+                                    body.frames),
         calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
         idempotency_key=idempotency_key, body=resolved, device_id=device_id,
         key_id=who.key_id, calibration_forced=forced,
@@ -157,7 +190,8 @@ def put_station(station_id: str, body: StationBody, services: ServicesDep, devic
     if body.device_id is not None:
         devices.get(body.device_id)  # 404 for an unknown device
     created, out = stations.put_station(services, station_id, body.device_id, body.roi,
-                                        body.division_m, body.min_size_m, body.max_size_m)
+                                        body.division_m, body.min_size_m, body.max_size_m,
+                                        body.sigma_share)
     response.status_code = 201 if created else 200
     return out
 
