@@ -75,7 +75,9 @@ def test_a_measurement_carries_its_provenance(station_rec, tmp_path, monkeypatch
         assert (p["calibration_id"], p["recording_id"], p["frames"]) == (cal_id, rec_id, [0])
         assert p["key_id"] == row.id and p["software_version"] == __version__
         assert p["checks"] and all(v["passed"] for v in p["checks"])
-        assert p.get("sigma") is None and got.get("sigma") is None  # the refiner gives none
+        # the refiner's σ, kept with the measurement (sizes in the box's own order)
+        assert p["sigma"] == got["sigma"] and set(got["sigma"]) == {"size_m", "center_m"}
+        assert len(got["sigma_m"]) == 3 and all(0 < v < 0.01 for v in got["sigma_m"])
         png = c.get(got["overlay_url"], headers=h).content
         assert _green_label(png) > 50  # "324 x 264 x 100 mm" written on it
         # capture now: the frame is kept as a recording of the device's serial
