@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_backends import BACKENDS, service_client
 from test_service_helpers import ShotCamera, zip_dir
 
 from core.detect import detect_plane
@@ -36,9 +37,10 @@ def box_data(fixtures_dir):
             "frame": frame, "truth": truth}
 
 
-def _client(tmp_path, devices=None):
-    settings = Settings(data_dir=tmp_path / "data", open_devices=False)
-    return TestClient(create_app(settings, devices=devices or DeviceManager([])))
+def _client(tmp_path, devices=None, backend="embedded"):
+    """The service on ``backend`` (``service_backends.BACKENDS``); again with the same
+    ``tmp_path``: a restart on the same database and data directory."""
+    return service_client(tmp_path, backend, devices)
 
 
 def _upload(c, box_data) -> tuple[str, str]:
@@ -49,8 +51,9 @@ def _upload(c, box_data) -> tuple[str, str]:
     return r.json()["id"], k.json()["id"]
 
 
-def test_station_flow_tare_measure_list(tmp_path, box_data):
-    with _client(tmp_path) as c:
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_station_flow_tare_measure_list(tmp_path, box_data, backend):
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         # tare: the floor plane, against the scene's floor (n = (0, .707, .707), d = 0.85)
         t = c.post("/v1/stations/st-1/tare",
@@ -110,7 +113,7 @@ def test_station_flow_tare_measure_list(tmp_path, box_data):
                                                       "roi": [0, 0, 5000, 10]}).status_code == 422
         assert c.get("/v1/overlays/meas_0000000000000000.png").status_code == 404
         measured_id, job_cal = m["id"], cal_id
-    with _client(tmp_path) as c:  # a restart keeps measurements and calibrations
+    with _client(tmp_path, backend=backend) as c:  # a restart keeps measurements, calibrations
         listed = c.get("/v1/measurements", params={"station_id": "st-1"}).json()["items"]
         assert [x["id"] for x in listed] == [measured_id]
         assert c.get(f"/v1/calibrations/{job_cal}").status_code == 200

@@ -6,6 +6,8 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import pytest
+from service_backends import BACKENDS
 from test_service_flows import _client
 from test_service_helpers import ShotCamera
 
@@ -13,14 +15,15 @@ from drivers.storage import load_calibration, load_recording
 from slcapture.service.devices import DeviceManager
 
 
-def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir, backend):
     """Typed-in planes for the four fixture poses → solve job → calibration near the truth."""
     rec = load_recording(fixtures_dir / "recordings" / "calibration")
     frames = [rec.load_frame(i) for i in range(8)]
     true = load_calibration(fixtures_dir / "recordings" / "true_calibration")
     cam = ShotCamera(frames)
     devices = DeviceManager.from_cameras({"bench": cam})
-    with _client(tmp_path, devices) as c:
+    with _client(tmp_path, devices, backend) as c:
         sid = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()["id"]
         for pose in range(4):
             cam.pose = pose
@@ -53,7 +56,7 @@ def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir):
         assert np.linalg.norm(centre - true.projector_center_c) < 0.002  # 2 mm of the truth
         assert c.put("/v1/devices/bench/calibration",
                      json={"calibration_id": cal_id}).status_code == 200
-    with _client(tmp_path, devices) as c:  # finished jobs and calibrations survive a restart
+    with _client(tmp_path, devices, backend) as c:  # finished jobs, calibrations survive a restart
         j2 = c.get(f"/v1/jobs/{job_id}").json()
         assert j2["state"] == "done" and j2["result"] == j["result"]
         assert c.get("/v1/devices").json()[0]["calibration_id"] == cal_id
@@ -63,7 +66,7 @@ def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir):
         with c.app.state.services.db.session() as s:
             row = s.get(JobRow, job_id)
             row.state, row.result, row.progress, row.stage = "running", None, 0.4, "dense"
-    with _client(tmp_path, devices) as c:  # … is resumed at the next start and finishes
+    with _client(tmp_path, devices, backend) as c:  # … is resumed at the next start and finishes
         deadline = time.monotonic() + 90
         while time.monotonic() < deadline:
             j3 = c.get(f"/v1/jobs/{job_id}").json()

@@ -19,7 +19,7 @@ def _settings_from_args(args: argparse.Namespace):
     given = {}
     for flag, key in (("host", "host"), ("port", "port"), ("data_dir", "data_dir"),
                       ("database", "database"), ("device", "devices"),
-                      ("allowed_host", "allowed_hosts")):
+                      ("allowed_host", "allowed_hosts"), ("broker", "broker")):
         value = getattr(args, flag, None)
         if value is not None:
             given[key] = value
@@ -28,6 +28,8 @@ def _settings_from_args(args: argparse.Namespace):
     workers = getattr(args, "compute_workers", None)
     if workers is not None:
         given["compute_workers"] = workers
+    elif args.command == "serve" and getattr(args, "broker", None) is not None:
+        given["compute_workers"] = 0  # measurements run on the broker's workers
     elif args.command == "serve" and "SLCAPTURE_COMPUTE_WORKERS" not in os.environ:
         given["compute_workers"] = os.cpu_count() or 1
     try:
@@ -63,6 +65,10 @@ def register(subparsers) -> None:
     p.add_argument("--compute-workers", type=int, default=None, metavar="N",
                    help="processes that measure boxes (default: the CPU count; 0: in the "
                         "request threads)")
+    p.add_argument("--broker", default=None, metavar="URL",
+                   help="Redis URL of a Dramatiq broker (redis://HOST:6379/0): measurements "
+                        "and jobs run on 'slcapture worker' processes (default: in this "
+                        "process)")
     p.set_defaults(handler=run)
 
 

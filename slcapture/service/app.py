@@ -48,23 +48,42 @@ class StartupError(RuntimeError):
 class Services:
     """The resources of one running service (settings, database, files, devices, jobs, caches)."""
 
-    def __init__(self, settings: Settings, devices: DeviceManager | None = None) -> None:
+    def __init__(self, settings: Settings, devices: DeviceManager | None = None, *,
+                 broker=None, role: str = "api") -> None:
+        """``role``: ``api`` (a server: the data dir's lock, devices) or ``worker`` (``slcapture
+        worker``: jobs only). ``broker`` (a Dramatiq broker) replaces ``settings.broker``."""
         from slcapture.service.workflows import job_kinds
 
+        if role not in ("api", "worker"):
+            raise ValueError(f"role must be 'api' or 'worker', got {role!r}")
         self.settings = settings
+        self.role = role
         # before anything else: a second server on this data dir would resume our jobs
-        self._lock = acquire_lock(settings.data_dir)
+        self._lock = acquire_lock(settings.data_dir) if role == "api" else None
         try:
             self.data = DataDir(settings.data_dir)
             self.db = Database(settings.database_url)
             self.db.create_all()
         except BaseException:
-            self._lock.release()
+            if self._lock is not None:
+                self._lock.release()
             raise
         self.caches = Caches(self)
         #: where measurements run (a process pool or here) and the bound on heavy work here
-        self.compute = Compute(settings.compute_workers, settings.compute_slots)
-        self.jobs = JobQueue(self.db, job_kinds(self))
+        self.compute = Compute(settings.compute_workers if role == "api" else 0,
+                               settings.compute_slots)
+        if broker is None and settings.broker is not None:
+            from slcapture.service.broker import make_broker
+
+            broker = make_broker(settings.broker, settings.broker_heartbeat_s)
+        if broker is not None:
+            from slcapture.service.broker import DramatiqQueue
+
+            self.jobs = DramatiqQueue(self.db, job_kinds(self), broker,
+                                      max_attempts=settings.job_max_attempts,
+                                      stale_after_s=2 * settings.broker_heartbeat_s)
+        else:
+            self.jobs = JobQueue(self.db, job_kinds(self), settings.job_max_attempts)
         self._own_devices = devices is None
         self.devices = devices if devices is not None else DeviceManager([])
 
@@ -84,7 +103,8 @@ class Services:
         if self._own_devices:
             self.devices.close()
         self.db.dispose()
-        self._lock.release()
+        if self._lock is not None:
+            self._lock.release()
 
 
 def check_startup(settings: Settings, db: Database) -> None:
@@ -102,14 +122,16 @@ def check_startup(settings: Settings, db: Database) -> None:
         )
 
 
-def create_app(settings: Settings | None = None, *, devices: DeviceManager | None = None
-               ) -> FastAPI:
-    """The service app. ``devices`` replaces the configured cameras (tests, embedding)."""
+def create_app(settings: Settings | None = None, *, devices: DeviceManager | None = None,
+               broker=None) -> FastAPI:
+    """The service app. ``devices`` replaces the configured cameras (tests, embedding);
+    ``broker`` (a Dramatiq broker, e.g. a ``StubBroker`` in tests) the one of
+    ``settings.broker``."""
     settings = settings or Settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        services = Services(settings, devices)
+        services = Services(settings, devices, broker=broker)
         try:
             check_startup(settings, services.db)
             services.jobs.recover()

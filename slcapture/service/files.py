@@ -35,7 +35,7 @@ ID_RE = re.compile(r"^[a-z]{2,8}_[0-9a-f]{16}$")
 #: what each kind of id starts with (for the 404 of a malformed one)
 ID_PREFIXES = {"recording": "rec", "calibration": "cal", "calibration session": "ses",
                "shot": "shot", "job": "job", "refinement": "ref", "measurement": "meas",
-               "overlay": "meas", "mesh": "ref"}
+               "overlay": "meas", "mesh": "ref", "frame": "frm"}
 
 
 def check_id(value: str, what: str) -> str:
@@ -56,11 +56,13 @@ def megabytes(n_bytes: int) -> str:
 
 
 class DataDir:
-    """``root/{recordings,calibrations,sessions,overlays,meshes,tmp}`` — created on first use."""
+    """``root/{recordings,calibrations,sessions,overlays,meshes,frames,tmp}`` — created on
+    first use. ``frames/`` holds the frames an API replica staged for a worker's job."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root).resolve()
-        for sub in ("recordings", "calibrations", "sessions", "overlays", "meshes", "tmp"):
+        for sub in ("recordings", "calibrations", "sessions", "overlays", "meshes", "frames",
+                    "tmp"):
             (self.root / sub).mkdir(parents=True, exist_ok=True)
 
     def recording(self, rec_id: str) -> Path:
@@ -77,6 +79,34 @@ class DataDir:
 
     def mesh(self, mesh_id: str) -> Path:
         return self.root / "meshes" / f"{check_id(mesh_id, 'mesh')}.ply"
+
+    def stage_frame(self, frame) -> str:
+        """Write ``frame`` (a captured one) as a one-frame recording under ``frames/`` for a
+        worker on another machine; its id (``frm_…``). Written whole, then renamed."""
+        from drivers.storage import RecordingWriter
+        from slcapture.service.db import new_id
+
+        frame_id = new_id("frm")
+        tmp = self.tmpdir()
+        try:
+            with RecordingWriter(tmp / "frame") as writer:
+                writer.add(frame)
+            move_into_place(tmp / "frame", self.root / "frames" / frame_id)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return frame_id
+
+    def load_staged(self, frame_id: str):
+        """The frame ``stage_frame`` wrote (404 ``not_found`` when it is gone)."""
+        from drivers.storage import load_recording
+
+        path = self.root / "frames" / check_id(frame_id, "frame")
+        if not path.is_dir():
+            raise ApiError(404, "not_found", f"no staged frame {frame_id!r}")
+        return load_recording(path).load_frame(0)
+
+    def drop_staged(self, frame_id: str) -> None:
+        shutil.rmtree(self.root / "frames" / check_id(frame_id, "frame"), ignore_errors=True)
 
     def tmpdir(self) -> Path:
         return Path(tempfile.mkdtemp(dir=self.root / "tmp"))

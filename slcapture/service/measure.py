@@ -56,10 +56,13 @@ __all__ = [
     "FLOOR_MOVED_M",
     "decode_mask",
     "dimension",
+    "dimension_job",
     "fingerprint",
     "get_measurement",
     "list_measurements",
+    "measure_and_store",
     "refinement",
+    "run_job",
     "station_key",
     "tare",
 ]
@@ -150,12 +153,18 @@ def station_key(station_id: str | None, idempotency_key: str) -> str:
 
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
-              cache_key=None, device_id: str | None = None) -> dict:
+              cache_key=None, device_id: str | None = None, frame_ref: dict | None = None
+              ) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame (lazily,
     so that a retried request with a known Idempotency-Key captures nothing).
 
     ``cache_key`` (hashable) names an immutable frame (a recorded one): its box
-    detection is then cached, and only the refinement runs per request."""
+    detection is then cached, and only the refinement runs per request.
+
+    On a broker queue (``services.jobs.remote``) the measurement is a ``dimension`` job run
+    by a worker (which stores it); this request waits for it. ``frame_ref``
+    (``{"recording_id", "frame"}``) lets the worker load a recorded frame itself; any other
+    frame is staged in the data store for it."""
     fp = fingerprint(body)
     if idempotency_key is not None:
         idempotency_key = station_key(station_id, idempotency_key)
@@ -168,9 +177,75 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
+    params = {"calibration_id": calibration_id, "station_id": station_id,
+              "roi": None if roi is None else list(_roi(roi, frame)),
+              "idempotency_key": idempotency_key, "fingerprint": fp, "device_id": device_id,
+              "refine_projector_f": bool(body.get("refine_projector_f"))}
+    if not services.jobs.remote:
+        return measure_and_store(services, frame, calibration, params, cache_key, started)
+    staged = None
+    if frame_ref is None:
+        staged = services.data.stage_frame(frame)
+        frame_ref = {"staged": staged}
+    try:
+        return run_job(services, "dimension", {**params, "frame": frame_ref})
+    finally:
+        if staged is not None:
+            services.data.drop_staged(staged)
+
+
+def run_job(services: Services, kind: str, params: dict) -> dict:
+    """Submit a job and wait for it (the request of a broker-queue API replica): its result,
+    or the ``ApiError`` it was refused with; 503 ``compute_unavailable`` when it failed
+    otherwise, 504 ``job_timeout`` when it did not end within ``job_wait_s``."""
+    job = services.jobs.submit(kind, params)
+    timeout_s = services.settings.job_wait_s
+    try:
+        row = services.jobs.wait(job.id, timeout_s)
+    except TimeoutError:
+        services.jobs.cancel(job.id)
+        raise ApiError(504, "job_timeout",
+                       f"the {kind} job {job.id} did not finish within {timeout_s:g} s (are "
+                       "workers running? see GET /readyz); it was cancelled") from None
+    if row.state == "done":
+        return row.result
+    if row.result and "api_error" in row.result:
+        raise ApiError(*row.result["api_error"])
+    raise ApiError(503, "compute_unavailable",
+                   f"the {kind} job {job.id} {row.state}: {row.error}; try again")
+
+
+def dimension_job(services: Services, ctx) -> dict:
+    """The ``dimension`` job (a broker worker): measure and store once. The measurement is
+    keyed by the request's Idempotency-Key or else by the job, so a job delivered again after
+    it stored its measurement answers with the stored one and measures nothing."""
+    p = ctx.params
+    key = p["idempotency_key"] or f"job:{ctx.job_id}"
+    previous = _stored(services, key, p["fingerprint"])
+    if previous is not None:
+        return previous
+    ref = p["frame"]
+    if "staged" in ref:
+        frame, cache_key = services.data.load_staged(ref["staged"]), None
+    else:
+        frame = services.caches.frame(ref["recording_id"], ref["frame"])
+        cache_key = (ref["recording_id"], ref["frame"])
+    ctx.progress(0.1, "measuring")
+    calibration = services.caches.calibration(p["calibration_id"])
+    return measure_and_store(services, frame, calibration, {**p, "idempotency_key": key},
+                             cache_key, time.perf_counter())
+
+
+def measure_and_store(services: Services, frame: Frame, calibration: Calibration, params: dict,
+                      cache_key, started: float) -> dict:
+    """Detect, refine and store one measurement (``params`` as ``dimension`` makes them);
+    a measurement whose key is stored already (a racing retry) answers with the stored one."""
+    calibration_id, station_id = params["calibration_id"], params["station_id"]
+    idempotency_key, fp = params["idempotency_key"], params["fingerprint"]
+    device_id = params["device_id"]
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
-    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
-                                       refine_projector_f=bool(body.get("refine_projector_f")))
+    got = services.compute.measure_box(frame, calibration, cal_ref, params["roi"], cache_key,
+                                       refine_projector_f=params["refine_projector_f"])
     box = primitive_from_json(got["refined"], "cuboid")
     floor_plane = Plane(**got["floor"])
     elapsed = time.perf_counter() - started

@@ -71,6 +71,26 @@ class Settings(BaseSettings):
         description="heavy computations at once in the server process; more wait their turn")
     open_devices: bool = Field(True, description="open the configured devices at start-up")
     start_jobs: bool = Field(True, description="run the job worker thread")
+    broker: str | None = Field(
+        None, description="Dramatiq broker URL (redis://host:6379/0): jobs and measurements "
+                          "run on 'slcapture worker' processes; default: in this process")
+    job_wait_s: float = Field(
+        120.0, gt=0, description="longest wait of a request for its job on a broker queue")
+    job_time_limit_s: float = Field(
+        600.0, gt=0, description="a broker worker stops a job that runs longer")
+    job_max_attempts: int = Field(
+        3, ge=1, le=20, description="runs of a job at most (retries of transient failures, "
+                                    "resumes after a restart)")
+    broker_heartbeat_s: float = Field(
+        15.0, gt=0, description="a worker silent this long is dead: its jobs go to another")
+
+    @field_validator("broker")
+    @classmethod
+    def _broker_is_redis(cls, value: str | None) -> str | None:
+        if value is not None and not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"broker URL {value!r} is not a Redis URL; expected e.g. "
+                             "redis://127.0.0.1:6379/0")
+        return value
 
     @field_validator("devices")
     @classmethod

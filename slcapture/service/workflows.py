@@ -68,7 +68,16 @@ def job_kinds(services: Services) -> dict[str, JobKind]:
 
         return sessions.solve_job(services, ctx)
 
-    return {"calibration_solve": JobKind(solve, resumable=True)}
+    def dimension(ctx):
+        from slcapture.service import measure
+
+        return measure.dimension_job(services, ctx)
+
+    limit_s = services.settings.job_time_limit_s
+    # a measurement is stored once under its key, so running it again is safe
+    return {"calibration_solve": JobKind(solve, resumable=True, time_limit_s=limit_s),
+            "dimension": JobKind(dimension, resumable=True,
+                                 time_limit_s=min(limit_s, services.settings.job_wait_s))}
 
 
 # -- uploads ------------------------------------------------------------------------------

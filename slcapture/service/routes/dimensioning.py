@@ -117,7 +117,9 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
         frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
         calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
         idempotency_key=idempotency_key, body=resolved, device_id=device_id,
-        cache_key=None if recording_id is None else (recording_id, body.frame))
+        cache_key=None if recording_id is None else (recording_id, body.frame),
+        frame_ref=None if recording_id is None else {"recording_id": recording_id,
+                                                     "frame": body.frame})
 
 
 @router.get("/v1/stations", response_model=Page[Station])

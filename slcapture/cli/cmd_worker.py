@@ -1,0 +1,69 @@
+"""``slcapture worker``: run the service's jobs from a Dramatiq broker (Redis)."""
+
+from __future__ import annotations
+
+import argparse
+
+from slcapture.cli import CliError
+
+__all__ = ["register"]
+
+
+def register(subparsers) -> None:
+    from slcapture.cli.cmd_serve import add_store_flags
+
+    p = subparsers.add_parser(
+        "worker", help="run the service's jobs (measurements, calibration solves) from Redis",
+        description="Run jobs that 'slcapture serve --broker URL' replicas submit: box "
+                    "measurements and calibration solves. Any number of workers on any "
+                    "machine that shares the database and the data directory; each "
+                    "measurement is stored once. Stops on SIGTERM or Ctrl-C after its "
+                    "current jobs.")
+    p.add_argument("--broker", default=None, metavar="URL",
+                   help="Redis URL of the Dramatiq broker, e.g. redis://127.0.0.1:6379/0 "
+                        "(or SLCAPTURE_BROKER)")
+    add_store_flags(p)
+    p.add_argument("--threads", type=int, default=1, metavar="N",
+                   help="jobs at once in this process (default 1: run one worker process per "
+                        "core, the maths is CPU-bound)")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from slcapture.cli.cmd_serve import _settings_from_args
+    from slcapture.service.app import Services
+    from slcapture.service.broker import serve_broker
+
+    if args.threads < 1:
+        raise CliError(f"--threads must be at least 1, got {args.threads}")
+    settings = _settings_from_args(args)
+    if settings.broker is None:
+        raise CliError("slcapture worker needs a broker: give --broker redis://HOST:6379/0 "
+                       "(or set SLCAPTURE_BROKER)")
+    services = Services(settings, role="worker")
+    try:
+        services.jobs.ping()
+    except Exception as exc:
+        services.close()
+        raise CliError(f"cannot reach the broker {settings.broker}: {exc}") from None
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    worker = serve_broker(services.jobs, threads=args.threads)
+    import logging
+
+    logging.getLogger(__name__).info(
+        "slcapture worker: %d thread(s) on %s, database %s, data in %s", args.threads,
+        settings.broker, services.db.engine.url.render_as_string(hide_password=True),
+        services.data.root)
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        worker.stop()
+        services.jobs.unserve()
+        services.close()
+    return 0
