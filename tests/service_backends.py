@@ -32,9 +32,9 @@ from slcapture.service.devices import DeviceManager
 REPO = Path(__file__).resolve().parent.parent
 
 #: where the integration servers are (``.ci/run`` starts them there)
-REDIS_URL = os.environ.get("SLCAPTURE_TEST_REDIS", "redis://127.0.0.1:6379/15")
+REDIS_URL = os.environ.get("SLCAPTURE_TEST_REDIS", "redis://127.0.0.1:56379/15")
 PG_URL = os.environ.get("SLCAPTURE_TEST_POSTGRES",
-                        "postgresql+psycopg://postgres@127.0.0.1:5432/postgres")
+                        "postgresql+psycopg://postgres@127.0.0.1:55432/postgres")
 
 BACKENDS = ["embedded", "stub", pytest.param("redis-pg", marks=pytest.mark.integration)]
 

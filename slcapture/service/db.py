@@ -13,6 +13,7 @@ import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import ClassVar
 
 from sqlalchemy import (
@@ -199,18 +200,30 @@ class Database:
         self._factory = sessionmaker(self.engine, expire_on_commit=False)
 
     def create_all(self) -> None:
-        """Create missing tables, and add the columns a newer version added to existing ones
-        (each nullable: the only kind of change the schema has had)."""
-        Base.metadata.create_all(self.engine)
-        existing = inspect(self.engine)
+        """Bring the database to the newest schema: ``upgrade()`` (the Alembic migrations)."""
+        self.upgrade()
+
+    def upgrade(self, revision: str = "head") -> None:
+        """Run the Alembic migrations (``slcapture/service/migrations``) up to ``revision``.
+
+        A database of the last version before Alembic (tables but no ``alembic_version``)
+        is adopted first: it is stamped with the baseline revision — after, on SQLite, the
+        tables and nullable columns of the baseline it lacks are added, as that version's
+        start-up did. Replicas starting together on PostgreSQL take turns (an advisory lock
+        held for the transaction)."""
+        from alembic import command
+        from alembic.runtime.migration import MigrationContext
+
+        cfg = alembic_config()
         with self.engine.begin() as conn:
-            for table in Base.metadata.sorted_tables:
-                have = {c["name"] for c in existing.get_columns(table.name)}
-                for column in table.columns:
-                    if column.name not in have:
-                        kind = column.type.compile(dialect=self.engine.dialect)
-                        conn.execute(text(
-                            f'ALTER TABLE {table.name} ADD COLUMN "{column.name}" {kind}'))
+            if conn.dialect.name == "postgresql":
+                conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})
+            cfg.attributes["connection"] = conn
+            current = MigrationContext.configure(conn).get_current_revision()
+            if current is None and inspect(conn).has_table("jobs"):
+                _adopt_legacy(conn)
+                command.stamp(cfg, BASELINE_REVISION)
+            command.upgrade(cfg, revision)
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -233,6 +246,70 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+#: the first revision: the schema of the last version before Alembic
+BASELINE_REVISION = "0001"
+MIGRATIONS_DIR = Path(__file__).resolve().parent / "migrations"
+#: the PostgreSQL advisory lock key of a migration (any constant; ``b"slcmigr"`` as a number)
+MIGRATION_LOCK = 0x736C636D696772
+
+
+def alembic_config():
+    """The Alembic ``Config`` of the service's migrations (no ``alembic.ini`` needed)."""
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    return cfg
+
+
+def _baseline_schema() -> dict[str, list]:
+    """The baseline revision's tables and columns (from an in-memory SQLite made by it)."""
+    from alembic import command
+
+    engine = create_engine("sqlite://")
+    try:
+        with engine.begin() as conn:
+            cfg = alembic_config()
+            cfg.attributes["connection"] = conn
+            command.upgrade(cfg, BASELINE_REVISION)
+            insp = inspect(conn)
+            return {t: insp.get_columns(t) for t in insp.get_table_names()
+                    if t != "alembic_version"}
+    finally:
+        engine.dispose()
+
+
+def _adopt_legacy(conn) -> None:
+    """Add to a pre-Alembic database what the baseline has and it lacks (SQLite only: the
+    default store, whose older versions added nullable columns at start-up)."""
+    insp = inspect(conn)
+    have = set(insp.get_table_names())
+    missing = []
+    for table, columns in _baseline_schema().items():
+        if table not in have:
+            missing.append((table, None))
+            continue
+        names = {c["name"] for c in insp.get_columns(table)}
+        missing += [(table, c) for c in columns if c["name"] not in names]
+    if not missing:
+        return
+    if conn.dialect.name != "sqlite":
+        what = ", ".join(t if c is None else f"{t}.{c['name']}" for t, c in missing)
+        raise RuntimeError(f"the database predates the migrations and lacks {what}: upgrade "
+                           "it with the slcapture version that made it first")
+    tables = {t for t, c in missing if c is None}
+    if tables:
+        Base.metadata.create_all(conn, tables=[Base.metadata.tables[t] for t in tables])
+    for table, column in missing:
+        if column is None:
+            continue
+        if not column["nullable"]:
+            raise RuntimeError(f"the database predates the migrations and lacks the required "
+                               f"column {table}.{column['name']}")
+        kind = column["type"].compile(dialect=conn.dialect)
+        conn.execute(text(f'ALTER TABLE {table} ADD COLUMN "{column["name"]}" {kind}'))
 
 
 def _sqlite_pragmas(dbapi_connection, _record) -> None:
