@@ -95,7 +95,7 @@ def worker_process(data_dir: Path, database: str, broker: str = REDIS_URL,
         [sys.executable, "-m", "slcapture", "worker", "--broker", broker, "--database",
          database, "--data-dir", str(data_dir), "--threads", str(threads)],
         cwd=REPO, stdout=log, stderr=subprocess.STDOUT,
-        env={**os.environ, "SLCAPTURE_BROKER_HEARTBEAT_S": "3", **env})
+        env={**os.environ, "SLCAPTURE_BROKER_HEARTBEAT_S": "1", **env})
 
 
 def stop_process(proc: subprocess.Popen, timeout_s: float = 15) -> None:
@@ -125,7 +125,10 @@ def service_client(tmp_path: Path, backend: str = "embedded",
         from slcapture.service.broker import serve_broker
 
         broker = StubBroker()
-        s = Settings(data_dir=data_dir, open_devices=False, **settings)
+        # short heartbeats and lease: a job left running by a "dead" worker is taken over
+        # within seconds
+        s = Settings(data_dir=data_dir, open_devices=False, broker_heartbeat_s=1,
+                     lease_ttl_s=1.5, **settings)
         with TestClient(create_app(s, devices=devices, broker=broker)) as c:
             worker_services = Services(s, broker=broker, role="worker")
             worker = serve_broker(worker_services.jobs, threads=2)
@@ -140,13 +143,14 @@ def service_client(tmp_path: Path, backend: str = "embedded",
         servers_or_skip()
         database = _database(tmp_path, backend)
         s = Settings(data_dir=data_dir, open_devices=False, database=database,
-                     broker=REDIS_URL, broker_heartbeat_s=3, **settings)
-        with TestClient(create_app(s, devices=devices)) as c:
-            proc = worker_process(data_dir, database)
-            try:
+                     broker=REDIS_URL, broker_heartbeat_s=1, lease_ttl_s=1.5, **settings)
+        data_dir.mkdir(parents=True, exist_ok=True)
+        proc = worker_process(data_dir, database)  # its start overlaps the API's
+        try:
+            with TestClient(create_app(s, devices=devices)) as c:
                 yield c
-            finally:
-                stop_process(proc)
+        finally:
+            stop_process(proc)
         return
     raise ValueError(f"unknown backend {backend!r}")
 

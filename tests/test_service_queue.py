@@ -156,30 +156,62 @@ def test_a_message_delivered_twice_runs_the_job_once(stub_queue):
     assert row.state == "done" and runs == [job.id]
 
 
-def test_recover_resends_queued_jobs(tmp_path):
-    """An API replica that died between storing a job and sending its message: the next
-    start sends it (and a job left running by a dead server is resumed)."""
+def test_recover_takes_over_stale_jobs_only(tmp_path):
+    """The leader's pass: a job queued long ago whose message was lost (a replica died
+    between storing and sending it) is sent again; a job left running by a dead worker (its
+    row stopped moving) is resumed; a running job whose row moves is left alone."""
+    from datetime import timedelta
+
+    from slcapture.service.db import utcnow
+
     broker = StubBroker()
     db = Database(f"sqlite:///{tmp_path / 'q.db'}")
     db.create_all()
     kinds = {"echo": JobKind(lambda ctx: {"echo": ctx.params}, resumable=True)}
-    api = DramatiqQueue(db, kinds, broker)
+    api = DramatiqQueue(db, kinds, broker, stale_after_s=30)
     job = api.submit("echo", {"a": 1})
     broker.flush_all()  # the message is lost
+    old = utcnow() - timedelta(minutes=5)
     with db.session() as s:
-        left = JobRow(id="job_00000000000000aa", kind="echo", state="running", params={"b": 2},
-                      attempts=1)
-        s.add(left)
+        s.get(JobRow, job.id).updated_at = old
+        s.add(JobRow(id="job_00000000000000aa", kind="echo", state="running", params={"b": 2},
+                     attempts=1, updated_at=old))
+        s.add(JobRow(id="job_00000000000000bb", kind="echo", state="running", params={},
+                     attempts=1, updated_at=utcnow()))
+    assert sorted(api.recover()) == sorted([job.id, "job_00000000000000aa"])
+    assert api.recover() == []  # touched: not stale any more
     work = DramatiqQueue(db, kinds, broker)
-    assert api.recover() == [left.id]
     worker = serve_broker(work, threads=1)
     try:
         assert work.wait(job.id, 20).result == {"echo": {"a": 1}}
-        assert work.wait(left.id, 20).result == {"echo": {"b": 2}}
+        assert work.wait("job_00000000000000aa", 20).result == {"echo": {"b": 2}}
+        assert api.get("job_00000000000000bb").state == "running"
     finally:
         worker.stop()
         work.unserve()
         db.dispose()
+
+
+def test_leader_lease_one_holder_takes_over_after_expiry(tmp_path):
+    """Two replicas: one holds the lease and runs the duty; the other takes over only after
+    the holder stopped renewing (ttl), and runs the duty then."""
+    from slcapture.service.lease import Leader, Lease
+
+    db = Database(f"sqlite:///{tmp_path / 'l.db'}")
+    db.create_all()
+    duties = []
+    a = Leader(Lease(db, "recovery", "replica-a", ttl_s=0.6), lambda: duties.append("a"))
+    b = Leader(Lease(db, "recovery", "replica-b", ttl_s=0.6), lambda: duties.append("b"))
+    assert a.turn() and not b.turn() and a.turn()
+    assert duties == ["a", "a"] and a.lease.holder_now() == "replica-a"
+    time.sleep(0.3)
+    assert not b.turn()  # a renewed 0.3 s ago: still a's
+    time.sleep(0.7)  # a stopped renewing (died): its lease expired
+    assert b.turn() and not a.turn()
+    assert duties[-1] == "b" and b.terms == 1 and not a.leading
+    b.stop()  # a clean stop gives the lease up at once
+    assert a.lease.holder_now() is None and a.turn()
+    db.dispose()
 
 
 def test_stored_measurement_is_not_measured_again(tmp_path, box_data):  # noqa: F811

@@ -89,8 +89,11 @@ def _bind(host: str, port: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    """Start-up order: the data dir's lock (one server per data dir), the key check, the
+    """Start-up order: the data dir's lock (one server per data dir; with ``--broker`` the
+    replicas share it and a leader lease in the database stands in), the key check, the
     port; only then the app's lifespan resumes jobs and opens the cameras."""
+    import contextlib
+
     import uvicorn
 
     from slcapture.service.app import StartupError, check_startup, create_app
@@ -99,7 +102,8 @@ def run(args: argparse.Namespace) -> int:
 
     settings = _settings_from_args(args)
     try:
-        lock = acquire(settings.data_dir)
+        lock = (acquire(settings.data_dir) if settings.broker is None
+                else contextlib.nullcontext())
     except DataDirLocked as exc:
         raise CliError(str(exc)) from None
     with lock:

@@ -30,6 +30,7 @@ from slcapture.service.errors import install_error_handlers
 from slcapture.service.files import DataDir
 from slcapture.service.hosts import TrustedHosts
 from slcapture.service.jobs import JobQueue
+from slcapture.service.lease import Leader, Lease
 from slcapture.service.limits import BodyLimit
 from slcapture.service.lock import acquire as acquire_lock
 from slcapture.service.settings import Settings
@@ -58,8 +59,11 @@ class Services:
             raise ValueError(f"role must be 'api' or 'worker', got {role!r}")
         self.settings = settings
         self.role = role
-        # before anything else: a second server on this data dir would resume our jobs
-        self._lock = acquire_lock(settings.data_dir) if role == "api" else None
+        # before anything else: a second server on this data dir would resume our jobs. On a
+        # broker the replicas share the database and the data store: a leader lease there
+        # (``self.leader``) decides which one recovers jobs, instead of this machine's flock
+        shared = settings.broker is not None or broker is not None
+        self._lock = acquire_lock(settings.data_dir) if role == "api" and not shared else None
         try:
             self.data = DataDir(settings.data_dir)
             self.db = Database(settings.database_url)
@@ -84,6 +88,10 @@ class Services:
                                       stale_after_s=2 * settings.broker_heartbeat_s)
         else:
             self.jobs = JobQueue(self.db, job_kinds(self), settings.job_max_attempts)
+        self.leader: Leader | None = None
+        if self.jobs.remote and role == "api":
+            self.leader = Leader(Lease(self.db, "recovery", ttl_s=settings.lease_ttl_s),
+                                 self.jobs.recover)
         self._own_devices = devices is None
         self.devices = devices if devices is not None else DeviceManager([])
 
@@ -97,7 +105,17 @@ class Services:
 
             register_simulator_calibrations(self)
 
+    def recover(self) -> None:
+        """Start-up recovery of jobs: here (embedded, under the data dir's lock) or by the
+        leader of the replicas (each of its turns)."""
+        if self.leader is None:
+            self.jobs.recover()
+        else:
+            self.leader.start()
+
     def close(self) -> None:
+        if self.leader is not None:
+            self.leader.stop()
         self.jobs.stop()
         self.compute.close()
         if self._own_devices:
@@ -134,7 +152,7 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         services = Services(settings, devices, broker=broker)
         try:
             check_startup(settings, services.db)
-            services.jobs.recover()
+            services.recover()
             if settings.start_jobs:
                 services.jobs.start()
             services.compute.start()

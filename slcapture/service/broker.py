@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from datetime import timedelta
 
 import dramatiq
 from dramatiq.brokers.redis import RedisBroker
@@ -105,14 +106,41 @@ class DramatiqQueue(TaskQueue):
                                      time_limit=int(kind.time_limit_s * 1000))
 
     def recover(self) -> list[str]:
-        """As ``TaskQueue.recover``, and send ``queued`` jobs again (a replica that died
-        between storing a job and sending it; a duplicate message finds it claimed)."""
-        touched = super().recover()
+        """The leader's maintenance pass (``slcapture.service.lease``), run on every turn: a
+        ``running`` job whose row has not moved for ``stale_after_s`` (its worker died; the
+        worker's heartbeat keeps a live job's row moving) is queued again if resumable and
+        attempts remain, else failed; a ``queued`` one as old is sent again (a message
+        lost with a replica or the broker; a duplicate finds the job claimed). The ids it
+        touched."""
         from sqlalchemy import select
 
-        for row in self.db.scalars(select(JobRow).where(JobRow.state == "queued")):
-            if row.id not in touched:
-                self._dispatch(row)
+        from slcapture.service.db import utcnow
+
+        cutoff = utcnow() - timedelta(seconds=self.stale_after_s)
+        resend, touched = [], []
+        with self.db.session() as s:
+            rows = s.scalars(select(JobRow).where(JobRow.state.in_(("running", "queued")),
+                                                  JobRow.updated_at < cutoff))
+            for row in rows:
+                kind = self.kinds.get(row.kind)
+                touched.append(row.id)
+                row.updated_at = utcnow()
+                if row.state == "queued":
+                    resend.append(row)
+                elif row.cancel_requested:
+                    row.state, row.stage = "cancelled", "cancelled (its worker stopped)"
+                elif kind is not None and kind.resumable and row.attempts < self.max_attempts:
+                    row.state, row.stage, row.progress = "queued", "resumed: its worker stopped", 0
+                    resend.append(row)
+                else:
+                    row.state = "failed"
+                    row.error = "its worker stopped while running"
+                    if kind is not None and kind.resumable:
+                        row.error += f" (gave up after {row.attempts} attempts)"
+        for row in resend:
+            self._dispatch(row)
+        if touched:
+            log.info("recovered %d stale job(s): %s", len(touched), ", ".join(touched))
         return touched
 
     def broker_depth(self) -> int | None:

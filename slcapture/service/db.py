@@ -9,6 +9,7 @@ says what they name (``rec_…``, ``cal_…``, ``job_…``).
 
 from __future__ import annotations
 
+import logging
 import secrets
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -186,6 +187,16 @@ class RefinementRow(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
 
+class LeaseRow(Base):
+    """A leader lease (``slcapture.service.lease``): who holds ``name`` until when."""
+
+    __tablename__ = "leases"
+    name: Mapped[str] = mapped_column(String(80), primary_key=True)
+    holder: Mapped[str] = mapped_column(String(200))
+    expires_at: Mapped[datetime] = mapped_column()
+    acquired_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class Database:
     """The engine and a session factory for one SQLAlchemy URL."""
 
@@ -215,6 +226,7 @@ class Database:
         from alembic.runtime.migration import MigrationContext
 
         cfg = alembic_config()
+        logging.getLogger("alembic.runtime.plugins").setLevel(logging.WARNING)  # set-up chatter
         with self.engine.begin() as conn:
             if conn.dialect.name == "postgresql":
                 conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})

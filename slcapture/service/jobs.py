@@ -252,6 +252,7 @@ class TaskQueue:
             self.finish(job_id, state="failed", error=f"no job kind {row.kind!r} in this worker")
             return "failed"
         ctx = JobContext(self, row.id, dict(row.params or {}))
+        beat = self._heartbeat(job_id) if self.remote else None
         try:
             if row.cancel_requested:
                 raise JobCancelled(job_id)
@@ -289,8 +290,29 @@ class TaskQueue:
             log.exception("job %s (%s) failed", job_id, row.kind)
             self.finish(job_id, state="failed", error=f"{type(exc).__name__}: {exc}")
             return "failed"
+        finally:
+            if beat is not None:
+                beat.set()
         self.finish(job_id, state="done", progress=1.0, stage="done", result=result)
         return "done"
+
+    def _heartbeat(self, job_id: str) -> threading.Event:
+        """Touch the running job's ``updated_at`` every ``stale_after_s / 4`` until the returned
+        event is set: a live job's row never looks stale (``recover`` takes stale ones over)."""
+        done = threading.Event()
+
+        def beat() -> None:
+            while not done.wait(self.stale_after_s / 4):
+                try:
+                    with self.db.session() as s:
+                        s.execute(update(JobRow).where(JobRow.id == job_id,
+                                                       JobRow.state == "running")
+                                  .values(updated_at=utcnow()))
+                except Exception as exc:  # the next beat tries again
+                    log.warning("job %s: heartbeat not written: %s", job_id, exc)
+
+        threading.Thread(target=beat, daemon=True, name=f"slcapture-beat-{job_id}").start()
+        return done
 
 
 class JobQueue(TaskQueue):

@@ -81,6 +81,9 @@ class Settings(BaseSettings):
     job_max_attempts: int = Field(
         3, ge=1, le=20, description="runs of a job at most (retries of transient failures, "
                                     "resumes after a restart)")
+    lease_ttl_s: float = Field(
+        15.0, gt=0, description="the recovery lease of API replicas on a broker: another "
+                                "replica takes over this long after its holder stopped")
     broker_heartbeat_s: float = Field(
         15.0, gt=0, description="a worker silent this long is dead: its jobs go to another")
 
