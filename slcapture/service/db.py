@@ -232,7 +232,8 @@ class Database:
                 conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": MIGRATION_LOCK})
             cfg.attributes["connection"] = conn
             current = MigrationContext.configure(conn).get_current_revision()
-            if current is None and inspect(conn).has_table("jobs"):
+            if current is None and set(inspect(conn).get_table_names()) & set(
+                    Base.metadata.tables):  # tables of the service, made before Alembic
                 _adopt_legacy(conn)
                 command.stamp(cfg, BASELINE_REVISION)
             command.upgrade(cfg, revision)

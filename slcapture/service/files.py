@@ -8,6 +8,7 @@ special files, a bounded member count and total uncompressed size.
 
 from __future__ import annotations
 
+import abc
 import re
 import shutil
 import stat
@@ -22,6 +23,7 @@ __all__ = [
     "ID_PREFIXES",
     "ID_RE",
     "DataDir",
+    "DataStore",
     "check_id",
     "find_member_dir",
     "megabytes",
@@ -55,61 +57,145 @@ def megabytes(n_bytes: int) -> str:
     return f"{mb:.0f} MB" if mb == int(mb) else f"{mb:.1f} MB"
 
 
-class DataDir:
-    """``root/{recordings,calibrations,sessions,overlays,meshes,frames,tmp}`` — created on
-    first use. ``frames/`` holds the frames an API replica staged for a worker's job."""
+class DataStore(abc.ABC):
+    """Where the service keeps its files beside the database, shared by every replica and
+    worker: items of a ``kind`` (``KINDS``) named by server-made ids — a directory
+    (recordings, calibrations, calibration sessions, staged frames) or one file (overlays
+    ``<id>.png``, meshes ``<id>.ply``).
 
-    def __init__(self, root: Path) -> None:
-        self.root = Path(root).resolve()
-        for sub in ("recordings", "calibrations", "sessions", "overlays", "meshes", "frames",
-                    "tmp"):
-            (self.root / sub).mkdir(parents=True, exist_ok=True)
+    The interface is what the service needs and no more, so that an object store can stand
+    behind it later (``local`` would then download into a cache, ``publish`` and
+    ``put_bytes`` upload): items are written once, completely, in ``scratch()`` and then
+    ``publish``-ed (or ``put_bytes``-ed) whole; readers ask for a ``local`` path. The one
+    exception is a calibration session's directory, to which shots are added one by one
+    (``DataDir`` only)."""
 
+    KINDS = ("recordings", "calibrations", "sessions", "overlays", "meshes", "frames")
+
+    @abc.abstractmethod
+    def local(self, kind: str, name: str) -> Path:
+        """A local path to read item ``name`` of ``kind`` (it may not exist)."""
+
+    @abc.abstractmethod
+    def publish(self, kind: str, name: str, src: Path) -> None:
+        """Make the finished directory or file ``src`` (made in ``scratch()``) the item
+        ``name``, all at once (replacing an older one)."""
+
+    @abc.abstractmethod
+    def put_bytes(self, kind: str, name: str, data: bytes) -> None:
+        """Store a one-file item, all at once."""
+
+    @abc.abstractmethod
+    def delete(self, kind: str, name: str) -> None:
+        """Remove an item (nothing when there is none)."""
+
+    @abc.abstractmethod
+    def scratch(self) -> Path:
+        """A new empty local directory to write items in before they are published."""
+
+    @abc.abstractmethod
+    def ping(self) -> None:
+        """Raise ``OSError`` when the store cannot be written (``/readyz``)."""
+
+    # -- named accessors (ids checked) ------------------------------------------------
     def recording(self, rec_id: str) -> Path:
-        return self.root / "recordings" / check_id(rec_id, "recording")
+        return self.local("recordings", check_id(rec_id, "recording"))
 
     def calibration(self, cal_id: str) -> Path:
-        return self.root / "calibrations" / check_id(cal_id, "calibration")
+        return self.local("calibrations", check_id(cal_id, "calibration"))
 
     def session(self, sid: str) -> Path:
-        return self.root / "sessions" / check_id(sid, "calibration session")
+        return self.local("sessions", check_id(sid, "calibration session"))
 
     def overlay(self, overlay_id: str) -> Path:
-        return self.root / "overlays" / f"{check_id(overlay_id, 'overlay')}.png"
+        return self.local("overlays", f"{check_id(overlay_id, 'overlay')}.png")
 
     def mesh(self, mesh_id: str) -> Path:
-        return self.root / "meshes" / f"{check_id(mesh_id, 'mesh')}.ply"
+        return self.local("meshes", f"{check_id(mesh_id, 'mesh')}.ply")
+
+    def put_overlay(self, overlay_id: str, png: bytes) -> None:
+        self.put_bytes("overlays", f"{check_id(overlay_id, 'overlay')}.png", png)
+
+    def delete_overlay(self, overlay_id: str) -> None:
+        self.delete("overlays", f"{check_id(overlay_id, 'overlay')}.png")
+
+    def tmpdir(self) -> Path:
+        return self.scratch()
 
     def stage_frame(self, frame) -> str:
-        """Write ``frame`` (a captured one) as a one-frame recording under ``frames/`` for a
-        worker on another machine; its id (``frm_…``). Written whole, then renamed."""
+        """Store ``frame`` (a captured one) as a one-frame recording for a worker on another
+        machine; its id (``frm_…``)."""
         from drivers.storage import RecordingWriter
         from slcapture.service.db import new_id
 
         frame_id = new_id("frm")
-        tmp = self.tmpdir()
+        tmp = self.scratch()
         try:
             with RecordingWriter(tmp / "frame") as writer:
                 writer.add(frame)
-            move_into_place(tmp / "frame", self.root / "frames" / frame_id)
+            self.publish("frames", frame_id, tmp / "frame")
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         return frame_id
 
     def load_staged(self, frame_id: str):
-        """The frame ``stage_frame`` wrote (404 ``not_found`` when it is gone)."""
+        """The frame ``stage_frame`` stored (404 ``not_found`` when it is gone)."""
         from drivers.storage import load_recording
 
-        path = self.root / "frames" / check_id(frame_id, "frame")
+        path = self.local("frames", check_id(frame_id, "frame"))
         if not path.is_dir():
             raise ApiError(404, "not_found", f"no staged frame {frame_id!r}")
         return load_recording(path).load_frame(0)
 
     def drop_staged(self, frame_id: str) -> None:
-        shutil.rmtree(self.root / "frames" / check_id(frame_id, "frame"), ignore_errors=True)
+        self.delete("frames", check_id(frame_id, "frame"))
 
-    def tmpdir(self) -> Path:
+
+class DataDir(DataStore):
+    """The data store as a directory (local, or shared storage mounted on every machine):
+    ``root/{recordings,calibrations,sessions,overlays,meshes,frames,tmp}``, created on
+    first use; ``frames/`` holds the frames an API replica staged for a worker's job.
+    Publishing is a rename inside one file system (atomic)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root).resolve()
+        for sub in (*self.KINDS, "tmp"):
+            (self.root / sub).mkdir(parents=True, exist_ok=True)
+
+    def _item(self, kind: str, name: str) -> Path:
+        if kind not in self.KINDS:
+            raise ValueError(f"unknown kind {kind!r}; known: {', '.join(self.KINDS)}")
+        if "/" in name or name in ("", ".", ".."):
+            raise ValueError(f"item name {name!r} is not a plain name")
+        return self.root / kind / name
+
+    def local(self, kind: str, name: str) -> Path:
+        return self._item(kind, name)
+
+    def publish(self, kind: str, name: str, src: Path) -> None:
+        move_into_place(Path(src), self._item(kind, name))
+
+    def put_bytes(self, kind: str, name: str, data: bytes) -> None:
+        from drivers.storage import atomic_write_bytes
+
+        atomic_write_bytes(self._item(kind, name), data)
+
+    def delete(self, kind: str, name: str) -> None:
+        path = self._item(kind, name)
+        if path.is_dir():
+            shutil.rmtree(path, ignore_errors=True)
+        else:
+            path.unlink(missing_ok=True)
+
+    def scratch(self) -> Path:
         return Path(tempfile.mkdtemp(dir=self.root / "tmp"))
+
+    def ping(self) -> None:
+        probe = self.scratch()
+        try:
+            (probe / "ping").write_bytes(b"ok")
+        finally:
+            shutil.rmtree(probe, ignore_errors=True)
 
 
 def spool_upload(src: BinaryIO, dest: Path, max_bytes: int, chunk: int = 1 << 20) -> int:
@@ -192,7 +278,8 @@ def find_member_dir(root: Path, marker: str) -> Path:
 
 
 def move_into_place(src: Path, dest: Path) -> None:
-    """Rename an unpacked directory to its final place (same file system: atomic)."""
-    if dest.exists():
+    """Rename an unpacked directory (or a file) to its final place (same file system:
+    atomic; a file replaces an older one atomically, a directory after removing it)."""
+    if dest.is_dir() and not dest.is_symlink():
         shutil.rmtree(dest)
-    src.rename(dest)
+    src.replace(dest)

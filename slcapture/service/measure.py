@@ -16,6 +16,7 @@ import base64
 import hashlib
 import json
 import math
+import shutil
 import time
 from datetime import datetime
 from typing import TYPE_CHECKING
@@ -40,7 +41,7 @@ from core.primitives import Plane, primitive_from_json
 from core.refine import RefineError, refine
 from drivers.base import Frame
 from drivers.export import write_mesh
-from drivers.storage import atomic_write_bytes, png_size
+from drivers.storage import png_size
 from slcapture.service.db import MeasurementRow, RefinementRow, StationRow, new_id, utcnow
 from slcapture.service.errors import ApiError
 from slcapture.service.files import check_id
@@ -111,7 +112,7 @@ def _write_overlay(services: Services, overlay_id: str, frame: Frame, initial, r
                    mask=None) -> str:
     """The IR image with the initial (blue) and refined (green) outlines, as the CLI draws it."""
     canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (refined, GREEN)], mask)
-    atomic_write_bytes(services.data.overlay(overlay_id), encode_png8(canvas))
+    services.data.put_overlay(overlay_id, encode_png8(canvas))
     return f"/v1/overlays/{overlay_id}.png"
 
 
@@ -278,14 +279,14 @@ def measure_and_store(services: Services, frame: Frame, calibration: Calibration
                               "moved": bool(np.rad2deg(angle) > FLOOR_MOVED_DEG
                                             or abs(dist) > FLOOR_MOVED_M)}
     out = _finite(jsonable(out))
-    atomic_write_bytes(services.data.overlay(m_id), got["overlay_png"])
+    services.data.put_overlay(m_id, got["overlay_png"])
     row = MeasurementRow(id=m_id, station_id=station_id, idempotency_key=idempotency_key,
                          fingerprint=fp, result=out, created_at=utcnow())
     try:
         with services.db.session() as s:
             s.add(row)
     except IntegrityError:  # a concurrent retry with the same key stored first: answer with it
-        services.data.overlay(m_id).unlink(missing_ok=True)
+        services.data.delete_overlay(m_id)
         previous = _stored(services, idempotency_key, fp) if idempotency_key else None
         if previous is None:
             raise
@@ -382,7 +383,12 @@ def _write_mesh(services: Services, mesh_id: str, frame: Frame, calibration: Cal
     except ValueError as exc:
         raise ApiError(422, "mesh_failed", f"the refined {primitive.kind} cannot be meshed: "
                                            f"{exc}") from None
-    write_mesh(services.data.mesh(mesh_id), mesh)
+    tmp = services.data.scratch()
+    try:
+        write_mesh(tmp / "mesh.ply", mesh)
+        services.data.publish("meshes", services.data.mesh(mesh_id).name, tmp / "mesh.ply")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return f"/v1/meshes/{mesh_id}.ply"
 
 

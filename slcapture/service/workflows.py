@@ -33,7 +33,7 @@ from slcapture.service.db import (
     utcnow,
 )
 from slcapture.service.errors import ApiError
-from slcapture.service.files import find_member_dir, move_into_place, safe_extract_zip, spool_upload
+from slcapture.service.files import check_id, find_member_dir, safe_extract_zip, spool_upload
 from slcapture.service.jobs import JobKind
 from slcapture.service.listing import page
 
@@ -130,7 +130,7 @@ def store_uploaded_recording(services: Services, stream: BinaryIO) -> dict:
                 rec.load_ir(i)
                 rec.load_depth(i)
         rec_id = new_id("rec")
-        move_into_place(content, services.data.recording(rec_id))
+        services.data.publish("recordings", check_id(rec_id, "recording"), content)
         with services.db.session() as db:
             db.add(RecordingRow(id=rec_id, frames=len(rec), source="upload"))
         return {"id": rec_id, "frames": len(rec)}
@@ -145,7 +145,7 @@ def store_uploaded_calibration(services: Services, stream: BinaryIO) -> dict:
         with _names_inside(tmp / "unpacked"):
             cal = load_calibration(content / "calibration.json")
         cal_id = new_id("cal")
-        move_into_place(content, services.data.calibration(cal_id))
+        services.data.publish("calibrations", check_id(cal_id, "calibration"), content)
         with services.db.session() as db:
             db.add(CalibrationRow(id=cal_id, source="upload"))
         return {"id": cal_id, "quality": jsonable(cal.quality)}
@@ -162,7 +162,7 @@ def store_calibration(services: Services, cal, source: str,
     tmp = services.data.tmpdir()
     try:
         save_calibration(cal, tmp / "cal")
-        move_into_place(tmp / "cal", services.data.calibration(cal_id))
+        services.data.publish("calibrations", check_id(cal_id, "calibration"), tmp / "cal")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     with services.db.session() as db:
@@ -244,7 +244,7 @@ def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -
                                            timeout_s=services.settings.frame_timeout_s)
                 writer.add(frame)
                 last_ns = frame.host_monotonic_ns
-        move_into_place(tmp / "rec", services.data.recording(rec_id))
+        services.data.publish("recordings", check_id(rec_id, "recording"), tmp / "rec")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     with services.db.session() as db:
