@@ -40,6 +40,12 @@ def _settings_from_args(args: argparse.Namespace):
         raise CliError(f"invalid setting {field}: {first['msg']}") from None
 
 
+def add_log_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="log lines as text (default) or one JSON object each, with the "
+                        "request id and job id (for a log collector)")
+
+
 def add_store_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", dest="data_dir", default=None,
                    help="directory for the database and files (default: ./slcapture-data, "
@@ -69,6 +75,7 @@ def register(subparsers) -> None:
                    help="Redis URL of a Dramatiq broker (redis://HOST:6379/0): measurements "
                         "and jobs run on 'slcapture worker' processes (default: in this "
                         "process)")
+    add_log_flag(p)
     p.set_defaults(handler=run)
 
 
@@ -99,7 +106,9 @@ def run(args: argparse.Namespace) -> int:
     from slcapture.service.app import StartupError, check_startup, create_app
     from slcapture.service.db import Database
     from slcapture.service.lock import DataDirLocked, acquire
+    from slcapture.service.observe import configure_logging
 
+    configure_logging(args.log_format, args.verbose)
     settings = _settings_from_args(args)
     try:
         lock = (acquire(settings.data_dir) if settings.broker is None
@@ -117,8 +126,11 @@ def run(args: argparse.Namespace) -> int:
             db.dispose()
         sock = _bind(settings.host, settings.port)
         try:
+            # JSON logs: uvicorn's loggers go to the root handler (and its JSON formatter)
             config = uvicorn.Config(create_app(settings), host=settings.host,
-                                    port=settings.port, log_level="info")
+                                    port=settings.port, log_level="info",
+                                    **({"log_config": None} if args.log_format == "json"
+                                       else {}))
             uvicorn.Server(config).run(sockets=[sock])
         finally:
             sock.close()

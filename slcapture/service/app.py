@@ -33,6 +33,7 @@ from slcapture.service.jobs import JobQueue
 from slcapture.service.lease import Leader, Lease
 from slcapture.service.limits import BodyLimit
 from slcapture.service.lock import acquire as acquire_lock
+from slcapture.service.observe import Metrics, RequestId
 from slcapture.service.settings import Settings
 from slcapture.service.tidy import TidyJSONResponse
 
@@ -50,7 +51,7 @@ class Services:
     """The resources of one running service (settings, database, files, devices, jobs, caches)."""
 
     def __init__(self, settings: Settings, devices: DeviceManager | None = None, *,
-                 broker=None, role: str = "api") -> None:
+                 broker=None, role: str = "api", metrics: Metrics | None = None) -> None:
         """``role``: ``api`` (a server: the data dir's lock, devices) or ``worker`` (``slcapture
         worker``: jobs only). ``broker`` (a Dramatiq broker) replaces ``settings.broker``."""
         from slcapture.service.workflows import job_kinds
@@ -88,6 +89,11 @@ class Services:
                                       stale_after_s=2 * settings.broker_heartbeat_s)
         else:
             self.jobs = JobQueue(self.db, job_kinds(self), settings.job_max_attempts)
+        #: this process's metrics (``/metrics``; a worker's on ``--metrics-port``)
+        self.metrics = metrics if metrics is not None else Metrics()
+        self.jobs.on_finished = self.metrics.job_finished
+        if role == "api":
+            self.metrics.watch_queue(self)
         self.leader: Leader | None = None
         if self.jobs.remote and role == "api":
             self.leader = Leader(Lease(self.db, "recovery", ttl_s=settings.lease_ttl_s),
@@ -149,7 +155,7 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        services = Services(settings, devices, broker=broker)
+        services = Services(settings, devices, broker=broker, metrics=metrics)
         try:
             check_startup(settings, services.db)
             services.recover()
@@ -179,6 +185,7 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         docs_url=None,  # /docs and /redoc come from routes/web.py, with local assets
         redoc_url=None,
     )
+    metrics = Metrics()
     install_error_handlers(app)
     # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
     app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024,
@@ -186,6 +193,8 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
     # outermost: a request for a name this server is not (DNS rebinding) goes no further
     app.add_middleware(TrustedHosts, listen_host=settings.host,
                        allowed=list(settings.allowed_hosts))
+    # outside even that: every answer carries its X-Request-ID and is timed
+    app.add_middleware(RequestId, metrics=metrics)
     from slcapture.service.routes import KEY_ROUTER, ROUTERS
 
     for router in ROUTERS:

@@ -67,6 +67,8 @@ ERROR_CODES: dict[str, tuple[int, str]] = {
     "device_error": (503, "the device failed while streaming"),
     "device_timeout": (504, "no frame from the device in time"),
     "compute_unavailable": (503, "a measurement worker process died; try again"),
+    "not_ready": (503, "a resource the service needs (database, broker, data store) is not "
+                       "reachable (GET /readyz; details: each check)"),
     "job_timeout": (504, "the job of this request did not finish in time on the broker's "
                          "workers (none running?); it was cancelled"),
     "internal_error": (500, "a bug in the server"),

@@ -120,14 +120,19 @@ class TaskQueue:
         #: a ``running`` job whose row has not moved for this long may be taken over
         #: (its worker died and the broker delivered the job again)
         self.stale_after_s = stale_after_s
+        #: ``(kind, final state, seconds)`` of each job this process ran (metrics)
+        self.on_finished: Callable[[str, str, float], None] | None = None
 
     # -- the interface -----------------------------------------------------------------
     def submit(self, kind: str, params: dict) -> JobRow:
         """Store a queued job and hand it to the workers."""
         if kind not in self.kinds:
             raise ValueError(f"unknown job kind {kind!r}; known: {', '.join(sorted(self.kinds))}")
+        from slcapture.service.observe import REQUEST_ID
+
+        rid = REQUEST_ID.get()  # the submitting request's id, for the job's log lines
         row = JobRow(id=new_id("job"), kind=kind, state="queued", progress=0.0, stage="queued",
-                     params=params)
+                     params=params if rid is None else {**params, "_request_id": rid})
         with self.db.session() as s:
             s.add(row)
         self._dispatch(row)
@@ -241,17 +246,36 @@ class TaskQueue:
         """Claim and run ``job_id`` to its end in this thread, recording the outcome; the
         final state, or ``None`` when there was nothing to run. With ``transient``: an
         exception it accepts puts the job back to ``queued`` and is raised again (for the
-        broker to retry), unless ``max_attempts`` are used up (then ``failed``)."""
-        from slcapture.service.errors import ApiError
+        broker to retry), unless ``max_attempts`` are used up (then ``failed``). The job's
+        log lines carry its id and the id of the request that submitted it; ``on_finished``
+        (if set) hears ``(kind, state, seconds)``."""
+        from slcapture.service.observe import JOB_ID, REQUEST_ID
 
         row = self.claim(job_id)
         if row is None:
             return None
+        params = dict(row.params or {})
+        tokens = (JOB_ID.set(job_id), REQUEST_ID.set(params.pop("_request_id", None)))
+        started = time.perf_counter()
+        state = "retried"
+        try:
+            state = self._run(row, params, transient, timed_out)
+            return state
+        finally:
+            JOB_ID.reset(tokens[0])
+            REQUEST_ID.reset(tokens[1])
+            if self.on_finished is not None:
+                self.on_finished(row.kind, state, time.perf_counter() - started)
+
+    def _run(self, row: JobRow, params: dict, transient, timed_out) -> str:
+        from slcapture.service.errors import ApiError
+
+        job_id = row.id
         kind = self.kinds.get(row.kind)
         if kind is None:
             self.finish(job_id, state="failed", error=f"no job kind {row.kind!r} in this worker")
             return "failed"
-        ctx = JobContext(self, row.id, dict(row.params or {}))
+        ctx = JobContext(self, row.id, params)
         beat = self._heartbeat(job_id) if self.remote else None
         try:
             if row.cancel_requested:

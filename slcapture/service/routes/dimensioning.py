@@ -112,14 +112,20 @@ def dimension(body: DimensionBody, services: ServicesDep, devices: DevicesDep, w
     calibration = services.caches.calibration(cal_id)
     resolved = body.model_dump() | {"calibration_id": cal_id, "station_id": station_id,
                                     "device_id": device_id, "roi": roi}
-    return measure.dimension(
-        services,
-        frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
-        calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
-        idempotency_key=idempotency_key, body=resolved, device_id=device_id,
-        cache_key=None if recording_id is None else (recording_id, body.frame),
-        frame_ref=None if recording_id is None else {"recording_id": recording_id,
-                                                     "frame": body.frame})
+    try:
+        out = measure.dimension(
+            services,
+            frame_source=_frame_source(services, devices, recording_id, body.frame, device_id),
+            calibration=calibration, calibration_id=cal_id, station_id=station_id, roi=roi,
+            idempotency_key=idempotency_key, body=resolved, device_id=device_id,
+            cache_key=None if recording_id is None else (recording_id, body.frame),
+            frame_ref=None if recording_id is None else {"recording_id": recording_id,
+                                                         "frame": body.frame})
+    except ApiError as exc:
+        services.metrics.measurements.labels(exc.code).inc()
+        raise
+    services.metrics.measurements.labels("stored").inc()
+    return out
 
 
 @router.get("/v1/stations", response_model=Page[Station])
