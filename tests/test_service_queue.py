@@ -247,3 +247,26 @@ def test_stored_measurement_is_not_measured_again(tmp_path, box_data):  # noqa: 
         assert set_fields(tidy(again.result)) == set_fields(m.json())
         with services.db.session() as s:
             assert s.scalar(select(func.count()).select_from(MeasurementRow)) == 1
+
+
+def test_a_worker_on_another_database_does_not_swallow_the_message(tmp_path):
+    """A worker set up with the wrong --database finds no such job: a transient failure (the
+    message is retried for the right worker), never "nothing to do" (acknowledged, lost);
+    the in-process queue, which has no other worker, finds nothing to do."""
+    from slcapture.service.jobs import JobQueue
+
+    kinds = {"echo": JobKind(lambda ctx: {"ran": True})}
+    right = Database(f"sqlite:///{tmp_path / 'right.db'}")
+    wrong = Database(f"sqlite:///{tmp_path / 'wrong.db'}")
+    for db in (right, wrong):
+        db.create_all()
+    broker = StubBroker()
+    try:
+        job = DramatiqQueue(right, kinds, broker).submit("echo", {})
+        with pytest.raises(TransientError, match="no job .* in this worker's database"):
+            DramatiqQueue(wrong, kinds, broker).execute(job.id)
+        assert JobQueue(wrong, kinds).claim(job.id) is None
+        assert DramatiqQueue(right, kinds, broker).execute(job.id) == "done"
+    finally:
+        right.dispose()
+        wrong.dispose()

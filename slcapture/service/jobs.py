@@ -215,8 +215,13 @@ class TaskQueue:
     def claim(self, job_id: str) -> JobRow | None:
         """Take ``job_id`` to run it: ``queued → running`` (attempts + 1), atomically; or take
         over a ``running`` one whose row has not moved for ``stale_after_s``. ``None`` when it
-        is finished (or gone); ``TransientError`` when another worker seems to run it."""
+        is finished; ``TransientError`` when another worker seems to run it, or (a broker
+        queue) when this database has no such job."""
         row = self.get(job_id)
+        if row is None and self.remote:
+            # jobs are never deleted: the message is of another database (a worker set up
+            # with the wrong --database); retried, so that the right worker gets it
+            raise TransientError(f"no job {job_id} in this worker's database")
         if row is None or row.state in FINISHED_STATES:
             return None
         cond = [JobRow.id == job_id, JobRow.state == row.state]
