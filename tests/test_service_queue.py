@@ -263,7 +263,7 @@ def test_a_worker_on_another_database_does_not_swallow_the_message(tmp_path):
     broker = StubBroker()
     try:
         job = DramatiqQueue(right, kinds, broker).submit("echo", {})
-        with pytest.raises(TransientError, match="no job .* in this worker's database"):
+        with pytest.raises(TransientError, match=r"no job .* in this worker's database"):
             DramatiqQueue(wrong, kinds, broker).execute(job.id)
         assert JobQueue(wrong, kinds).claim(job.id) is None
         assert DramatiqQueue(right, kinds, broker).execute(job.id) == "done"
