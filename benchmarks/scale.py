@@ -158,6 +158,7 @@ class Load:
         self.rec_id, self.cal_id, self.tag = rec_id, cal_id, tag
         self.latencies: list[float] = []
         self.done_at: list[float] = []  # monotonic times of the answers
+        self.finished: dict[str, float] = {}  # key -> answered at
         self.inflight: dict[str, float] = {}  # key -> sent at
         self.errors: list[str] = []
         self.gaps: list[tuple[float, float]] = []  # (first failure, next answer) per station
@@ -200,6 +201,7 @@ class Load:
                         continue
                     self.latencies.append(t1 - t0)
                     self.done_at.append(t1)
+                    self.finished[key] = t1
                     self.sizes.append(answer.json()["size_m"][0])
                 if answer is not None and failed_at is not None:
                     first = (first + attempt) % len(clients)  # stay with the replica that answered
@@ -321,8 +323,10 @@ def run_topology(name, kind, workers, args, faults=False) -> tuple[dict, list[st
             out.update(facts)
             if faults:
                 tw = kills.get("worker")
+                # the requests in flight when the worker died: how long after it they ended
                 out["worker_recovery_s"] = max(
-                    (t - tw for t in load.done_at if t >= tw), default=0.0) if tw else None
+                    (load.finished[k] - tw for k in in_flight_at_kill if k in load.finished),
+                    default=0.0) if tw else None
                 out["in_flight_at_worker_kill"] = len(in_flight_at_kill)
                 ta = kills.get("api")
                 gaps = [b - a for a, b in load.gaps if ta is not None and b >= ta]
