@@ -19,7 +19,7 @@ def _settings_from_args(args: argparse.Namespace):
     given = {}
     for flag, key in (("host", "host"), ("port", "port"), ("data_dir", "data_dir"),
                       ("database", "database"), ("device", "devices"),
-                      ("allowed_host", "allowed_hosts")):
+                      ("allowed_host", "allowed_hosts"), ("broker", "broker")):
         value = getattr(args, flag, None)
         if value is not None:
             given[key] = value
@@ -28,6 +28,8 @@ def _settings_from_args(args: argparse.Namespace):
     workers = getattr(args, "compute_workers", None)
     if workers is not None:
         given["compute_workers"] = workers
+    elif args.command == "serve" and getattr(args, "broker", None) is not None:
+        given["compute_workers"] = 0  # measurements run on the broker's workers
     elif args.command == "serve" and "SLCAPTURE_COMPUTE_WORKERS" not in os.environ:
         given["compute_workers"] = os.cpu_count() or 1
     try:
@@ -36,6 +38,12 @@ def _settings_from_args(args: argparse.Namespace):
         first = exc.errors()[0]
         field = ".".join(str(p) for p in first["loc"])
         raise CliError(f"invalid setting {field}: {first['msg']}") from None
+
+
+def add_log_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--log-format", choices=("text", "json"), default="text",
+                   help="log lines as text (default) or one JSON object each, with the "
+                        "request id and job id (for a log collector)")
 
 
 def add_store_flags(p: argparse.ArgumentParser) -> None:
@@ -63,6 +71,11 @@ def register(subparsers) -> None:
     p.add_argument("--compute-workers", type=int, default=None, metavar="N",
                    help="processes that measure boxes (default: the CPU count; 0: in the "
                         "request threads)")
+    p.add_argument("--broker", default=None, metavar="URL",
+                   help="Redis URL of a Dramatiq broker (redis://HOST:6379/0): measurements "
+                        "and jobs run on 'slcapture worker' processes (default: in this "
+                        "process)")
+    add_log_flag(p)
     p.set_defaults(handler=run)
 
 
@@ -83,17 +96,23 @@ def _bind(host: str, port: int):
 
 
 def run(args: argparse.Namespace) -> int:
-    """Start-up order: the data dir's lock (one server per data dir), the key check, the
+    """Start-up order: the data dir's lock (one server per data dir; with ``--broker`` the
+    replicas share it and a leader lease in the database stands in), the key check, the
     port; only then the app's lifespan resumes jobs and opens the cameras."""
+    import contextlib
+
     import uvicorn
 
     from slcapture.service.app import StartupError, check_startup, create_app
     from slcapture.service.db import Database
     from slcapture.service.lock import DataDirLocked, acquire
+    from slcapture.service.observe import configure_logging
 
+    configure_logging(args.log_format, args.verbose)
     settings = _settings_from_args(args)
     try:
-        lock = acquire(settings.data_dir)
+        lock = (acquire(settings.data_dir) if settings.broker is None
+                else contextlib.nullcontext())
     except DataDirLocked as exc:
         raise CliError(str(exc)) from None
     with lock:
@@ -107,8 +126,11 @@ def run(args: argparse.Namespace) -> int:
             db.dispose()
         sock = _bind(settings.host, settings.port)
         try:
+            # JSON logs: uvicorn's loggers go to the root handler (and its JSON formatter)
             config = uvicorn.Config(create_app(settings), host=settings.host,
-                                    port=settings.port, log_level="info")
+                                    port=settings.port, log_level="info",
+                                    **({"log_config": None} if args.log_format == "json"
+                                       else {}))
             uvicorn.Server(config).run(sockets=[sock])
         finally:
             sock.close()

@@ -30,8 +30,10 @@ from slcapture.service.errors import install_error_handlers
 from slcapture.service.files import DataDir
 from slcapture.service.hosts import TrustedHosts
 from slcapture.service.jobs import JobQueue
+from slcapture.service.lease import Leader, Lease
 from slcapture.service.limits import BodyLimit
 from slcapture.service.lock import acquire as acquire_lock
+from slcapture.service.observe import Metrics, RequestId
 from slcapture.service.settings import Settings
 from slcapture.service.tidy import TidyJSONResponse
 
@@ -48,23 +50,54 @@ class StartupError(RuntimeError):
 class Services:
     """The resources of one running service (settings, database, files, devices, jobs, caches)."""
 
-    def __init__(self, settings: Settings, devices: DeviceManager | None = None) -> None:
+    def __init__(self, settings: Settings, devices: DeviceManager | None = None, *,
+                 broker=None, role: str = "api", metrics: Metrics | None = None) -> None:
+        """``role``: ``api`` (a server: the data dir's lock, devices) or ``worker`` (``slcapture
+        worker``: jobs only). ``broker`` (a Dramatiq broker) replaces ``settings.broker``."""
         from slcapture.service.workflows import job_kinds
 
+        if role not in ("api", "worker"):
+            raise ValueError(f"role must be 'api' or 'worker', got {role!r}")
         self.settings = settings
-        # before anything else: a second server on this data dir would resume our jobs
-        self._lock = acquire_lock(settings.data_dir)
+        self.role = role
+        # before anything else: a second server on this data dir would resume our jobs. On a
+        # broker the replicas share the database and the data store: a leader lease there
+        # (``self.leader``) decides which one recovers jobs, instead of this machine's flock
+        shared = settings.broker is not None or broker is not None
+        self._lock = acquire_lock(settings.data_dir) if role == "api" and not shared else None
         try:
             self.data = DataDir(settings.data_dir)
             self.db = Database(settings.database_url)
             self.db.create_all()
         except BaseException:
-            self._lock.release()
+            if self._lock is not None:
+                self._lock.release()
             raise
         self.caches = Caches(self)
         #: where measurements run (a process pool or here) and the bound on heavy work here
-        self.compute = Compute(settings.compute_workers, settings.compute_slots)
-        self.jobs = JobQueue(self.db, job_kinds(self))
+        self.compute = Compute(settings.compute_workers if role == "api" else 0,
+                               settings.compute_slots)
+        if broker is None and settings.broker is not None:
+            from slcapture.service.broker import make_broker
+
+            broker = make_broker(settings.broker, settings.broker_heartbeat_s)
+        if broker is not None:
+            from slcapture.service.broker import DramatiqQueue
+
+            self.jobs = DramatiqQueue(self.db, job_kinds(self), broker,
+                                      max_attempts=settings.job_max_attempts,
+                                      stale_after_s=2 * settings.broker_heartbeat_s)
+        else:
+            self.jobs = JobQueue(self.db, job_kinds(self), settings.job_max_attempts)
+        #: this process's metrics (``/metrics``; a worker's on ``--metrics-port``)
+        self.metrics = metrics if metrics is not None else Metrics()
+        self.jobs.on_finished = self.metrics.job_finished
+        if role == "api":
+            self.metrics.watch_queue(self)
+        self.leader: Leader | None = None
+        if self.jobs.remote and role == "api":
+            self.leader = Leader(Lease(self.db, "recovery", ttl_s=settings.lease_ttl_s),
+                                 self.jobs.recover)
         self._own_devices = devices is None
         self.devices = devices if devices is not None else DeviceManager([])
 
@@ -78,13 +111,24 @@ class Services:
 
             register_simulator_calibrations(self)
 
+    def recover(self) -> None:
+        """Start-up recovery of jobs: here (embedded, under the data dir's lock) or by the
+        leader of the replicas (each of its turns)."""
+        if self.leader is None:
+            self.jobs.recover()
+        else:
+            self.leader.start()
+
     def close(self) -> None:
+        if self.leader is not None:
+            self.leader.stop()
         self.jobs.stop()
         self.compute.close()
         if self._own_devices:
             self.devices.close()
         self.db.dispose()
-        self._lock.release()
+        if self._lock is not None:
+            self._lock.release()
 
 
 def check_startup(settings: Settings, db: Database) -> None:
@@ -102,17 +146,19 @@ def check_startup(settings: Settings, db: Database) -> None:
         )
 
 
-def create_app(settings: Settings | None = None, *, devices: DeviceManager | None = None
-               ) -> FastAPI:
-    """The service app. ``devices`` replaces the configured cameras (tests, embedding)."""
+def create_app(settings: Settings | None = None, *, devices: DeviceManager | None = None,
+               broker=None) -> FastAPI:
+    """The service app. ``devices`` replaces the configured cameras (tests, embedding);
+    ``broker`` (a Dramatiq broker, e.g. a ``StubBroker`` in tests) the one of
+    ``settings.broker``."""
     settings = settings or Settings()
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        services = Services(settings, devices)
+        services = Services(settings, devices, broker=broker, metrics=metrics)
         try:
             check_startup(settings, services.db)
-            services.jobs.recover()
+            services.recover()
             if settings.start_jobs:
                 services.jobs.start()
             services.compute.start()
@@ -139,6 +185,7 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
         docs_url=None,  # /docs and /redoc come from routes/web.py, with local assets
         redoc_url=None,
     )
+    metrics = Metrics()
     install_error_handlers(app)
     # uploads are zips up to max_upload_bytes; the multipart envelope adds a little
     app.add_middleware(BodyLimit, max_bytes=settings.max_upload_bytes + 1024 * 1024,
@@ -146,6 +193,8 @@ def create_app(settings: Settings | None = None, *, devices: DeviceManager | Non
     # outermost: a request for a name this server is not (DNS rebinding) goes no further
     app.add_middleware(TrustedHosts, listen_host=settings.host,
                        allowed=list(settings.allowed_hosts))
+    # outside even that: every answer carries its X-Request-ID and is timed
+    app.add_middleware(RequestId, metrics=metrics)
     from slcapture.service.routes import KEY_ROUTER, ROUTERS
 
     for router in ROUTERS:

@@ -16,6 +16,7 @@ import base64
 import hashlib
 import json
 import math
+import shutil
 import time
 from datetime import datetime
 from typing import TYPE_CHECKING
@@ -49,7 +50,7 @@ from core.trust import (
 )
 from drivers.base import Frame
 from drivers.export import write_mesh
-from drivers.storage import atomic_write_bytes, png_size
+from drivers.storage import png_size
 from slcapture import __version__
 from slcapture.service import workflows
 from slcapture.service.db import (
@@ -75,11 +76,14 @@ __all__ = [
     "SIGMA_SHARE",
     "decode_mask",
     "dimension",
+    "dimension_job",
     "fingerprint",
     "get_measurement",
     "list_attempts",
     "list_measurements",
+    "measure_and_store",
     "refinement",
+    "run_job",
     "station_key",
     "tare",
 ]
@@ -130,7 +134,7 @@ def _write_overlay(services: Services, overlay_id: str, frame: Frame, initial, r
                    mask=None) -> str:
     """The IR image with the initial (blue) and refined (green) outlines, as the CLI draws it."""
     canvas = draw_overlay(frame.ir, frame.camera, [(initial, BLUE), (refined, GREEN)], mask)
-    atomic_write_bytes(services.data.overlay(overlay_id), encode_png8(canvas))
+    services.data.put_overlay(overlay_id, encode_png8(canvas))
     return f"/v1/overlays/{overlay_id}.png"
 
 
@@ -208,7 +212,7 @@ def _log_attempt(services: Services, station_id, got: dict, provenance: dict) ->
         if key in got:
             details[key] = got[key]
     if got.get("overlay_png") is not None:
-        atomic_write_bytes(services.data.overlay(a_id), got["overlay_png"])
+        services.data.put_overlay(a_id, got["overlay_png"])
         details["overlay_url"] = f"/v1/overlays/{a_id}.png"
     with services.db.session() as s:
         s.add(AttemptRow(id=a_id, station_id=station_id, code=refused["code"],
@@ -247,7 +251,7 @@ def _provenance(services: Services, frame: Frame, body: dict, station_id, device
 def dimension(services: Services, *, frame_source, calibration: Calibration,
               calibration_id: str, station_id, roi, idempotency_key: str | None, body: dict,
               cache_key=None, device_id: str | None = None, key_id: str | None = None,
-              calibration_forced: str | None = None) -> dict:
+              calibration_forced: str | None = None, frame_ref: dict | None = None) -> dict:
     """Measure the box on the floor in a frame; ``frame_source()`` gives the frame, or a list
     of frames of one scene (lazily, so that a retried request with a known Idempotency-Key
     captures nothing): the box is detected in the first and refined against all.
@@ -255,7 +259,12 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     ``cache_key`` (hashable) names an immutable frame (a recorded one): its box
     detection is then cached, and only the refinement runs per request. A measurement
     that fails a check (``core.trust``) is refused: 422 with the check's code, the attempt
-    logged (``GET /v1/attempts``), nothing stored as a measurement."""
+    logged (``GET /v1/attempts``), nothing stored as a measurement.
+
+    On a broker queue (``services.jobs.remote``) the measurement is a ``dimension`` job run
+    by a worker (which stores it); this request waits for it. ``frame_ref``
+    (``{"recording_id", "frame"}``: the first of the frames) lets the worker load recorded
+    frames itself; any other frames are staged in the data store for it."""
     fp = fingerprint(body)
     if idempotency_key is not None:
         idempotency_key = station_key(station_id, idempotency_key)
@@ -272,6 +281,83 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
             raise ApiError(422, "no_ir",
                            "the frame has no IR image; refinement needs IR (emitter on)")
     _depth_m(frame)  # 422 without depth
+    params = {"calibration_id": calibration_id, "station_id": station_id,
+              "roi": None if roi is None else list(_roi(roi, frame)),
+              "idempotency_key": idempotency_key, "fingerprint": fp, "device_id": device_id,
+              "refine_projector_f": bool(body.get("refine_projector_f")),
+              "key_id": key_id, "calibration_forced": calibration_forced,
+              "source": {"recording_id": body.get("recording_id"), "frame": body.get("frame"),
+                         "roi": body.get("roi")}}
+    if not services.jobs.remote:
+        return measure_and_store(services, frames, calibration, params, cache_key, started)
+    staged = []
+    if frame_ref is None:
+        staged = [services.data.stage_frame(f) for f in frames]
+        frame_ref = {"staged": staged}
+    else:
+        frame_ref = {**frame_ref, "n": len(frames)}
+    try:
+        return run_job(services, "dimension", {**params, "frame": frame_ref})
+    finally:
+        for name in staged:
+            services.data.drop_staged(name)
+
+
+def run_job(services: Services, kind: str, params: dict) -> dict:
+    """Submit a job and wait for it (the request of a broker-queue API replica): its result,
+    or the ``ApiError`` it was refused with; 503 ``compute_unavailable`` when it failed
+    otherwise, 504 ``job_timeout`` when it did not end within ``job_wait_s``."""
+    job = services.jobs.submit(kind, params)
+    timeout_s = services.settings.job_wait_s
+    try:
+        row = services.jobs.wait(job.id, timeout_s)
+    except TimeoutError:
+        services.jobs.cancel(job.id)
+        raise ApiError(504, "job_timeout",
+                       f"the {kind} job {job.id} did not finish within {timeout_s:g} s (are "
+                       "workers running? see GET /readyz); it was cancelled") from None
+    if row.state == "done":
+        return row.result
+    if row.result and "api_error" in row.result:
+        raise ApiError(*row.result["api_error"])
+    raise ApiError(503, "compute_unavailable",
+                   f"the {kind} job {job.id} {row.state}: {row.error}; try again")
+
+
+def dimension_job(services: Services, ctx) -> dict:
+    """The ``dimension`` job (a broker worker): measure and store once. The measurement is
+    keyed by the request's Idempotency-Key or else by the job, so a job delivered again after
+    it stored its measurement answers with the stored one and measures nothing."""
+    p = ctx.params
+    key = p["idempotency_key"] or f"job:{ctx.job_id}"
+    previous = _stored(services, key, p["fingerprint"])
+    if previous is not None:
+        return previous
+    ref = p["frame"]
+    if "staged" in ref:
+        staged = ref["staged"] if isinstance(ref["staged"], list) else [ref["staged"]]
+        frames, cache_key = [services.data.load_staged(name) for name in staged], None
+    else:
+        frames = [services.caches.frame(ref["recording_id"], ref["frame"] + k)
+                  for k in range(int(ref.get("n", 1)))]
+        cache_key = (ref["recording_id"], ref["frame"])
+    ctx.progress(0.1, "measuring")
+    calibration = services.caches.calibration(p["calibration_id"])
+    return measure_and_store(services, frames, calibration, {**p, "idempotency_key": key},
+                             cache_key, time.perf_counter())
+
+
+def measure_and_store(services: Services, frames: list[Frame], calibration: Calibration,
+                      params: dict, cache_key, started: float) -> dict:
+    """Detect, refine, check and store one measurement of ``frames`` (one scene: detected in
+    the first, refined against all; ``params`` as ``dimension`` makes them). A refused one
+    is logged as an attempt and raised (422); a measurement whose key is stored already (a
+    racing retry) answers with the stored one."""
+    calibration_id, station_id = params["calibration_id"], params["station_id"]
+    idempotency_key, fp = params["idempotency_key"], params["fingerprint"]
+    device_id, key_id = params["device_id"], params.get("key_id")
+    calibration_forced = params.get("calibration_forced")
+    frame = frames[0]
     station = _station(services, station_id)
     size_range = None
     if station is not None and (station.min_size_m is not None
@@ -279,16 +365,16 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
         size_range = (station.min_size_m, station.max_size_m)
     tare_floor = None if station is None else station.floor
     cal_ref = (calibration_id, str(services.data.calibration(calibration_id) / "calibration.json"))
-    got = services.compute.measure_box(frame, calibration, cal_ref, _roi(roi, frame), cache_key,
-                                       refine_projector_f=bool(body.get("refine_projector_f")),
+    got = services.compute.measure_box(frame, calibration, cal_ref, params["roi"], cache_key,
+                                       refine_projector_f=params["refine_projector_f"],
                                        size_range_m=size_range, tare_floor=tare_floor,
                                        more=tuple(frames[1:]))
     if "refused" not in got and "refined" in got:
         too_uncertain = _check_sigma(station, got.get("sigma_m"))
         if too_uncertain is not None:
             got["refused"] = {"code": "uncertainty_too_high", "message": too_uncertain}
-    provenance = _provenance(services, frame, body, station_id, device_id, calibration_id,
-                             calibration_forced, key_id, got)
+    provenance = _provenance(services, frame, params.get("source") or {}, station_id,
+                             device_id, calibration_id, calibration_forced, key_id, got)
     if "refused" in got:
         a_id = _log_attempt(services, station_id, got, provenance)
         r = got["refused"]
@@ -329,14 +415,14 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
     if "floor_check" in got:
         out["floor_check"] = got["floor_check"]
     out = _finite(jsonable(out))
-    atomic_write_bytes(services.data.overlay(m_id), got["overlay_png"])
+    services.data.put_overlay(m_id, got["overlay_png"])
     row = MeasurementRow(id=m_id, station_id=station_id, idempotency_key=idempotency_key,
                          fingerprint=fp, result=out, created_at=utcnow())
     try:
         with services.db.session() as s:
             s.add(row)
     except IntegrityError:  # a concurrent retry with the same key stored first: answer with it
-        services.data.overlay(m_id).unlink(missing_ok=True)
+        services.data.delete_overlay(m_id)
         previous = _stored(services, idempotency_key, fp) if idempotency_key else None
         if previous is None:
             raise
@@ -445,7 +531,12 @@ def _write_mesh(services: Services, mesh_id: str, frame: Frame, calibration: Cal
     except ValueError as exc:
         raise ApiError(422, "mesh_failed", f"the refined {primitive.kind} cannot be meshed: "
                                            f"{exc}") from None
-    write_mesh(services.data.mesh(mesh_id), mesh)
+    tmp = services.data.scratch()
+    try:
+        write_mesh(tmp / "mesh.ply", mesh)
+        services.data.publish("meshes", services.data.mesh(mesh_id).name, tmp / "mesh.ply")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return f"/v1/meshes/{mesh_id}.ply"
 
 

@@ -36,7 +36,7 @@ from slcapture.service.db import (
     utcnow,
 )
 from slcapture.service.errors import ApiError
-from slcapture.service.files import find_member_dir, move_into_place, safe_extract_zip, spool_upload
+from slcapture.service.files import check_id, find_member_dir, safe_extract_zip, spool_upload
 from slcapture.service.jobs import JobKind
 from slcapture.service.listing import page
 
@@ -77,7 +77,16 @@ def job_kinds(services: Services) -> dict[str, JobKind]:
 
         return sessions.solve_job(services, ctx)
 
-    return {"calibration_solve": JobKind(solve, resumable=True)}
+    def dimension(ctx):
+        from slcapture.service import measure
+
+        return measure.dimension_job(services, ctx)
+
+    limit_s = services.settings.job_time_limit_s
+    # a measurement is stored once under its key, so running it again is safe
+    return {"calibration_solve": JobKind(solve, resumable=True, time_limit_s=limit_s),
+            "dimension": JobKind(dimension, resumable=True,
+                                 time_limit_s=min(limit_s, services.settings.job_wait_s))}
 
 
 # -- uploads ------------------------------------------------------------------------------
@@ -130,7 +139,7 @@ def store_uploaded_recording(services: Services, stream: BinaryIO) -> dict:
                 rec.load_ir(i)
                 rec.load_depth(i)
         rec_id = new_id("rec")
-        move_into_place(content, services.data.recording(rec_id))
+        services.data.publish("recordings", check_id(rec_id, "recording"), content)
         with services.db.session() as db:
             db.add(RecordingRow(id=rec_id, frames=len(rec), source="upload"))
         return {"id": rec_id, "frames": len(rec)}
@@ -145,7 +154,7 @@ def store_uploaded_calibration(services: Services, stream: BinaryIO) -> dict:
         with _names_inside(tmp / "unpacked"):
             cal = load_calibration(content / "calibration.json")
         cal_id = new_id("cal")
-        move_into_place(content, services.data.calibration(cal_id))
+        services.data.publish("calibrations", check_id(cal_id, "calibration"), content)
         with services.db.session() as db:
             db.add(CalibrationRow(id=cal_id, source="upload"))
         return {"id": cal_id, "quality": jsonable(cal.quality)}
@@ -162,7 +171,7 @@ def store_calibration(services: Services, cal, source: str,
     tmp = services.data.tmpdir()
     try:
         save_calibration(cal, tmp / "cal")
-        move_into_place(tmp / "cal", services.data.calibration(cal_id))
+        services.data.publish("calibrations", check_id(cal_id, "calibration"), tmp / "cal")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     with services.db.session() as db:
@@ -334,7 +343,7 @@ def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -
                                            timeout_s=services.settings.frame_timeout_s)
                 writer.add(frame)
                 last_ns = frame.host_monotonic_ns
-        move_into_place(tmp / "rec", services.data.recording(rec_id))
+        services.data.publish("recordings", check_id(rec_id, "recording"), tmp / "rec")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     with services.db.session() as db:
@@ -355,7 +364,7 @@ def keep_measurement_frame(services: Services, frame, device_id: str | None) -> 
     try:
         with RecordingWriter(tmp / "rec", device=device | {"device_id": device_id}) as writer:
             writer.add(frame)
-        move_into_place(tmp / "rec", services.data.recording(rec_id))
+        services.data.publish("recordings", check_id(rec_id, "recording"), tmp / "rec")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     with services.db.session() as db:
@@ -371,7 +380,7 @@ def prune_measurement_frames(services: Services, days: float) -> int:
     old = services.db.scalars(select(RecordingRow).where(
         RecordingRow.source == "measurement", RecordingRow.created_at < cutoff))
     for row in old:
-        shutil.rmtree(services.data.recording(row.id), ignore_errors=True)
+        services.data.delete("recordings", check_id(row.id, "recording"))
         with services.db.session() as db:
             gone = db.get(RecordingRow, row.id)
             if gone is not None:
