@@ -68,8 +68,10 @@ def test_legacy_sqlite_database_upgrades_without_loss(tmp_path, fixtures_dir):
         assert _revision(db) == _head()
         assert _diff(db) == []
     after = _rows(data / "slcapture.db")
-    for table, rows in before.items():  # every row of every table, unchanged
-        assert after[table] == rows, table
+    for table, rows in before.items():  # every row of every table, unchanged (later
+        # revisions append nullable columns: the legacy columns come first, as they were)
+        assert [row[:len(old)] for row, old in zip(after[table], rows, strict=True)] == rows, \
+            table
 
 
 def test_legacy_database_missing_a_nullable_column_is_completed(tmp_path, fixtures_dir):

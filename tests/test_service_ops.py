@@ -60,7 +60,7 @@ def test_metrics_count_requests_jobs_and_measurement_outcomes(tmp_path, box_data
     assert _value(m, req, method="POST", route="/v1/dimensioning", status="200") == 1
     assert _value(m, req, method="POST", route="/v1/dimensioning", status="422") == 1
     assert _value(m, "slcapture_measurements_total", outcome="stored") == 1
-    assert _value(m, "slcapture_measurements_total", outcome="no_box_found") == 1
+    assert _value(m, "slcapture_measurements_total", outcome="no_box") == 1
     assert _value(m, "slcapture_job_duration_seconds_count", kind="echo", state="done") == 1
     assert _value(m, "slcapture_jobs", state="queued") == 0
 

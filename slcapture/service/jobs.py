@@ -292,7 +292,7 @@ class TaskQueue:
         except JobFailed as exc:
             self.finish(job_id, state="failed", error=str(exc))
             return "failed"
-        except ApiError as exc:  # a refusal (422 no_box_found …): the waiting request answers it
+        except ApiError as exc:  # a refusal (422 no_box …): the waiting request answers it
             self.finish(job_id, state="failed", error=exc.message,
                         result={"api_error": [exc.status, exc.code, exc.message,
                                                   exc.details]})
