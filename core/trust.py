@@ -44,6 +44,7 @@ __all__ = [
     "measurement_checks",
     "refinement_checks",
     "refusal_from_detection",
+    "result_checks",
 ]
 
 #: every refusal code with what it means (README's table of codes and the service's
@@ -302,6 +303,18 @@ def box_checks(ir: np.ndarray, detection, result, cost_ref: float,
         floor_distance_m=None if floor is None else float(floor.distance_m),
         size_m=[float(x) for x in box.size_m], size_range_m=size_range_m,
         floor_moved=floor_moved, method=result.method)
+
+
+def result_checks(ir: np.ndarray, detection, mask: np.ndarray | None, result,
+                  cost_ref: float) -> list[Check]:
+    """The checks of a refinement as ``slcapture refine`` and ``POST /v1/refinements`` run
+    them: ``box_checks`` for a cuboid detected on its floor (``detection`` with a
+    ``floor_plane``), else ``refinement_checks`` on ``mask``, or the detection's pixels
+    when there is no mask (``detection`` None: an initial estimate was given)."""
+    if detection is not None and result.kind == "cuboid" and "floor_plane" in detection.extra:
+        return box_checks(ir, detection, result, cost_ref)
+    pixels = mask if mask is not None else None if detection is None else detection.mask
+    return refinement_checks(ir, pixels, result, cost_ref)
 
 
 # -- a calibration belongs to a camera ---------------------------------------------------------

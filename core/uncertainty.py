@@ -60,6 +60,7 @@ __all__ = [
     "combine",
     "gauss_newton_covariance",
     "match_axes",
+    "mean_image",
     "model_floor",
     "named_sigma",
     "plane_tilt_axes",
@@ -305,6 +306,22 @@ def _moved(reference, delta: np.ndarray):
                       rotvec_to_matrix(delta[3:6]) @ reference.rotation,
                       reference.size_m + delta[0:3])
     return type(reference).from_params(reference.to_params() + delta)
+
+
+def mean_image(images) -> np.ndarray:
+    """The mean (float32) of several IR images of one static scene, accumulated in float64:
+    refining it is the joint refinement against all of them (the least-squares cost over N
+    frames is N times that of their mean, to the normalisation's first order). One image is
+    returned as it is. Raises ``ValueError`` when the images differ in shape."""
+    images = list(images)
+    if len(images) == 1:
+        return images[0]
+    acc = np.zeros(np.shape(images[0]), dtype=np.float64)
+    for k, img in enumerate(images):
+        if np.shape(img) != acc.shape:
+            raise ValueError(f"image {k} is {np.shape(img)}, the first {acc.shape}")
+        acc += img
+    return (acc / len(images)).astype(np.float32)
 
 
 def combine(primitives: list, covariances: list[np.ndarray]) -> tuple[object, np.ndarray]:

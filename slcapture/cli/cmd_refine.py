@@ -61,13 +61,13 @@ from core.overlay import BLUE, GREEN, draw_overlay
 from core.primitives import PRIMITIVE_KINDS, Plane, primitive_from_json
 from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, prepare, refine
 from core.trust import (
-    box_checks,
     calibration_problem,
     cost_reference,
     first_refusal,
-    refinement_checks,
     refusal_from_detection,
+    result_checks,
 )
+from core.uncertainty import mean_image
 from drivers.storage import atomic_write_bytes, load_calibration, load_recording, read_json
 from slcapture.cli import CliError
 from slcapture.cli._args import finite_cost, progress_enabled
@@ -219,16 +219,14 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
         raise CliError(f"--frames {args.frames}: frames {args.frame}…{args.frame + args.frames - 1}"
                        f" are not all in {args.recording} ({n} frames); give 1 to "
                        f"{n - args.frame}")
-    ir = frame.ir
-    if args.frames > 1:
-        acc = frame.ir.astype(np.float64)
-        for k in range(args.frame + 1, args.frame + args.frames):
-            other = rec.load_frame(k).ir
-            if other is None or other.shape != acc.shape:
-                raise CliError(f"frame {k} of {args.recording} has no IR image of frame "
-                               f"{args.frame}'s size")
-            acc += other
-        ir = (acc / args.frames).astype(np.float32)
+    irs = [frame.ir]
+    for k in range(args.frame + 1, args.frame + args.frames):
+        other = rec.load_frame(k).ir
+        if other is None or other.shape != frame.ir.shape:
+            raise CliError(f"frame {k} of {args.recording} has no IR image of frame "
+                           f"{args.frame}'s size")
+        irs.append(other)
+    ir = mean_image(irs)  # the frames' mean: one joint refinement
     cal = load_calibration(args.calibration)
     cam = cal.camera
     if frame.ir.shape != cam.shape:
@@ -295,11 +293,7 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
     log.info("refined in %d iterations, %.3f s (%s); cost %.5f -> %.5f", result.iterations,
              result.elapsed_s, result.stop_reason, result.cost_initial, result.cost_final)
     cost_ref = cost_reference(cal.quality)[0]
-    if det is not None and result.kind == "cuboid" and "floor_plane" in det.extra:
-        checks = box_checks(frame.ir, det, result, cost_ref)
-    else:
-        pixels = mask if mask is not None else None if det is None else det.mask
-        checks = refinement_checks(frame.ir, pixels, result, cost_ref)
+    checks = result_checks(frame.ir, det, mask, result, cost_ref)
     out = _finite_json(result.to_json() | {"checks": [c.to_json() for c in checks]}
                        | ({} if forced is None else {"calibration_forced": forced}))
     if overlay is not None:

@@ -28,7 +28,7 @@ from core.primitives import Plane
 from core.refine import RefineError, refine
 from core.sensor import Calibration
 from core.trust import box_checks, cost_reference, first_refusal, refusal_from_detection
-from core.uncertainty import match_axes
+from core.uncertainty import match_axes, mean_image
 from drivers.base import Frame
 from drivers.storage import load_calibration
 from slcapture.service.errors import ApiError
@@ -73,17 +73,11 @@ def _refused(refusal, **extra) -> dict:
 
 
 def mean_ir(frames: list[Frame]):
-    """The mean IR image (float32) of several frames of one static scene: refining it is the
-    joint refinement against all of them (the least-squares cost over N frames is N times
-    that of their mean, to the normalisation's first order)."""
-    if len(frames) == 1:
-        return frames[0].ir
-    acc = np.zeros(frames[0].ir.shape, dtype=np.float64)
-    for f in frames:
-        if f.ir is None or f.ir.shape != acc.shape:
-            raise ValueError("every frame of a measurement needs an IR image of one size")
-        acc += f.ir
-    return (acc / len(frames)).astype(np.float32)
+    """The mean IR image of several frames of one static scene (``core.uncertainty.mean_image``:
+    refining it is the joint refinement against all of them)."""
+    if any(f.ir is None or f.ir.shape != frames[0].ir.shape for f in frames):
+        raise ValueError("every frame of a measurement needs an IR image of one size")
+    return mean_image([f.ir for f in frames])
 
 
 def measure_box(frame: Frame, calibration, roi, cache_key=None,

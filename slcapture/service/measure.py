@@ -42,11 +42,10 @@ from core.refine import RefineError, refine
 from core.trust import (
     FLOOR_MOVED_DEG,
     FLOOR_MOVED_M,
-    box_checks,
     cost_reference,
     first_refusal,
-    refinement_checks,
     refusal_from_detection,
+    result_checks,
 )
 from drivers.base import Frame
 from drivers.export import write_mesh
@@ -578,11 +577,7 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
         raise ApiError(422, "refinement_failed", str(exc)) from None
     # the checks of `slcapture refine` (core.trust): a refused refinement is a 422
     cost_ref = cost_reference(calibration.quality)[0]
-    if det is not None and result.kind == "cuboid" and "floor_plane" in det.extra:
-        checks = box_checks(frame.ir, det, result, cost_ref)
-    else:
-        pixels = mask if mask is not None else None if det is None else det.mask
-        checks = refinement_checks(frame.ir, pixels, result, cost_ref)
+    checks = result_checks(frame.ir, det, mask, result, cost_ref)
     refusal = first_refusal(checks)
     if refusal is not None:
         raise ApiError(422, refusal.code, f"the {kind} is not refined: {refusal.message}",
