@@ -38,14 +38,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.measure import checkerboard_intrinsics, wall_shots
 from core.calib_refine import CalibrationShot
 from core.calibrate import CalibrationOptions, calibrate, shot_mask
 from core.cost import erode_mask
-from core.intrinsics import Checkerboard, calibrate_intrinsics, find_checkerboard
 from core.metrics import plane_errors
 from core.primitives import Plane
 from core.refine import refine
-from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 
 UNIT = {"seed": 7}
@@ -72,13 +71,7 @@ WALL = {
 
 
 def _walls(n: int, near: float, far: float, rng_seed: int) -> list[dict]:
-    rng = np.random.default_rng(rng_seed)
-    shots = []
-    for d in np.linspace(near, far, n):
-        tilt = np.deg2rad(rng.uniform(-15, 15, 2))
-        normal = rotvec_to_matrix([tilt[0], tilt[1], 0.0]) @ np.array([0.0, 0.0, 1.0])
-        shots.append({"object": "wall", "normal": normal.tolist(), "distance_m": float(d)})
-    return shots
+    return wall_shots(n, near, far, rng_seed)
 
 
 def _depth_m(frame) -> np.ndarray:
@@ -162,49 +155,12 @@ def evaluate(cases: list[dict], cal) -> list[tuple[float, float]]:
 
 
 def intrinsics(n: int, seed: int) -> dict:
-    """Camera intrinsics from ``n`` emitter-off shots of the simulator's 9×7-square board."""
-    rng = np.random.default_rng(5)
-    shots = []
-    for _ in range(n):
-        c = [rng.uniform(-0.12, 0.12), rng.uniform(-0.08, 0.08), rng.uniform(0.55, 0.95)]
-        shots.append(
-            {
-                "object": "board",
-                "center_m": c,
-                "rotvec_deg": (rng.uniform(-30, 30, 3) * [1, 1, 0.3]).tolist(),
-            }
-        )
-    board_obj = {
-        "name": "board",
-        "type": "board",
-        "center_m": [0, 0, 0.7],
-        "size_m": [0.5, 0.4],
-        "material": {
-            "albedo": 0.9,
-            "texture": {
-                "type": "checker",
-                "square_m": 0.04,
-                "squares": [9, 7],
-                "dark_albedo": 0.05,
-            },
-        },
-    }
-    back = {
-        "name": "wall",
-        "type": "plane",
-        "normal": [0, 0, 1],
-        "distance_m": 2.5,
-        "material": {"albedo": 0.5},
-    }
-    sim = Simulator(parse_scene(_scene("boards", [back, board_obj], shots)), seed=seed)
-    board = Checkerboard(8, 6, 0.04)
-    corners = [find_checkerboard(sim.render(2 * k).ir, board) for k in range(n)]
-    found = [c for c in corners if c is not None]
-    truth = sim.camera
-    res = calibrate_intrinsics(found, board, (truth.width, truth.height), model="brown")
+    """Camera intrinsics from ``n`` emitter-off shots of the simulator's 9×7-square board
+    (``benchmarks.measure.checkerboard_intrinsics``)."""
+    res, found, truth = checkerboard_intrinsics(UNIT, None, "astra", seed, n)
     cam = res.camera
     return {
-        "views": len(found),
+        "views": found,
         "of": n,
         "fx_rel": cam.fx / truth.fx - 1,
         "fy_rel": cam.fy / truth.fy - 1,

@@ -41,9 +41,10 @@ from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 from drivers.storage import load_calibration, save_calibration
 
-__all__ = ["REALISTIC", "BoxResult", "box_on_floor", "box_scene", "cache_dir", "calibration_key",
+__all__ = ["INTRINSICS", "REALISTIC", "BoxResult", "board_shots", "box_on_floor", "box_scene",
+           "cache_dir", "calibration_key", "checkerboard_camera", "checkerboard_intrinsics",
            "depth_m", "floor_frame", "measure_box", "refine_primitive", "summary",
-           "unit_calibration"]
+           "unit_calibration", "wall_shots"]
 
 # the realistic profile: the effects of fixtures/scenes/realistic_box_on_floor.json
 # (magnitudes justified in README, "Realism effects (opt-in)"); the box's cardboard
@@ -120,11 +121,12 @@ def board_shots(n: int = N_BOARDS, seed: int = 5) -> list[dict]:
             for _ in range(n)]
 
 
-def checkerboard_camera(cal_unit: dict, optics: dict | None, sensor: str, seed: int,
-                        n_boards: int = N_BOARDS):
-    """The camera ``slcapture calibrate-camera`` finds for the unit (Brown model) from
+def checkerboard_intrinsics(cal_unit: dict, optics: dict | None, sensor: str, seed: int,
+                            n_boards: int = N_BOARDS):
+    """What ``slcapture calibrate-camera`` finds for the unit (Brown model) from
     :func:`board_shots`' emitter-off frames of the unit (its realism effects, without the
-    temperature ones): what a user has who does not trust the device's intrinsics."""
+    temperature ones): ``(IntrinsicsResult, views the board was found in, the camera the
+    device reports)``."""
     board = {"name": "board", "type": "board", "center_m": [0, 0, 0.7], "size_m": [0.5, 0.4],
              "material": {"albedo": 0.9, "texture": {"type": "checker", "square_m": 0.04,
                                                       "squares": [9, 7], "dark_albedo": 0.05}}}
@@ -138,7 +140,15 @@ def checkerboard_camera(cal_unit: dict, optics: dict | None, sensor: str, seed: 
     corners = [find_checkerboard(sim.render(2 * k).ir, BOARD) for k in range(n_boards)]
     found = [c for c in corners if c is not None]
     cam = sim.camera
-    return calibrate_intrinsics(found, BOARD, (cam.width, cam.height), model="brown").camera
+    result = calibrate_intrinsics(found, BOARD, (cam.width, cam.height), model="brown")
+    return result, len(found), cam
+
+
+def checkerboard_camera(cal_unit: dict, optics: dict | None, sensor: str, seed: int,
+                        n_boards: int = N_BOARDS):
+    """The camera of :func:`checkerboard_intrinsics`: what a user has who does not trust the
+    device's intrinsics."""
+    return checkerboard_intrinsics(cal_unit, optics, sensor, seed, n_boards)[0].camera
 
 
 def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astra",
