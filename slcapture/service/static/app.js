@@ -352,8 +352,14 @@ function warnings(m) {
   return w;
 }
 
-async function showFull(url) {
-  $("viewer-img").src = url;
+// The full-size view fetches the overlay again rather than reusing the thumbnail's blob URL:
+// a thumbnail that has not loaded (or failed to) would otherwise open an empty viewer.
+async function showFull(path) {
+  const img = $("viewer-img");
+  if (img.dataset.url) URL.revokeObjectURL(img.dataset.url);
+  const url = await blobUrl(path);
+  img.src = url;
+  img.dataset.url = url;
   $("viewer").showModal();
 }
 
@@ -380,7 +386,7 @@ async function loadMeasurements() {
     img.alt = "overlay of " + m.id;
     img.title = "click: full size";
     blobUrl(m.overlay_url).then((u) => { img.src = u; }).catch(() => {});
-    img.onclick = () => showFull(img.src);
+    img.onclick = guard(() => showFull(m.overlay_url));
     ov.appendChild(img);
     tr.append(when, size, src, warn, ov);
     tbody.appendChild(tr);
