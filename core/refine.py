@@ -67,6 +67,7 @@ from core.render import (
     depth_jacobian,
     primitive_step,
     shadowed_by,
+    subpixel_rays,
     trace_rays,
 )
 from core.sensor import Calibration
@@ -479,6 +480,8 @@ class _Level:
         self._kept: tuple | None = None  # (primitive, trace, valid, image) of evaluate(keep=True)
         self._fixed: np.ndarray | None = None  # the cost mask's bound (fix_support)
         self.background = None
+        self._background_plane = background
+        self._region_img = region_c
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
@@ -487,7 +490,8 @@ class _Level:
         self.scene = scene
         self.support = None
         self._frozen_gains = None  # per-region gain fields held during a Jacobian
-        self._scene_raw = None     # (primitive, labels, ungained view) of the last scene render
+        self._scene_raw = None     # (primitive, labels, ungained view, gain fields) of the
+        # last scene render
         if scene:
             if background is None or self.image_sigma <= 0:
                 raise ValueError("a scene level needs a background plane and an image blur")
@@ -547,11 +551,13 @@ class _Level:
             return tr, labels, vimg
         return tr, self._image(valid, bool), vimg
 
-    def _lit_background(self, primitive: Primitive, seen: np.ndarray) -> np.ndarray:
+    def _lit_background(self, primitive: Primitive, seen: np.ndarray,
+                        background: tuple | None = None) -> np.ndarray:
         """``seen`` (bool per ray: background points in view, overwritten) less the points in
         the primitive's projector shadow. Only points whose pattern pixel lies inside the
-        primitive's pattern box can be shaded, so only those are tested."""
-        _, _, b_points, b_u, b_v, _ = self.background
+        primitive's pattern box can be shaded, so only those are tested. ``background``: the
+        background's per-ray trace (default the level's own rays, ``self.background``)."""
+        _, _, b_points, b_u, b_v, _ = self.background if background is None else background
         idx = np.flatnonzero(seen)
         box = _pattern_box(self.calibration, primitive)
         if box is not None:
@@ -565,13 +571,36 @@ class _Level:
     def _render_scene(self, primitive: Primitive, tr) -> tuple:
         """``(trace, labels, virtual image)`` of the scene: the primitive and the background
         with the primitive's projector shadow, each lit region scaled by its local brightness
-        in the observed image (``_label_gains``), shadow at the observed local brightness of
-        the shadow (no dots), then blurred in image space like the camera (the level's blur
-        and the PSF) — so that a pixel at an edge mixes both sides as the optics do.
+        in the observed image (``_label_gain_fields``), shadow at the observed local brightness
+        of the shadow (no dots); the pixels that a region border crosses are rendered with
+        ``SCENE_SUPERSAMPLE``² rays each (``_antialias``); then the view is blurred in image
+        space like the camera (the level's blur and the PSF) — so that a pixel at an edge
+        mixes both sides as the optics do.
 
         Labels: 0 nothing, 1 the lit background, 2 + face (a sphere: 2) the lit primitive,
         ``SHADOW_LABEL`` every surface the projector does not light."""
-        b_value, b_valid, b_hit = self.background[0], self.background[1], self.background[5]
+        labels, value = self._scene_values(primitive, tr, self.background)
+        labels = self._image(labels, np.int8)
+        raw = self._image(value, np.float32)
+        if self._frozen_gains is not None:
+            fields = self._frozen_gains
+        else:
+            fields = _label_gain_fields(self._observed_sharp, raw, labels, self.gain_window,
+                                        self._boxes(labels))
+            self._scene_raw = (primitive, labels, raw, fields)
+        gains = _apply_gain_fields(labels, fields)
+        view = raw * gains
+        if SCENE_SUPERSAMPLE > 1 and isinstance(primitive, Cuboid):
+            self._antialias(primitive, labels, gains, fields, view)
+        vimg = cv2.GaussianBlur(view, (0, 0), self.virtual_sigma)
+        return tr, labels, vimg
+
+    def _scene_values(self, primitive: Primitive, tr, background: tuple
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """Per ray of ``tr`` (the primitive's trace) and ``background`` (the background
+        plane's ``(value, valid, points, u, v, hit)`` along the same rays): the scene's label
+        (``_render_scene``) and pattern value (1 on unlit surfaces)."""
+        b_value, b_valid, b_hit = background[0], background[1], background[5]
         labels = np.zeros(len(tr.valid), dtype=np.int8)
         labels[tr.valid] = 2
         if tr.face is not None:
@@ -579,22 +608,62 @@ class _Level:
         value = np.where(tr.valid, tr.value, 0.0).astype(np.float32)
         dark = tr.hit & ~tr.valid          # the primitive's own unlit parts
         behind = b_hit & ~tr.hit           # the background where the primitive is not
-        lit = self._lit_background(primitive, behind & b_valid)
+        lit = self._lit_background(primitive, behind & b_valid, background)
         dark |= behind & ~lit
         labels[lit] = 1
         value[lit] = b_value[lit]
         labels[dark] = SHADOW_LABEL
         value[dark] = 1.0  # a flat "pattern": its gain is the shadow's observed brightness
-        labels = self._image(labels, np.int8)
-        raw = self._image(value, np.float32)
-        if self._frozen_gains is not None:
-            gains = _apply_gain_fields(labels, self._frozen_gains)
-        else:
-            gains = _label_gains(self._observed_sharp, raw, labels, self.gain_window,
-                                 self._boxes(labels))
-            self._scene_raw = (primitive, labels, raw)
-        vimg = cv2.GaussianBlur(raw * gains, (0, 0), self.virtual_sigma)
-        return tr, labels, vimg
+        return labels, value
+
+    def _edge_pixels(self, labels: np.ndarray) -> np.ndarray:
+        """Pixels of the level's region whose 3 × 3 neighbourhood (within the region) holds
+        more than one label: those a region border may cross."""
+        hi = labels.astype(np.uint8) + 1
+        lo = hi.copy()
+        hi[~self._region_img] = 0
+        lo[~self._region_img] = 255
+        kernel = np.ones((3, 3), np.uint8)
+        return self._region_img & (cv2.dilate(hi, kernel) != cv2.erode(lo, kernel))
+
+    def _antialias(self, primitive: Primitive, labels: np.ndarray, gains: np.ndarray,
+                   fields: list, view: np.ndarray) -> None:
+        """Overwrite ``view``'s edge pixels (``_edge_pixels``) with the mean of
+        ``SCENE_SUPERSAMPLE``² rays spread over each pixel, every ray's value scaled by the
+        gain of its own region at that pixel: the pixel then holds each region in proportion
+        to the share of it that the region covers, and the cost moves smoothly as an edge
+        moves within a pixel (one ray per pixel made it a staircase)."""
+        ys, xs = np.nonzero(self._edge_pixels(labels))
+        if len(ys) == 0:
+            return
+        k = SCENE_SUPERSAMPLE
+        off = (np.arange(k) + 0.5) / k - 0.5
+        oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
+        y = (ys + self.origin[0])[:, None] + oy
+        x = (xs + self.origin[1])[:, None] + ox
+        cal = self.calibration
+        bundle = RayBundle.make(subpixel_rays(self.camera, x.reshape(-1), y.reshape(-1)),
+                                cal.camera_to_projector.rotation)
+        tr = trace_rays(cal, primitive, bundle, self.lookup, False)
+        bt = trace_rays(cal, self._background_plane, bundle, self.lookup, False)
+        sub_labels, sub_values = self._scene_values(
+            primitive, tr, (bt.value, bt.valid, bt.points_c, bt.u, bt.v, bt.hit))
+        sub_labels = sub_labels.reshape(len(ys), k * k)
+        # each ray's gain: its region's field at the pixel (a region that no pixel centre
+        # holds has no field: the pixel's own gain)
+        sub_gains = np.repeat(gains[ys, xs][:, None], k * k, axis=1)
+        for lab, box, gain_field, fallback in fields:
+            sel = sub_labels == lab
+            rows = np.flatnonzero(sel.any(axis=1))
+            if len(rows) == 0:
+                continue
+            fy, fx = ys[rows] - box[0].start, xs[rows] - box[1].start
+            inside = (fy >= 0) & (fy < gain_field.shape[0]) & (fx >= 0) & (fx < gain_field.shape[1])
+            g = np.full(len(rows), fallback, dtype=np.float32)
+            gv = gain_field[fy[inside], fx[inside]]
+            g[inside] = np.where(gv > 0, gv, fallback)
+            sub_gains[rows] = np.where(sel[rows], g[:, None], sub_gains[rows])
+        view[ys, xs] = (sub_values.reshape(len(ys), k * k) * sub_gains).mean(axis=1)
 
     def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """``img`` normalised over ``valid`` (bool), or per region of a label image (a scene
@@ -664,9 +733,7 @@ class _Level:
             if self._scene_raw is None or self._scene_raw[0] is not _unwrap(primitive):
                 self._last_view = None
                 valid, vimg = self._render_view(primitive)
-            _, labels, raw = self._scene_raw
-            self._frozen_gains = _label_gain_fields(self._observed_sharp, raw, labels,
-                                                    self.gain_window, self._boxes(labels))
+            self._frozen_gains = self._scene_raw[3]
         try:
             for k, h in enumerate(steps):
                 e = np.zeros(len(steps))
@@ -801,19 +868,21 @@ def _behind_camera(primitive: Primitive) -> bool:
     return primitive.center_m[2] <= 0.0
 
 
-def _auto_region(calibration: Calibration, primitive: Primitive) -> np.ndarray:
-    """Without a mask: the initial primitive's valid pixels, grown (planes: the whole image)."""
+def _auto_region(calibration: Calibration, primitive: Primitive,
+                 margin_px: int = _SIZE_AUTO_MARGIN_PX) -> np.ndarray:
+    """Without a mask: the initial primitive's valid pixels grown by ``margin_px`` (planes:
+    the whole image)."""
     cam = calibration.camera
     if isinstance(primitive, Plane):
         return np.ones(cam.shape, dtype=bool)
     # only the rectangle of the image that can see it
-    y0, y1, x0, x1 = _image_rect(cam, primitive, _SIZE_AUTO_MARGIN_PX + 2)
+    y0, y1, x0, x1 = _image_rect(cam, primitive, margin_px + 2)
     seen = np.zeros(cam.shape, dtype=np.uint8)
     if x1 > x0 and y1 > y0:
         tr = trace_rays(calibration, primitive, camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3),
                         gradient=False)
         seen[y0:y1, x0:x1] = tr.valid.reshape(y1 - y0, x1 - x0)
-    return _dilate_disc(seen, (y0, y1, x0, x1), _SIZE_AUTO_MARGIN_PX)
+    return _dilate_disc(seen, (y0, y1, x0, x1), margin_px)
 
 
 def _edge_band(calibration: Calibration, primitive: Sphere | Cuboid, width_px: int
@@ -1042,13 +1111,10 @@ class _OnFloor:
         return m
 
 
-class _Footprint:
-    """A standing box's footprint on its floor: ``_OnFloor``'s step parameters without the
-    height (``(δl, δw, δψ, δa, δb)``). A scene level moves the edges; the height stays where
-    the faces' dots put it (on an oblique box the scene cost traded it against the side
-    faces' shading: 0.1 → 2.1 mm on the fixture box)."""
+class _OnFloorSubset:
+    """Some of ``_OnFloor``'s step parameters (``_KEEP``), the others held."""
 
-    _KEEP = np.array([0, 1, 3, 4, 5])
+    _KEEP: np.ndarray
 
     def __init__(self, on_floor: _OnFloor) -> None:
         self.on_floor = on_floor
@@ -1068,8 +1134,30 @@ class _Footprint:
     def fd_steps(self, box: Cuboid, focal_px: float) -> np.ndarray:
         return self.on_floor.fd_steps(box, focal_px)[self._KEEP]
 
+    def free_map(self, box: Cuboid) -> np.ndarray:
+        """``(9, k)``: these step parameters in those of ``primitive_step``."""
+        return self.on_floor.free_map(box)[:, self._KEEP]
 
-_Parametrisation = _Free | _OnFloor | _FreeFocal | _Footprint
+
+class _Footprint(_OnFloorSubset):
+    """A standing box's footprint on its floor: ``_OnFloor``'s step parameters without the
+    height (``(δl, δw, δψ, δa, δb)``). A scene level moves the edges; the height stays where
+    the faces' dots put it (on an oblique box the scene cost traded it against the side
+    faces' shading: 0.1 → 2.1 mm on the fixture box)."""
+
+    _KEEP = np.array([0, 1, 3, 4, 5])
+
+
+class _Height(_OnFloorSubset):
+    """A standing box's height alone (``(δh,)``): a face level after the scene levels
+    measures it again from the faces' dots on the footprint they found (the first face
+    level measured it on the starting footprint: a start 20 mm off in its extent left the
+    height 2–4 mm off, on pixels that were not the faces)."""
+
+    _KEEP = np.array([2])
+
+
+_Parametrisation = _Free | _OnFloor | _FreeFocal | _Footprint | _Height
 
 
 class _Trace:
@@ -1250,7 +1338,8 @@ def reference_cost(ir: np.ndarray, calibration: Calibration, primitive: Primitiv
 ON_FLOOR_LEVELS: tuple[tuple[float, float, float, int], ...] = ((1.0, 1.0, 0.0, 8),
                                                                 (0.5, 1.0, 2.0, 8),
                                                                 (1.0, 1.0, 1.0, 8),
-                                                                (1.0, 0.5, 0.5, 12))
+                                                                (1.0, 0.5, 0.5, 12),
+                                                                (1.0, 1.0, 0.0, 8))
 """A cuboid standing on its ``background`` plane (the floor): ``(scale, pattern blur σ, image
 blur σ, iterations)`` of its levels — the faces with the analytic Jacobian (the box's six
 on-floor parameters, each face normalised and eroded apart: pose and height from the dots on
@@ -1258,11 +1347,15 @@ the faces), then the scene cost (the box, the floor and the box's projector shad
 and blurred together over a fixed band around the box's edges, forward differences): the
 edges, where the extent is measured, count on both sides. The scene cost runs coarse (half
 size, 2 px: a detection 2 cm off is still in its basin), wide (1 px on both images), then
-sharp (0.5 px; the PSF on top in the virtual view): with 1 px the dots
-near an edge are blurred away and the cost's minimum along a box's length lay 3 mm short of
-the truth, its depth a quarter of that at 0.5 px (an overhead 32.4 cm box, simulator); the
-sharp level alone has a narrow basin when the calibration carries no PSF (a self-rendered
-box stopped 7 mm long)."""
+sharp (0.5 px; the PSF on top in the virtual view): with 1 px the dots near an edge are
+blurred away and the cost's minimum along a box's length lay 3 mm short of the truth, its
+depth a quarter of that at 0.5 px (an overhead 32.4 cm box, simulator); the sharp level
+alone has a narrow basin when the calibration carries no PSF (a self-rendered box stopped
+7 mm long). A coarser level first (quarter size, 4 px) widened the basin benchmark's
+(success at half the realistic start error 38 → 62 %) but shrank a tall station box by
+20 mm that the finer levels did not give back: not used. Last, a face level again for the
+height alone (``_Height``) on the footprint found: the first one measured it on the
+starting footprint."""
 ON_FLOOR_REL_TOL = 3e-3
 FACE_MARGIN_PX = 3
 """The faces level of a box on its floor compares the faces' pixels at its start eroded by
@@ -1282,6 +1375,13 @@ SPHERE_SCENE = False
 the silhouette levels: not yet the default (README, the refiner's known gaps)."""
 SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 1.0, 1.0, 8),
                                                                     (1.0, 0.5, 0.5, 8))
+SCENE_SUPERSAMPLE = 3
+"""A scene level renders each pixel that a region border crosses (the primitive's outline,
+its shadow's, a face's) with k × k rays and averages them (``_Level._antialias``): the
+pixel holds each side in proportion to its area, as a camera pixel does. With one ray per
+pixel the cost was a staircase in the edges' positions — along a box's length at 0.05 mm
+steps it jumped by up to 0.5 % — and the footprint's steps stopped a millimetre short.
+Cuboids only, so far (the spheres' opt-in scene levels are measured without it)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
@@ -1542,6 +1642,7 @@ def refine(
             current = param.canonical(initial)
             levels = ON_FLOOR_LEVELS if levels_default else levels
         first, last_level = current, None  # the start as the levels see it; the last level
+        # that moved more than the height
         ran: list = []  # (level, parametrisation) of every level run: for the uncertainty
         for scale, sigma, image_sigma, max_it in levels:
             scene = on_floor = False
@@ -1575,7 +1676,10 @@ def refine(
                         lev.fix_support(current, FACE_MARGIN_PX)
                     ev = None
                 refresh = complete = None
-                lparam = _Footprint(param) if scene and on_floor else param
+                lparam = param
+                if on_floor:
+                    lparam = (_Footprint(param) if scene else _Height(param) if any(
+                        isinstance(p, _Footprint) for _, p in ran) else param)
                 if image_sigma > 0:
                     prm = _Free(current.kind) if lparam is None else lparam
                     refresh = partial(lev.evaluate_fd, steps=prm.fd_steps(current, lev.camera.fx),
@@ -1607,7 +1711,8 @@ def refine(
             ran.append((lev, lparam))
             current = ev.primitive
             final, final_is_reference = ev, lev is ref
-            last_level = lev
+            if not isinstance(lparam, _Height):  # the height alone does not judge the move
+                last_level = lev
         if last_level is not None and final is not start:
             # the start on the last level's own cost: a refinement that cannot lower it
             # returns the start (and says so) instead of a move the data does not support
@@ -1663,20 +1768,23 @@ def _level_covariance(lev: _Level, primitive, param) -> tuple[np.ndarray, float,
 def _uncertainty(ran: list, primitive, refined: Primitive) -> Uncertainty | None:
     """The covariance of the result (``core.uncertainty``) from the last level that ran, at
     ``primitive`` (as the levels see it: a ``_WithFocal``, an on-floor box); a box's height,
-    frozen by its scene levels, from the last face level (``_OnFloor``) that estimated it.
+    frozen by its scene levels, from the last face level (``_OnFloor`` or ``_Height``) that
+    estimated it.
     None when there is no level or the evaluation fails."""
     if not ran:
         return None
-    lev, lparam = ran[-1]
+    lev, lparam = next(((lv, p) for lv, p in reversed(ran) if not isinstance(p, _Height)),
+                       ran[-1])
     try:
         cov, ratio, n = _level_covariance(lev, primitive, lparam)
         if isinstance(lparam, _Footprint):
-            faces = [(lv, p) for lv, p in ran if isinstance(p, _OnFloor)]
+            faces = [(lv, p) for lv, p in ran if isinstance(p, _OnFloor | _Height)]
             if not faces:
                 return None
             full, _, _ = _level_covariance(faces[-1][0], primitive, faces[-1][1])
             keep = _Footprint._KEEP
-            height = full[2, 2] * NOISE_FACTOR["faces"] ** 2
+            at = 0 if isinstance(faces[-1][1], _Height) else 2
+            height = full[at, at] * NOISE_FACTOR["faces"] ** 2
             full = np.zeros((6, 6))
             full[np.ix_(keep, keep)] = cov * NOISE_FACTOR["scene"] ** 2
             full[2, 2] = height

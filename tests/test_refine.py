@@ -243,7 +243,9 @@ def test_box_refinement_on_the_simulator(simulate):
     assert e1.dimension_m < 0.6 * e0.dimension_m
     assert e1.center_m < 0.4 * e0.center_m
     assert abs(e1.dims_m[2]) < 0.5 * abs(e0.dims_m[2])
-    assert r.levels[0]["image_sigma_px"] == 0 and r.levels[-1]["image_sigma_px"] > 0
+    # faces first, the scene levels, the height on the faces last
+    assert r.levels[0]["image_sigma_px"] == 0 and r.levels[-2]["image_sigma_px"] > 0
+    assert r.levels[-1]["image_sigma_px"] == 0
 
 
 # -- bad input: a clear RefineError, never a NaN ---------------------------------------------

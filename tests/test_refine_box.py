@@ -193,7 +193,8 @@ def test_box_on_floor_converges_on_self_rendered_frames():
     assert e1.dimension_m < 0.5 * e0.dimension_m
     assert e1.center_m < 0.35 * e0.center_m
     assert abs(e1.dims_m[2]) < 0.001  # the height: the top against the refined floor
-    assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [False, True, True, True]
+    # faces, four scene levels, the height on the faces again
+    assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [False] + [True] * 3 + [False]
     # the floor under it, refined on the ring
     f = R._refine_floor(ir.astype(np.float32), cal, init, wrong_floor, 11, 3)
     assert abs(plane_errors(f, floor).distance_m) < 0.2 * 0.004
