@@ -482,6 +482,7 @@ class _Level:
         self.background = None
         self._background_plane = background
         self._region_img = region_c
+        self._ray_field = None  # the crop's rays and their derivatives (``_antialias``)
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
@@ -639,11 +640,23 @@ class _Level:
         k = SCENE_SUPERSAMPLE
         off = (np.arange(k) + 0.5) / k - 0.5
         oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
-        y = (ys + self.origin[0])[:, None] + oy
-        x = (xs + self.origin[1])[:, None] + ox
+        if self._ray_field is None:
+            # the crop's ray image and its derivatives along x and y: within a pixel the ray
+            # is linear in the offset (the lens's distortion is smooth) to far below a µrad
+            h, w = self.shape
+            y0, x0 = self.origin
+            rays = subpixel_rays(self.camera, *np.meshgrid(np.arange(x0 - 1, x0 + w + 1),
+                                                           np.arange(y0 - 1, y0 + h + 1)))
+            rays = rays.reshape(h + 2, w + 2, 3)[..., :2]
+            self._ray_field = (np.ascontiguousarray(rays[1:-1, 1:-1]),
+                               0.5 * (rays[1:-1, 2:] - rays[1:-1, :-2]),
+                               0.5 * (rays[2:, 1:-1] - rays[:-2, 1:-1]))
+        base, d_x, d_y = (f[ys, xs] for f in self._ray_field)
+        sub = np.empty((len(ys), k * k, 3))
+        sub[..., :2] = base[:, None] + ox[None, :, None] * d_x[:, None] + oy[None, :, None] * d_y[:, None]
+        sub[..., 2] = 1.0
         cal = self.calibration
-        bundle = RayBundle.make(subpixel_rays(self.camera, x.reshape(-1), y.reshape(-1)),
-                                cal.camera_to_projector.rotation)
+        bundle = RayBundle.make(sub.reshape(-1, 3), cal.camera_to_projector.rotation)
         tr = trace_rays(cal, primitive, bundle, self.lookup, False)
         bt = trace_rays(cal, self._background_plane, bundle, self.lookup, False)
         sub_labels, sub_values = self._scene_values(

@@ -70,8 +70,8 @@ def subpixel_rays(camera: CameraModel, x: np.ndarray, y: np.ndarray) -> np.ndarr
     micro-radian). Positions beyond the outermost pixel centres take the border's rays."""
     rays = camera_rays(camera)
     h, w = rays.shape[:2]
-    x = np.clip(np.asarray(x, dtype=np.float64), 0.0, w - 1.0)
-    y = np.clip(np.asarray(y, dtype=np.float64), 0.0, h - 1.0)
+    x = np.clip(np.asarray(x, dtype=np.float64).reshape(-1), 0.0, w - 1.0)
+    y = np.clip(np.asarray(y, dtype=np.float64).reshape(-1), 0.0, h - 1.0)
     i = np.minimum(x.astype(np.intp), w - 2)
     j = np.minimum(y.astype(np.intp), h - 2)
     a = (x - i)[:, None]
