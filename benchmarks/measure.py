@@ -41,10 +41,10 @@ from core.transforms import rotvec_to_matrix
 from drivers.sim import Simulator, parse_scene
 from drivers.storage import load_calibration, save_calibration
 
-__all__ = ["INTRINSICS", "REALISTIC", "BoxResult", "board_shots", "box_on_floor", "box_scene",
-           "cache_dir", "calibration_key", "checkerboard_camera", "checkerboard_intrinsics",
-           "depth_m", "floor_frame", "measure_box", "refine_primitive", "summary",
-           "unit_calibration", "wall_shots"]
+__all__ = ["INTRINSICS", "REALISTIC", "TEMPERATURES", "BoxResult", "board_shots", "box_on_floor",
+           "box_scene", "cache_dir", "calibration_key", "checkerboard_camera",
+           "checkerboard_intrinsics", "depth_m", "floor_frame", "measure_box",
+           "refine_primitive", "summary", "unit_calibration", "wall_shots"]
 
 # the realistic profile: the effects of fixtures/scenes/realistic_box_on_floor.json
 # (magnitudes justified in README, "Realism effects (opt-in)"); the box's cardboard
@@ -54,6 +54,7 @@ REALISTIC = {"speckle": {"contrast": 0.5, "grain_m": 0.0015},
              "intrinsics_error": {"fx_rel": 0.003, "cxy_px": 1.0}}
 SUBSURFACE_M = 0.001
 TEMPERATURE_EFFECTS = ("thermal", "wavelength_drift")
+TEMPERATURES = ("cold", "warm")
 CACHE_VERSION = 2  # bump when the calibration walls or the calibration itself change
 
 
@@ -87,20 +88,34 @@ def _plain(x):
     return np.asarray(x).tolist()
 
 
+def _calibration_unit(unit: dict, temperature: str) -> dict:
+    """The unit as the calibration walls see it: ``cold`` without its temperature effects
+    (calibrated before the drift the scene's frames are rendered with), ``warm`` with them
+    (calibrated at the temperature of use)."""
+    if temperature not in TEMPERATURES:
+        raise ValueError(f"temperature must be one of {', '.join(TEMPERATURES)}, "
+                         f"got {temperature!r}")
+    if temperature == "warm":
+        return dict(unit)
+    return {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
+
+
 def _key_doc(unit: dict, optics: dict | None, sensor: str, n_walls: int, seed: int,
-             intrinsics: str = "device") -> dict:
-    cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
+             intrinsics: str = "device", temperature: str = "cold") -> dict:
+    cal_unit = _calibration_unit(unit, temperature)
     return {"v": CACHE_VERSION, "sensor": sensor, "unit": cal_unit, "optics": optics or {},
             "walls": n_walls, "seed": seed} | (
-        {} if intrinsics == "device" else {"intrinsics": intrinsics, "boards": N_BOARDS})
+        {} if intrinsics == "device" else {"intrinsics": intrinsics, "boards": N_BOARDS}) | (
+        {} if temperature == "cold" else {"temperature": temperature})
 
 
 def calibration_key(unit: dict, optics: dict | None = None, sensor: str = "astra",
-                    n_walls: int = 10, seed: int = 0, intrinsics: str = "device") -> str:
+                    n_walls: int = 10, seed: int = 0, intrinsics: str = "device",
+                    temperature: str = "cold") -> str:
     """The cache key of :func:`unit_calibration`: a hash of everything its walls depend on
-    (the unit without its temperature effects, the optics, the sensor, walls, seed and
-    where the intrinsics come from)."""
-    text = json.dumps(_key_doc(unit, optics, sensor, n_walls, seed, intrinsics),
+    (the unit, without its temperature effects when calibrated ``cold``, the optics, the
+    sensor, walls, seed and where the intrinsics come from)."""
+    text = json.dumps(_key_doc(unit, optics, sensor, n_walls, seed, intrinsics, temperature),
                       sort_keys=True, default=_plain)
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
@@ -153,20 +168,23 @@ def checkerboard_camera(cal_unit: dict, optics: dict | None, sensor: str, seed: 
 
 def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astra",
                      n_walls: int = 10, seed: int = 0, directory: Path | None = None,
-                     log=None, intrinsics: str = "device"):
+                     log=None, intrinsics: str = "device", temperature: str = "cold"):
     """The calibration ``slcapture calibrate`` makes of the unit ``unit`` (a scene's
     ``unit`` block: seed, deviations, realism effects) from ``n_walls`` white walls at
     0.8–2.2 m (reference planes at checkerboard accuracy), rendered with the unit's
     realism effects except thermal and wavelength drift, and the scene's ``optics``;
     ``intrinsics`` ``device``: with the intrinsics the recording reports (off by the
     unit's ``intrinsics_error``), ``checkerboard``: with those ``slcapture calibrate-camera``
-    finds first (:func:`checkerboard_camera`). Cached under ``directory`` (default
+    finds first (:func:`checkerboard_camera`). ``temperature`` ``cold``: the walls without the
+    unit's thermal and wavelength drift (the calibration is stale by the drift of the
+    scene's frames), ``warm``: with them (calibrated at the temperature of use, after the
+    warm-up README's capture protocol asks for). Cached under ``directory`` (default
     :func:`cache_dir`) by a hash of all of that."""
     if intrinsics not in INTRINSICS:
         raise ValueError(f"intrinsics must be one of {', '.join(INTRINSICS)}, got {intrinsics!r}")
-    cal_unit = {k: v for k, v in unit.items() if k not in TEMPERATURE_EFFECTS}
-    key_doc = _key_doc(unit, optics, sensor, n_walls, seed, intrinsics)
-    key = calibration_key(unit, optics, sensor, n_walls, seed, intrinsics)
+    cal_unit = _calibration_unit(unit, temperature)
+    key_doc = _key_doc(unit, optics, sensor, n_walls, seed, intrinsics, temperature)
+    key = calibration_key(unit, optics, sensor, n_walls, seed, intrinsics, temperature)
     where = (directory or cache_dir()) / f"unit-{key}"
     if (where / "calibration.json").exists():
         return load_calibration(where)
@@ -179,8 +197,8 @@ def unit_calibration(unit: dict, optics: dict | None = None, sensor: str = "astr
     if optics:
         doc["optics"] = optics
     sim = Simulator(parse_scene(doc, "calibration walls"), seed=seed)
-    camera = (sim.camera if intrinsics == "device"
-              else checkerboard_camera(cal_unit, optics, sensor, seed))
+    camera = (sim.camera if intrinsics == "device"  # (temperature leaves the camera alone)
+              else checkerboard_camera(_calibration_unit(unit, "cold"), optics, sensor, seed))
     shots = []
     for k in range(n_walls):
         f = sim.render(2 * k + 1)

@@ -46,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks.measure import (
     INTRINSICS,
     REALISTIC,
+    TEMPERATURES,
     BoxResult,
     box_on_floor,
     box_scene,
@@ -228,11 +229,11 @@ def fixture_doc(name: str) -> dict:
 
 
 def run(stations: list[Station], realistic: bool, seed: int, log,
-        intrinsics: str = "checkerboard") -> list[BoxResult]:
+        intrinsics: str = "checkerboard", temperature: str = "cold") -> list[BoxResult]:
     results = []
     for k, st in enumerate(stations):
         cal = (unit_calibration({"seed": st.unit_seed} | REALISTIC, log=log,
-                                intrinsics=intrinsics) if realistic
+                                intrinsics=intrinsics, temperature=temperature) if realistic
                else None)
         t0 = time.perf_counter()
         r = measure_box(station_doc(st, realistic), cal, seed=seed)
@@ -290,6 +291,11 @@ def main(argv: list[str] | None = None) -> int:
                          "calibrate-camera on 16 emitter-off checkerboard frames (default, step "
                          "1 of the capture protocol), or the device's (off by the unit's "
                          "intrinsics error)")
+    ap.add_argument("--calibrated", choices=TEMPERATURES, default="cold",
+                    help="the realistic profile's calibration: made cold (default; the "
+                         "stations' frames are 15 K warmer, so it is stale by that drift) or "
+                         "warm (at the temperature of use, after the capture protocol's "
+                         "warm-up)")
     ap.add_argument("--write-fixtures", type=Path, default=None, metavar="DIR",
                     help="write the fixture scenes (station_overhead, station_oblique) to DIR "
                          "and exit")
@@ -315,9 +321,10 @@ def main(argv: list[str] | None = None) -> int:
         stations = generate_stations(n, kind, args.seed,
                                      units=UNIT_SEEDS[:2] if args.quick else UNIT_SEEDS)
         for realistic in (True, False) if not args.no_ideal else (True,):
-            results = run(stations, realistic, args.seed, log, args.intrinsics)
-            profile = (f"realistic profile (realism effects on, self-calibrated, "
-                       f"{args.intrinsics} intrinsics)" if realistic
+            results = run(stations, realistic, args.seed, log, args.intrinsics,
+                          args.calibrated)
+            profile = (f"realistic profile (realism effects on, self-calibrated {args.calibrated}"
+                       f", {args.intrinsics} intrinsics)" if realistic
                        else "ideal simulator (no realism effects, true calibration)")
             print(f"\n{kind} set, {profile}:")
             print(table(stations, results, bands))

@@ -653,7 +653,8 @@ class _Level:
                                0.5 * (rays[2:, 1:-1] - rays[:-2, 1:-1]))
         base, d_x, d_y = (f[ys, xs] for f in self._ray_field)
         sub = np.empty((len(ys), k * k, 3))
-        sub[..., :2] = base[:, None] + ox[None, :, None] * d_x[:, None] + oy[None, :, None] * d_y[:, None]
+        sub[..., :2] = (base[:, None] + ox[None, :, None] * d_x[:, None]
+                        + oy[None, :, None] * d_y[:, None])
         sub[..., 2] = 1.0
         cal = self.calibration
         bundle = RayBundle.make(sub.reshape(-1, 3), cal.camera_to_projector.rotation)
