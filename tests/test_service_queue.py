@@ -91,7 +91,8 @@ def test_transient_failures_are_retried_with_backoff_others_are_not(stub_queue):
     rows = {k: _wait(api, i) for k, i in ids.items()}
     assert (rows["flaky"].state, rows["flaky"].result, rows["flaky"].attempts) == (
         "done", {"after": 3}, 3)
-    assert times[1] - times[0] >= 0.4  # Dramatiq's backoff (min 500 ms, with jitter)
+    # Dramatiq's first backoff is min_backoff 500 ms, half of it jitter: 250-500 ms
+    assert times[1] - times[0] >= 0.24
     assert rows["broken"].state == "failed" and "ValueError: a bug" in rows["broken"].error
     assert rows["refused"].state == "failed" and rows["refused"].error == "the shots are too few"
     assert calls["broken"] == 1 and calls["refused"] == 1  # not retried

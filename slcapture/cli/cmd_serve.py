@@ -25,6 +25,11 @@ def _settings_from_args(args: argparse.Namespace):
             given[key] = value
     if getattr(args, "require_keys", False):
         given["require_keys"] = True
+    if getattr(args, "edge", False):
+        if args.device is None and "SLCAPTURE_DEVICES" not in os.environ:
+            raise CliError("--edge needs --device URI (repeatable): the cameras plugged into "
+                           "this machine")
+        given["edge"] = True
     workers = getattr(args, "compute_workers", None)
     if workers is not None:
         given["compute_workers"] = workers
@@ -37,6 +42,9 @@ def _settings_from_args(args: argparse.Namespace):
     except ValidationError as exc:
         first = exc.errors()[0]
         field = ".".join(str(p) for p in first["loc"])
+        if not field:  # a rule across settings (e.g. --edge without --broker)
+            raise CliError(f"invalid settings: {first['msg'].removeprefix('Value error, ')}"
+                           ) from None
         raise CliError(f"invalid setting {field}: {first['msg']}") from None
 
 
@@ -75,6 +83,11 @@ def register(subparsers) -> None:
                    help="Redis URL of a Dramatiq broker (redis://HOST:6379/0): measurements "
                         "and jobs run on 'slcapture worker' processes (default: in this "
                         "process)")
+    p.add_argument("--edge", action="store_true",
+                   help="run as an edge node: own the --device cameras of this machine, "
+                        "capture there and queue the measurements for 'slcapture worker' "
+                        "processes elsewhere (needs --broker and --database, and a --data-dir "
+                        "shared with the workers); no job recovery here")
     add_log_flag(p)
     p.set_defaults(handler=run)
 

@@ -95,7 +95,7 @@ class Services:
         if role == "api":
             self.metrics.watch_queue(self)
         self.leader: Leader | None = None
-        if self.jobs.remote and role == "api":
+        if self.jobs.remote and role == "api" and not settings.edge:
             self.leader = Leader(Lease(self.db, "recovery", ttl_s=settings.lease_ttl_s),
                                  self.jobs.recover)
         self._own_devices = devices is None
@@ -113,7 +113,9 @@ class Services:
 
     def recover(self) -> None:
         """Start-up recovery of jobs: here (embedded, under the data dir's lock) or by the
-        leader of the replicas (each of its turns)."""
+        leader of the replicas (each of its turns); an edge node leaves it to the replicas."""
+        if self.settings.edge:
+            return
         if self.leader is None:
             self.jobs.recover()
         else:

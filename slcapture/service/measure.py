@@ -81,10 +81,12 @@ __all__ = [
     "list_attempts",
     "list_measurements",
     "measure_and_store",
+    "refine_job",
     "refinement",
     "run_job",
     "station_key",
     "tare",
+    "tare_job",
 ]
 
 
@@ -221,7 +223,8 @@ def _log_attempt(services: Services, station_id, got: dict, provenance: dict) ->
 
 
 def _provenance(services: Services, frame: Frame, body: dict, station_id, device_id,
-                calibration_id: str, calibration_forced, key_id, got: dict) -> dict:
+                calibration_id: str, calibration_forced, key_id, got: dict,
+                device: dict | None = None) -> dict:
     """Where a measurement (or refused attempt) comes from: the camera (id, vendor, model,
     serial), the calibration, the recording and frame(s) (a capture-now frame is kept as a
     recording), the key that asked, the software version, σ (when the refinement gives one)
@@ -230,8 +233,11 @@ def _provenance(services: Services, frame: Frame, body: dict, station_id, device
     if recording_id is not None:
         device = dict(services.caches.recording(recording_id).device)
     elif device_id is not None:
-        device = workflows.device_identity(services, device_id)[0]
-        recording_id, frames = workflows.keep_measurement_frame(services, frame, device_id), [0]
+        # a worker has no devices: the capturing process sent the device's identity along
+        if device is None:
+            device = workflows.device_identity(services, device_id)[0]
+        recording_id = workflows.keep_measurement_frame(services, frame, device_id, device)
+        frames = [0]
         if recording_id is None:
             frames = []
     else:
@@ -285,6 +291,9 @@ def dimension(services: Services, *, frame_source, calibration: Calibration,
               "idempotency_key": idempotency_key, "fingerprint": fp, "device_id": device_id,
               "refine_projector_f": bool(body.get("refine_projector_f")),
               "key_id": key_id, "calibration_forced": calibration_forced,
+              # the capturing device's vendor, model and serial (a worker has no devices)
+              "device": (None if device_id is None
+                         else workflows.device_identity(services, device_id)[0]),
               "source": {"recording_id": body.get("recording_id"), "frame": body.get("frame"),
                          "roi": body.get("roi")}}
     if not services.jobs.remote:
@@ -332,14 +341,7 @@ def dimension_job(services: Services, ctx) -> dict:
     previous = _stored(services, key, p["fingerprint"])
     if previous is not None:
         return previous
-    ref = p["frame"]
-    if "staged" in ref:
-        staged = ref["staged"] if isinstance(ref["staged"], list) else [ref["staged"]]
-        frames, cache_key = [services.data.load_staged(name) for name in staged], None
-    else:
-        frames = [services.caches.frame(ref["recording_id"], ref["frame"] + k)
-                  for k in range(int(ref.get("n", 1)))]
-        cache_key = (ref["recording_id"], ref["frame"])
+    frames, cache_key = _job_frames(services, p["frame"])
     ctx.progress(0.1, "measuring")
     calibration = services.caches.calibration(p["calibration_id"])
     return measure_and_store(services, frames, calibration, {**p, "idempotency_key": key},
@@ -373,7 +375,8 @@ def measure_and_store(services: Services, frames: list[Frame], calibration: Cali
         if too_uncertain is not None:
             got["refused"] = {"code": "uncertainty_too_high", "message": too_uncertain}
     provenance = _provenance(services, frame, params.get("source") or {}, station_id,
-                             device_id, calibration_id, calibration_forced, key_id, got)
+                             device_id, calibration_id, calibration_forced, key_id, got,
+                             params.get("device"))
     if "refused" in got:
         a_id = _log_attempt(services, station_id, got, provenance)
         r = got["refused"]
@@ -441,11 +444,52 @@ def list_attempts(services: Services, station_id: str | None, limit: int,
                                    "created_at": r.created_at})
 
 
-def tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
-    """Store the plane of the empty floor in ``frame`` for ``station_id``."""
-    try:
+def tare(services: Services, station_id: str, frame: Frame, roi,
+         frame_ref: dict | None = None) -> dict:
+    """Store the plane of the empty floor in ``frame`` for ``station_id``. On a broker queue a
+    ``tare`` job on a worker does it (``frame_ref`` ``{"recording_id", "frame"}`` names a
+    recorded frame; otherwise the frame is staged in the data store for the worker)."""
+    _depth_m(frame)  # 422 no_depth here, before anything is queued
+    roi = None if roi is None else list(_roi(roi, frame))
+    if not services.jobs.remote:
         with services.compute.slot():
-            det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi, frame))
+            return _tare(services, station_id, frame, roi)
+    staged = None
+    if frame_ref is None:
+        staged = services.data.stage_frame(frame)
+        frame_ref = {"staged": [staged]}
+    try:
+        return run_job(services, "tare", {"station_id": station_id, "roi": roi,
+                                          "frame": frame_ref})
+    finally:
+        if staged is not None:
+            services.data.drop_staged(staged)
+
+
+def _job_frames(services: Services, ref: dict) -> tuple[list[Frame], tuple | None]:
+    """The frames a job's ``frame`` parameter names: staged ones (``{"staged": [ids]}``) or
+    a recording's ``n`` frames from ``frame`` on; and the detection cache key (recorded
+    frames only)."""
+    if "staged" in ref:
+        staged = ref["staged"] if isinstance(ref["staged"], list) else [ref["staged"]]
+        return [services.data.load_staged(name) for name in staged], None
+    frames = [services.caches.frame(ref["recording_id"], int(ref.get("frame") or 0) + k)
+              for k in range(int(ref.get("n", 1)))]
+    return frames, (ref["recording_id"], int(ref.get("frame") or 0))
+
+
+def tare_job(services: Services, ctx) -> dict:
+    """The ``tare`` job (a broker worker): detect the floor and store it for the station. Run
+    twice (a message delivered again) it stores the same floor again: idempotent."""
+    p = ctx.params
+    frames, _ = _job_frames(services, p["frame"])
+    ctx.progress(0.2, "detecting the floor")
+    return _tare(services, p["station_id"], frames[0], p["roi"])
+
+
+def _tare(services: Services, station_id: str, frame: Frame, roi) -> dict:
+    try:
+        det = detect_plane(_depth_m(frame), frame.camera, roi=_roi(roi, frame))
     except DetectionError as exc:
         raise ApiError(422, "no_floor_found", f"no floor plane found: {exc}") from None
     floor = det.primitive
@@ -512,13 +556,45 @@ def decode_mask(b64: str, shape: tuple[int, int]) -> np.ndarray:
 
 def refinement(services: Services, *, frame: Frame, calibration: Calibration, kind: str,
                init: dict | None, mask: np.ndarray | None, roi, method: str,
-               refine_projector_f: bool = False, mesh: bool = False) -> dict:
+               refine_projector_f: bool = False, mesh: bool = False,
+               job_params: dict | None = None) -> dict:
     """Refine one primitive in a frame; the ``slcapture refine --json`` object plus ids
-    (and with ``mesh`` the URL of the refined primitive's PLY mesh)."""
+    (and with ``mesh`` the URL of the refined primitive's PLY mesh). On a broker queue a
+    ``refine`` job on a worker does it from ``job_params`` (``recording_id``, ``frame``,
+    ``calibration_id``, ``kind``, ``init``, ``mask_png_base64``, ``roi``, ``method``,
+    ``refine_projector_f``, ``mesh``: the request, checked here first)."""
     _check_camera(frame, calibration)
+    if services.jobs.remote:
+        if job_params is None:
+            raise ValueError("a refinement on a broker queue needs its job_params")
+        return run_job(services, "refine", job_params)
     with services.compute.slot():
         return _refinement(services, frame, calibration, kind, init, mask, roi, method,
                            refine_projector_f, mesh)
+
+
+def refine_job(services: Services, ctx) -> dict:
+    """The ``refine`` job (a broker worker). Its refinement's id comes from the job's, so a
+    job delivered again after it stored its refinement answers with the stored one."""
+    p = ctx.params
+    r_id = "ref_" + ctx.job_id.split("_", 1)[1]
+    row = services.db.get(RefinementRow, r_id)
+    if row is not None:
+        return row.result
+    frame = services.caches.frame(p["recording_id"], int(p["frame"]))
+    calibration = services.caches.calibration(p["calibration_id"])
+    mask = (None if p.get("mask_png_base64") is None
+            else decode_mask(p["mask_png_base64"], frame.camera.shape))
+    ctx.progress(0.1, "refining")
+    try:
+        return _refinement(services, frame, calibration, p["kind"], p.get("init"), mask,
+                           p.get("roi"), p["method"], bool(p.get("refine_projector_f")),
+                           bool(p.get("mesh")), r_id=r_id)
+    except IntegrityError:  # a duplicate of this job stored it meanwhile
+        row = services.db.get(RefinementRow, r_id)
+        if row is None:
+            raise
+        return row.result
 
 
 def _write_mesh(services: Services, mesh_id: str, frame: Frame, calibration: Calibration,
@@ -540,7 +616,7 @@ def _write_mesh(services: Services, mesh_id: str, frame: Frame, calibration: Cal
 
 
 def _refinement(services, frame, calibration, kind, init, mask, roi, method,
-                refine_projector_f=False, mesh=False) -> dict:
+                refine_projector_f=False, mesh=False, r_id: str | None = None) -> dict:
     if frame.ir is None:
         raise ApiError(422, "no_ir", "the frame has no IR image; refinement needs IR")
     background = None
@@ -582,7 +658,7 @@ def _refinement(services, frame, calibration, kind, init, mask, roi, method,
     if refusal is not None:
         raise ApiError(422, refusal.code, f"the {kind} is not refined: {refusal.message}",
                        {"checks": [c.to_json() for c in checks]})
-    r_id = new_id("ref")
+    r_id = r_id or new_id("ref")
     urls = {"overlay_url": f"/v1/overlays/{r_id}.png", "checks": [c.to_json() for c in checks]}
     if mesh:
         urls["mesh_url"] = _write_mesh(services, r_id, frame, calibration, result.refined, mask)

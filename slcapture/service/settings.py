@@ -15,7 +15,7 @@ import ipaddress
 import os
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["DEFAULT_DEVICE", "Settings", "is_loopback"]
@@ -90,6 +90,23 @@ class Settings(BaseSettings):
                                 "replica takes over this long after its holder stopped")
     broker_heartbeat_s: float = Field(
         15.0, gt=0, description="a worker silent this long is dead: its jobs go to another")
+    edge: bool = Field(
+        False, description="an edge node: the server on the machine the cameras are plugged "
+                           "into; it captures, stages the frames in the shared data store and "
+                           "queues the work for 'slcapture worker' processes elsewhere; "
+                           "needs broker and a shared database; takes no part in the "
+                           "replicas' job recovery")
+
+    @model_validator(mode="after")
+    def _edge_shares_the_queue(self):
+        if self.edge and (self.broker is None or self.database is None):
+            missing = " and ".join(n for n, v in (("broker", self.broker),
+                                                  ("database", self.database)) if v is None)
+            raise ValueError(f"an edge node needs {missing}: its frames go to workers on "
+                             "other machines through the broker, its results to the shared "
+                             "database (give --broker redis://… and --database "
+                             "postgresql+psycopg://…)")
+        return self
 
     @field_validator("broker")
     @classmethod

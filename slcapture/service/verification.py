@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
 
 from core.formats import jsonable
 from core.verify import verify_reference
@@ -25,7 +26,7 @@ from slcapture.service.listing import page
 if TYPE_CHECKING:
     from slcapture.service.app import Services
 
-__all__ = ["list_verifications", "verify_station"]
+__all__ = ["list_verifications", "verify_job", "verify_station"]
 
 
 def verify_station(services: Services, station_id: str, *, reference_m, recording_id,
@@ -64,10 +65,48 @@ def verify_station(services: Services, station_id: str, *, reference_m, recordin
     calibration = services.caches.calibration(calibration_id)
     forced = workflows.calibration_for_frames(services, calibration_id, calibration,
                                               recording_id, None, force)
+    params = {"station_id": station_id, "reference_m": list(reference_m),
+              "recording_id": recording_id, "frames": frames, "device_id": device_id,
+              "calibration_id": calibration_id, "calibration_forced": forced,
+              "key_id": key_id}
+    if services.jobs.remote:
+        from slcapture.service.measure import run_job
+
+        return run_job(services, "verify", params)
+    return _verify(services, params)
+
+
+def verify_job(services: Services, ctx) -> dict:
+    """The ``verify`` job (a broker worker), progress frame by frame. Its verification's id
+    comes from the job's, so a job delivered again after it stored the verification answers
+    with the stored one."""
+    v_id = "ver_" + ctx.job_id.split("_", 1)[1]
+    row = services.db.get(VerificationRow, v_id)
+    if row is not None:
+        return row.result
+    try:
+        return _verify(services, ctx.params, v_id, ctx.progress)
+    except IntegrityError:  # a duplicate of this job stored it meanwhile
+        row = services.db.get(VerificationRow, v_id)
+        if row is None:
+            raise
+        return row.result
+
+
+def _verify(services: Services, p: dict, v_id: str | None = None, progress=None) -> dict:
+    """Measure the reference box in each frame and store the verification (``p`` as
+    ``verify_station`` makes it)."""
+    station = services.db.get(StationRow, p["station_id"])
+    if station is None:  # deleted meanwhile
+        raise ApiError(404, "not_found", f"no station {p['station_id']!r}")
+    recording_id, frames, calibration_id = p["recording_id"], p["frames"], p["calibration_id"]
+    calibration = services.caches.calibration(calibration_id)
     cal_ref = (calibration_id,
                str(services.data.calibration(calibration_id) / "calibration.json"))
     sizes, refusals = [], []
-    for i in frames:
+    for n, i in enumerate(frames):
+        if progress is not None:
+            progress(n / len(frames), f"measuring frame {n + 1} of {len(frames)}")
         frame = services.caches.frame(recording_id, i)
         if frame.camera.shape != calibration.camera.shape:
             raise ApiError(422, "calibration_mismatch",
@@ -79,19 +118,20 @@ def verify_station(services: Services, station_id: str, *, reference_m, recordin
         else:
             sizes.append(got["refined"]["size_m"])
     try:
-        figures = verify_reference(sizes, reference_m, refused=len(refusals))
+        figures = verify_reference(sizes, p["reference_m"], refused=len(refusals))
     except ValueError as exc:
         raise ApiError(422, "invalid_request", str(exc)) from None
-    v_id = new_id("ver")
+    v_id = v_id or new_id("ver")
     now = utcnow()
     out = jsonable(figures.to_json() | {
-        "id": v_id, "station_id": station_id, "refusals": refusals,
-        "provenance": {"recording_id": recording_id, "frames": frames, "device_id": device_id,
-                       "calibration_id": calibration_id, "calibration_forced": forced,
-                       "key_id": key_id, "software_version": __version__},
+        "id": v_id, "station_id": station.id, "refusals": refusals,
+        "provenance": {"recording_id": recording_id, "frames": frames,
+                       "device_id": p["device_id"], "calibration_id": calibration_id,
+                       "calibration_forced": p["calibration_forced"], "key_id": p["key_id"],
+                       "software_version": __version__},
         "created_at": now.isoformat()})
     with services.db.session() as s:
-        s.add(VerificationRow(id=v_id, station_id=station_id, division_m=figures.division_m,
+        s.add(VerificationRow(id=v_id, station_id=station.id, division_m=figures.division_m,
                               result=out, created_at=now))
     return out
 

@@ -82,11 +82,31 @@ def job_kinds(services: Services) -> dict[str, JobKind]:
 
         return measure.dimension_job(services, ctx)
 
+    def refine(ctx):
+        from slcapture.service import measure
+
+        return measure.refine_job(services, ctx)
+
+    def tare(ctx):
+        from slcapture.service import measure
+
+        return measure.tare_job(services, ctx)
+
+    def verify(ctx):
+        from slcapture.service import verification
+
+        return verification.verify_job(services, ctx)
+
     limit_s = services.settings.job_time_limit_s
-    # a measurement is stored once under its key, so running it again is safe
+    # a request waits for these (``measure.run_job``): not longer than its wait
+    waited_s = min(limit_s, services.settings.job_wait_s)
+    # each is safe to run again: a measurement is stored once under its key, a refinement
+    # and a verification under an id made from their job's, a tare overwrites the same floor
     return {"calibration_solve": JobKind(solve, resumable=True, time_limit_s=limit_s),
-            "dimension": JobKind(dimension, resumable=True,
-                                 time_limit_s=min(limit_s, services.settings.job_wait_s))}
+            "dimension": JobKind(dimension, resumable=True, time_limit_s=waited_s),
+            "refine": JobKind(refine, resumable=True, time_limit_s=waited_s),
+            "tare": JobKind(tare, resumable=True, time_limit_s=waited_s),
+            "verify": JobKind(verify, resumable=True, time_limit_s=waited_s)}
 
 
 # -- uploads ------------------------------------------------------------------------------
@@ -351,15 +371,18 @@ def capture_recording(services: Services, handle: DeviceHandle, n_frames: int) -
     return {"id": rec_id, "frames": n_frames}
 
 
-def keep_measurement_frame(services: Services, frame, device_id: str | None) -> str | None:
+def keep_measurement_frame(services: Services, frame, device_id: str | None,
+                           device: dict | None = None) -> str | None:
     """Keep a capture-now frame a measurement was made on as a recording (source
-    ``measurement``; its device block the device's vendor, model and serial) and prune those
-    older than ``Settings.measurement_frames_days``; the recording's id (None: not kept)."""
+    ``measurement``; its device block the device's vendor, model and serial — ``device``, or
+    looked up by ``device_id`` in this process) and prune those older than
+    ``Settings.measurement_frames_days``; the recording's id (None: not kept)."""
     days = services.settings.measurement_frames_days
     if days is not None and days <= 0:
         return None
     rec_id = new_id("rec")
-    device = device_identity(services, device_id)[0] if device_id is not None else {}
+    if device is None:
+        device = device_identity(services, device_id)[0] if device_id is not None else {}
     tmp = services.data.tmpdir()
     try:
         with RecordingWriter(tmp / "rec", device=device | {"device_id": device_id}) as writer:

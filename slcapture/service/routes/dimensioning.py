@@ -213,7 +213,9 @@ def tare(station_id: str, services: ServicesDep, devices: DevicesDep, who: Stati
     body = body or TareBody()
     recording_id, device_id = _source(devices, body, stations.station_row(services, station_id))
     frame = _frame_source(services, devices, recording_id, body.frame, device_id)()
-    return measure.tare(services, station_id, frame, body.roi)
+    return measure.tare(services, station_id, frame, body.roi,
+                        frame_ref=None if recording_id is None else {"recording_id": recording_id,
+                                                                     "frame": body.frame})
 
 
 class VerifyBody(StrictBody):

@@ -58,7 +58,16 @@ def create_refinement(body: RefineBody, services: ServicesDep, _: StationKey) ->
     out = measure.refinement(services, frame=frame, calibration=calibration,
                              kind=body.primitive, init=body.init, mask=mask, roi=body.roi,
                              method=body.method,
-                             refine_projector_f=body.refine_projector_f, mesh=body.mesh)
+                             refine_projector_f=body.refine_projector_f, mesh=body.mesh,
+                             job_params={"recording_id": body.recording_id,
+                                         "frame": body.frame,
+                                         "calibration_id": body.calibration_id,
+                                         "kind": body.primitive, "init": body.init,
+                                         "mask_png_base64": body.mask_png_base64,
+                                         "roi": None if body.roi is None else list(body.roi),
+                                         "method": body.method,
+                                         "refine_projector_f": body.refine_projector_f,
+                                         "mesh": body.mesh})
     return out if forced is None else {**out, "calibration_forced": forced}
 
 
