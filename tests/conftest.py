@@ -56,6 +56,37 @@ def _testclient_host():
         os.environ["SLCAPTURE_ALLOWED_HOSTS"] = old
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _redis_pg_cluster(tmp_path_factory):
+    """The ``redis-pg`` backend's shared database, data directory and worker
+    (``service_backends.RedisPgCluster``): started by the first test that needs it, stopped
+    (and its database dropped) at the end of the session."""
+    import service_backends
+
+    service_backends.CLUSTER_ROOT[:] = [lambda: tmp_path_factory.mktemp("redis-pg")]
+    yield
+    service_backends.close_cluster()
+
+
+def _names(argnames) -> list[str]:
+    if isinstance(argnames, str):
+        return [n.strip() for n in argnames.split(",")]
+    return list(argnames)
+
+
+def pytest_generate_tests(metafunc):
+    """A test taking ``backend`` runs once on each of ``service_backends.API_BACKENDS``
+    (embedded, and redis-pg marked ``integration``) and opens the service with
+    ``service_client(tmp_path, backend, …)``; a test's own parametrize of ``backend`` (e.g.
+    ``BACKENDS``, with stub) wins."""
+    if "backend" in metafunc.fixturenames and not any(
+            m.name == "parametrize" and "backend" in _names(m.args[0])
+            for m in metafunc.definition.iter_markers()):
+        from service_backends import API_BACKENDS
+
+        metafunc.parametrize("backend", API_BACKENDS)
+
+
 @pytest.fixture(scope="session")
 def fixtures_dir() -> Path:
     return FIXTURES

@@ -5,11 +5,20 @@
   (threads) running the jobs with its own worker ``Services`` — the real message path, no
   server.
 - ``redis-pg``: PostgreSQL and Redis on loopback (``.ci/run`` starts them; see
-  ``servers``), the API over them and ``slcapture worker`` processes running the jobs.
-  Skipped, saying why, where the servers cannot be reached.
+  ``servers``), the API over them and a ``slcapture worker`` process running the jobs.
+  Skipped, saying why, where the servers cannot be reached. One database (migrated once),
+  one data directory, one Redis db and one worker process (2 threads) serve the whole test
+  session (``RedisPgCluster``): a test starts on emptied tables, an empty data directory
+  and a flushed Redis db, not on new processes (CI's time budget). So on ``redis-pg`` the
+  data directory is ``c.app.state.services.data.root``, not ``tmp_path / "data"``, and
+  ``**settings`` apply to the API only: the shared worker runs with its own environment.
 
 Calling ``service_client`` again with the same ``tmp_path`` is a restart: the same database
 and data directory.
+
+``API_BACKENDS`` (embedded and redis-pg) parametrises the ``backend`` fixture
+(``tests/conftest.py``): an API test takes ``backend`` and opens ``service_client(tmp_path,
+backend, …)``, and so runs on each; ``BACKENDS`` adds ``stub`` where it is cheap.
 """
 
 from __future__ import annotations
@@ -36,7 +45,9 @@ REDIS_URL = os.environ.get("SLCAPTURE_TEST_REDIS", "redis://127.0.0.1:56379/15")
 PG_URL = os.environ.get("SLCAPTURE_TEST_POSTGRES",
                         "postgresql+psycopg://postgres@127.0.0.1:55432/postgres")
 
-BACKENDS = ["embedded", "stub", pytest.param("redis-pg", marks=pytest.mark.integration)]
+REDIS_PG = pytest.param("redis-pg", marks=pytest.mark.integration)
+BACKENDS = ["embedded", "stub", REDIS_PG]
+API_BACKENDS = ["embedded", REDIS_PG]
 
 _databases: dict[Path, str] = {}
 
@@ -77,6 +88,89 @@ def fresh_pg_database() -> str:
         conn.execute(text(f'CREATE DATABASE "{name}"'))
     engine.dispose()
     return PG_URL.rsplit("/", 1)[0] + f"/{name}"
+
+
+def drop_pg_database(url: str) -> None:
+    from sqlalchemy import create_engine, text
+
+    name = url.rsplit("/", 1)[1]
+    engine = create_engine(PG_URL, isolation_level="AUTOCOMMIT")
+    with engine.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    engine.dispose()
+
+
+class RedisPgCluster:
+    """What the ``redis-pg`` tests of one session share: a PostgreSQL database migrated once,
+    a data directory, a Redis db and one ``slcapture worker`` process; ``reset()`` empties
+    them for the next test."""
+
+    def __init__(self, root: Path) -> None:
+        from slcapture.service.db import Database
+
+        self.database = fresh_pg_database()
+        self.data_dir = root / "data"
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        db = Database(self.database)
+        db.create_all()  # the migrations, once
+        self.tables = _table_names()
+        db.dispose()
+        self.owner: Path | None = None
+        self.worker = worker_process(self.data_dir, self.database, threads=2)
+
+    def reset(self, owner: Path) -> None:
+        """Empty tables, data directory and Redis db for the test of ``owner`` (its tmp_path);
+        a second call for the same owner (a restart within the test) keeps everything."""
+        import shutil
+
+        import redis
+        from sqlalchemy import create_engine, text
+
+        if self.owner == owner:
+            return
+        if self.worker.poll() is not None:
+            raise RuntimeError(f"the shared slcapture worker exited with "
+                               f"{self.worker.returncode}; see {self.data_dir.parent}")
+        redis.Redis.from_url(REDIS_URL).flushdb()
+        engine = create_engine(self.database)
+        with engine.begin() as conn:
+            conn.execute(text("TRUNCATE " + ", ".join(f'"{t}"' for t in self.tables)))
+        engine.dispose()
+        for sub in self.data_dir.iterdir():
+            if sub.is_dir():
+                for item in sub.iterdir():
+                    shutil.rmtree(item) if item.is_dir() else item.unlink()
+        self.owner = owner
+
+    def close(self) -> None:
+        stop_process(self.worker)
+        drop_pg_database(self.database)
+
+
+def _table_names() -> list[str]:
+    from slcapture.service.db import Base
+
+    return [t.name for t in Base.metadata.sorted_tables]
+
+
+_cluster: list[RedisPgCluster] = []
+
+
+def redis_pg_cluster(root_factory) -> RedisPgCluster:
+    """The session's ``RedisPgCluster`` (started on first use under ``root_factory()``)."""
+    if not _cluster:
+        _cluster.append(RedisPgCluster(root_factory()))
+    return _cluster[0]
+
+
+def close_cluster() -> None:
+    """Stop the shared worker and drop the shared database (the session's end)."""
+    while _cluster:
+        _cluster.pop().close()
+
+
+#: set by ``tests/conftest.py``: where the shared cluster keeps its data directory
+CLUSTER_ROOT: list = []
 
 
 def _database(tmp_path: Path, backend: str) -> str | None:
@@ -141,16 +235,13 @@ def service_client(tmp_path: Path, backend: str = "embedded",
         return
     if backend == "redis-pg":
         servers_or_skip()
-        database = _database(tmp_path, backend)
-        s = Settings(data_dir=data_dir, open_devices=False, database=database,
-                     broker=REDIS_URL, broker_heartbeat_s=1, lease_ttl_s=1.5, **settings)
-        data_dir.mkdir(parents=True, exist_ok=True)
-        proc = worker_process(data_dir, database)  # its start overlaps the API's
-        try:
-            with TestClient(create_app(s, devices=devices)) as c:
-                yield c
-        finally:
-            stop_process(proc)
+        cluster = redis_pg_cluster(CLUSTER_ROOT[0])
+        cluster.reset(tmp_path)
+        s = Settings(**{"data_dir": cluster.data_dir, "open_devices": False,
+                        "database": cluster.database, "broker": REDIS_URL,
+                        "broker_heartbeat_s": 1, "lease_ttl_s": 1.5, **settings})
+        with TestClient(create_app(s, devices=devices)) as c:
+            yield c
         return
     raise ValueError(f"unknown backend {backend!r}")
 

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from service_backends import service_client
 from test_service_helpers import FakeCamera, zip_dir, zip_members
 
 from core.camera import CameraModel
@@ -35,10 +36,11 @@ def make_settings(tmp_path, **kw) -> Settings:
 
 
 @pytest.fixture
-def client(tmp_path):
+def client(tmp_path, backend):
+    """The service with a fake camera ``dev0``, on each API backend (``backend``:
+    ``tests/conftest.py``)."""
     devices = DeviceManager.from_cameras({"dev0": FakeCamera()})
-    app = create_app(make_settings(tmp_path), devices=devices)
-    with TestClient(app) as c:
+    with service_client(tmp_path, backend, devices) as c:
         yield c
     devices.close()
 
@@ -394,12 +396,11 @@ def small_calibration() -> Calibration:
                        rng.random((24, 32)).astype(np.float32), quality={"rms": 0.5})
 
 
-def test_calibration_upload_activate_and_restart(tmp_path):
+def test_calibration_upload_activate_and_restart(tmp_path, backend):
     cal = small_calibration()
     save_calibration(cal, tmp_path / "cal")
-    settings = make_settings(tmp_path)
     devices = DeviceManager.from_cameras({"dev0": FakeCamera()})
-    with TestClient(create_app(settings, devices=devices)) as c:
+    with service_client(tmp_path, backend, devices) as c:
         r = c.post("/v1/calibrations", files={"file": ("c.zip", zip_dir(tmp_path / "cal"))})
         assert r.status_code == 201, r.text
         cal_id = r.json()["id"]
@@ -417,7 +418,7 @@ def test_calibration_upload_activate_and_restart(tmp_path):
         np.testing.assert_allclose(loaded.pattern, cal.pattern, atol=1.0 / 65535 + 1e-7)
     devices.close()
     devices = DeviceManager.from_cameras({"dev0": FakeCamera()})
-    with TestClient(create_app(settings, devices=devices)) as c:  # a restart keeps everything
+    with service_client(tmp_path, backend, devices) as c:  # a restart keeps everything
         assert c.get("/v1/devices").json()[0]["calibration_id"] == cal_id
         assert c.get(f"/v1/calibrations/{cal_id}").json()["quality"] == {
             "rms": 0.5}
@@ -500,7 +501,10 @@ def test_jobs_recover_after_restart(tmp_path):
     assert q2.get(ids["resumable"][0]).result == {"again": True}
 
 
-def test_job_routes(client):
+def test_job_routes(client, backend):
+    if backend == "redis-pg":
+        pytest.skip("drives the embedded queue's worker thread by hand (run_one); the "
+                    "broker's path of a job: tests/test_service_queue.py")
     services = client.app.state.services
     services.jobs.stop()
     services.jobs.kinds["echo"] = JobKind(lambda ctx: {"echo": ctx.params})
@@ -532,11 +536,10 @@ class _DepthOnlyCamera(FakeCamera):
         return replace(f, ir=None)
 
 
-def test_device_errors_map_to_4xx_5xx(tmp_path):
+def test_device_errors_map_to_4xx_5xx(tmp_path, backend):
     devices = DeviceManager.from_cameras({"busy": _BusyCamera(), "slow": FakeCamera(period_s=2),
                                           "depth": _DepthOnlyCamera()})
-    settings = make_settings(tmp_path, frame_timeout_s=0.2)
-    with TestClient(create_app(settings, devices=devices)) as c:
+    with service_client(tmp_path, backend, devices, frame_timeout_s=0.2) as c:
         assert err(c.put("/v1/devices/busy/emitter", json={"on": False}), 409)["code"] == \
             "device_busy"
         sid = c.post("/v1/calibration-sessions", json={"device_id": "slow"}).json()["id"]
@@ -550,7 +553,7 @@ def test_device_errors_map_to_4xx_5xx(tmp_path):
     devices.close()
 
 
-def test_dimensioning_input_errors(tmp_path):
+def test_dimensioning_input_errors(tmp_path, backend):
     cal = small_calibration()
     save_calibration(cal, tmp_path / "cal")
     cam = FakeCamera()
@@ -564,7 +567,7 @@ def test_dimensioning_input_errors(tmp_path):
         with RecordingWriter(tmp_path / name) as w:
             w.add(f)
         recs[name] = tmp_path / name
-    with TestClient(create_app(make_settings(tmp_path))) as c:
+    with service_client(tmp_path, backend) as c:
         cal_id = c.post("/v1/calibrations", files={"file": ("c.zip", zip_dir(tmp_path / "cal"))}
                         ).json()["id"]
         ids = {k: c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(v))}).json()["id"]

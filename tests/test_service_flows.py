@@ -127,8 +127,8 @@ def _cuboid(j):
     return Cuboid(j["center_m"], j["rotation"], j["size_m"])
 
 
-def test_refinement_matches_core(tmp_path, box_data):
-    with _client(tmp_path) as c:
+def test_refinement_matches_core(tmp_path, box_data, backend):
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         frame = box_data["frame"]
         mask = np.zeros(frame.camera.shape, np.uint8)
@@ -165,14 +165,14 @@ def test_refinement_matches_core(tmp_path, box_data):
         assert c.get("/v1/refinements/ref_0000000000000000").status_code == 404
 
 
-def test_refinement_mesh_url(tmp_path, box_data, monkeypatch):
+def test_refinement_mesh_url(tmp_path, box_data, monkeypatch, backend):
     """``"mesh": true``: the refined primitive as a PLY mesh behind ``mesh_url``; a plane is
     clipped to the request's mask, a box is its 12 triangles."""
     import io
 
     import trimesh
 
-    with _client(tmp_path) as c:
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         frame = box_data["frame"]
         mask = np.zeros(frame.camera.shape, np.uint8)
@@ -204,6 +204,8 @@ def test_refinement_mesh_url(tmp_path, box_data, monkeypatch):
                                         json={**body, "mesh": False}).json()
         assert c.get("/v1/meshes/ref_0000000000000000.ply").status_code == 404
         assert c.get("/v1/meshes/nothing.ply").status_code == 404
+        if backend == "redis-pg":
+            return  # the rest patches core in this process; the worker is another one
         from slcapture.service import measure
 
         def unmeshable(*args, **kwargs):
@@ -216,9 +218,9 @@ def test_refinement_mesh_url(tmp_path, box_data, monkeypatch):
             bad.json()["error"]["message"]
 
 
-def test_projector_focal_length_on_request(tmp_path, box_data):
+def test_projector_focal_length_on_request(tmp_path, box_data, backend):
     # refine_projector_f: the same as core.refine with it, for a box and for a plane
-    with _client(tmp_path) as c:
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         cal = load_calibration(box_data["cal"])
         body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id,
@@ -243,10 +245,11 @@ def test_projector_focal_length_on_request(tmp_path, box_data):
         assert bad.status_code == 422 and "refine_projector_f" in bad.json()["error"]["message"]
 
 
-def test_device_measurement_with_active_calibration(tmp_path, box_data):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_device_measurement_with_active_calibration(tmp_path, box_data, backend):
     cam = ReplayCamera(f"replay://{box_data['rec']}?loop=1", box_data["rec"], loop=True)
     devices = DeviceManager.from_cameras({"dev0": cam}, rate_hz=20)
-    with _client(tmp_path, devices) as c:
+    with _client(tmp_path, devices, backend) as c:
         _, cal_id = _upload(c, box_data)
         nocal = c.post("/v1/dimensioning", json={"device_id": "dev0"})
         assert nocal.json()["error"]["code"] == "no_calibration"
@@ -259,13 +262,13 @@ def test_device_measurement_with_active_calibration(tmp_path, box_data):
     devices.close()
 
 
-def test_workbench_session_shots_and_feedback(tmp_path, fixtures_dir):
+def test_workbench_session_shots_and_feedback(tmp_path, fixtures_dir, backend):
     rec = load_recording(fixtures_dir / "recordings" / "calibration")
     frames = [rec.load_frame(i) for i in range(4)]
     assert [f.emitter for f in frames] == [False, True, False, True]
     cam = ShotCamera(frames)
     devices = DeviceManager.from_cameras({"bench": cam})
-    with _client(tmp_path, devices) as c:
+    with _client(tmp_path, devices, backend) as c:
         # the scene's board: 9 x 7 squares of 5 cm = 8 x 6 inner corners
         s = c.post("/v1/calibration-sessions",
                    json={"device_id": "bench",
@@ -327,7 +330,7 @@ def test_workbench_session_shots_and_feedback(tmp_path, fixtures_dir):
     devices.close()
 
 
-def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
+def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys, backend):
     import json
 
     from slcapture.cli import main
@@ -342,7 +345,7 @@ def test_cli_and_api_give_the_same_refinement(tmp_path, box_data, capsys):
                  str(box_data["cal"] / "calibration.json"), "--primitive", "plane",
                  "--mask", str(tmp_path / "mask.png"), "--json"]) == 0
     cli = json.loads(capsys.readouterr().out)
-    with _client(tmp_path) as c:
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         api = c.post("/v1/refinements", json={
             "recording_id": rec_id, "frame": 1, "calibration_id": cal_id, "primitive": "plane",
@@ -368,14 +371,14 @@ def test_shot_refused_when_the_pose_changes(tmp_path, fixtures_dir):
     devices.close()
 
 
-def test_shot_refused_when_the_board_disagrees_with_depth(tmp_path, fixtures_dir):
+def test_shot_refused_when_the_board_disagrees_with_depth(tmp_path, fixtures_dir, backend):
     from dataclasses import replace
 
     rec = load_recording(fixtures_dir / "recordings" / "calibration")
     off, on = rec.load_frame(0), rec.load_frame(1)
     far = replace(on, depth=np.where(on.depth > 0, on.depth + 60, 0).astype(np.uint16))  # +6 cm
     devices = DeviceManager.from_cameras({"bench": ShotCamera([off, far])})
-    with _client(tmp_path, devices) as c:
+    with _client(tmp_path, devices, backend) as c:
         sid = c.post("/v1/calibration-sessions", json={
             "device_id": "bench", "checkerboard": {"cols": 8, "rows": 6, "square_m": 0.05}}
         ).json()["id"]
@@ -412,7 +415,7 @@ def test_measurements_in_worker_processes(tmp_path, box_data):
         assert c.post("/v1/dimensioning", json=body).status_code == 200
 
 
-def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys):
+def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys, backend):
     import json
 
     from slcapture.cli import main
@@ -421,7 +424,7 @@ def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys):
                  str(box_data["cal"] / "calibration.json"), "--primitive", "cuboid",
                  "--json"]) == 0
     cli = json.loads(capsys.readouterr().out)
-    with _client(tmp_path) as c:
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         m = c.post("/v1/dimensioning", json={"recording_id": rec_id, "frame": 0,
                                              "calibration_id": cal_id}).json()
@@ -432,7 +435,7 @@ def test_cli_refine_cuboid_and_dimensioning_agree(tmp_path, box_data, capsys):
     assert m["refined"]["cost"] == tidy(cli["cost"])
 
 
-def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data):
+def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data, backend):
     """PUT /v1/stations/{id}: a device, a roi and a division; then {"station_id"} alone tares
     and measures with them."""
     from drivers.replay import ReplayCamera
@@ -440,7 +443,7 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
     box_dir = fixtures_dir / "recordings" / "box"
     devices = DeviceManager.from_cameras(
         {"box": ReplayCamera(f"replay://{box_dir}?loop=1", box_dir, loop=True)})
-    with _client(tmp_path, devices) as c:
+    with _client(tmp_path, devices, backend) as c:
         _, cal_id = _upload(c, box_data)
         assert c.put("/v1/devices/box/calibration",
                      json={"calibration_id": cal_id}).status_code == 200
@@ -478,12 +481,13 @@ def test_station_resource_binds_device_and_roi(tmp_path, fixtures_dir, box_data)
         assert c.put("/v1/stations/a%20b", json={}).status_code == 422
 
 
-def test_preview_draws_the_board_where_it_is_found(tmp_path, fixtures_dir):
+def test_preview_draws_the_board_where_it_is_found(tmp_path, fixtures_dir, backend):
     from test_service_helpers import ShotCamera
 
     rec = load_recording(fixtures_dir / "recordings" / "calibration")
     bench = ShotCamera([rec.load_frame(i) for i in range(2)])
-    with _client(tmp_path, DeviceManager.from_cameras({"bench": bench}, rate_hz=20)) as c:
+    devices = DeviceManager.from_cameras({"bench": bench}, rate_hz=20)
+    with _client(tmp_path, devices, backend) as c:
         assert "X-Board-Found" not in c.get("/v1/devices/bench/preview.jpg").headers
         assert c.put("/v1/devices/bench/emitter", json={"on": False}).status_code == 200
         found = None
@@ -506,3 +510,4 @@ def test_preview_draws_the_board_where_it_is_found(tmp_path, fixtures_dir):
         for bad in ("1x6", "8", "axb"):
             r = c.get("/v1/devices/bench/preview.jpg", params={"board": bad})
             assert r.status_code == 422 and r.json()["error"]["code"] == "invalid_request"
+    devices.close()

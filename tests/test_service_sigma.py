@@ -4,11 +4,12 @@ refusing a box whose σ is above its share of the division (uncertainty_too_high
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from test_service_flows import BOX_TRUTH_SIZE_M, _client, _upload, box_data  # noqa: F401
 
 
-def test_sigma_frames_and_uncertainty_refusal(tmp_path, box_data):  # noqa: F811
-    with _client(tmp_path) as c:
+def test_sigma_frames_and_uncertainty_refusal(tmp_path, box_data, backend):  # noqa: F811
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id}
         one = c.post("/v1/dimensioning", json=body)
@@ -48,14 +49,14 @@ def test_sigma_frames_and_uncertainty_refusal(tmp_path, box_data):  # noqa: F811
         assert c.get("/v1/stations/tight").json()["sigma_share"] == 0.01
 
 
-def test_frames_captured_from_a_device(tmp_path, box_data):  # noqa: F811
+def test_frames_captured_from_a_device(tmp_path, box_data, backend):  # noqa: F811
     """``"frames": 2`` with a device: two captures, one after the other, one measurement."""
     from drivers.replay import ReplayCamera
     from slcapture.service.devices import DeviceManager
 
     cam = ReplayCamera(f"replay://{box_data['rec']}?loop=1", box_data["rec"], loop=True)
     devices = DeviceManager.from_cameras({"dev0": cam}, rate_hz=20)
-    with _client(tmp_path, devices) as c:
+    with _client(tmp_path, devices, backend) as c:
         _, cal_id = _upload(c, box_data)
         assert c.put("/v1/devices/dev0/calibration",
                      json={"calibration_id": cal_id}).status_code == 200
@@ -67,7 +68,10 @@ def test_frames_captured_from_a_device(tmp_path, box_data):  # noqa: F811
     devices.close()
 
 
-def test_station_refuses_a_box_without_sigma(tmp_path, box_data, monkeypatch):  # noqa: F811
+# not redis-pg: the patch reaches only this process (stub's worker threads), not a worker's
+@pytest.mark.parametrize("backend", ["embedded", "stub"])
+def test_station_refuses_a_box_without_sigma(tmp_path, box_data, monkeypatch,  # noqa: F811
+                                             backend):
     """A refinement whose σ could not be evaluated: no sigma_m, and a station refuses it."""
     from dataclasses import replace
 
@@ -76,7 +80,7 @@ def test_station_refuses_a_box_without_sigma(tmp_path, box_data, monkeypatch):  
     real = compute.refine
     monkeypatch.setattr(compute, "refine",
                         lambda *a, **k: replace(real(*a, **k), uncertainty=None))
-    with _client(tmp_path) as c:
+    with _client(tmp_path, backend=backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         body = {"recording_id": rec_id, "frame": 0, "calibration_id": cal_id}
         r = c.post("/v1/dimensioning", json=body)
