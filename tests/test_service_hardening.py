@@ -108,16 +108,15 @@ def test_lifespan_takes_the_lock(tmp_path):
 # -- 2. keys that mean something; the Host header --------------------------------------------
 
 
-def _app_client(tmp_path, **kw):
-    from fastapi.testclient import TestClient
+def _app_client(tmp_path, backend="embedded", **kw):
+    """The service with a fake camera ``dev0`` on ``backend`` (``service_backends``)."""
+    from service_backends import service_client
     from test_service_helpers import FakeCamera
 
-    from slcapture.service import create_app
     from slcapture.service.devices import DeviceManager
 
-    kw.setdefault("open_devices", False)
     devices = DeviceManager.from_cameras({"dev0": FakeCamera()})
-    return TestClient(create_app(Settings(data_dir=tmp_path / "data", **kw), devices=devices))
+    return service_client(tmp_path, backend, devices, **kw)
 
 
 def _code(resp, status: int) -> str:
@@ -125,10 +124,10 @@ def _code(resp, status: int) -> str:
     return resp.json()["error"]["code"]
 
 
-def test_open_mode_has_no_key_routes_and_checks_keys_sent(tmp_path):
+def test_open_mode_has_no_key_routes_and_checks_keys_sent(tmp_path, backend):
     from slcapture.service.security import create_key
 
-    with _app_client(tmp_path) as c:
+    with _app_client(tmp_path, backend) as c:
         assert _code(c.post("/v1/keys", json={"scope": "admin"}), 404) == "not_found"
         assert _code(c.get("/v1/keys"), 404) == "not_found"
         assert _code(c.delete("/v1/keys/0123456789ab"), 404) == "not_found"
@@ -230,7 +229,7 @@ def test_png_bomb_is_refused_from_its_header(tmp_path):
 
 
 @pytest.mark.parametrize("camera_says", ["its own size", "20000x20000"])
-def test_uploaded_png_bomb_is_refused_cheaply(tmp_path, camera_says):
+def test_uploaded_png_bomb_is_refused_cheaply(tmp_path, backend, camera_says):
     import json
 
     from test_service_helpers import png_bomb, zip_dir
@@ -241,7 +240,7 @@ def test_uploaded_png_bomb_is_refused_cheaply(tmp_path, camera_says):
         meta = json.loads((rec / "recording.json").read_text())
         meta["camera"]["width"] = meta["camera"]["height"] = 20000
         (rec / "recording.json").write_text(json.dumps(meta))
-    with _app_client(tmp_path) as c:
+    with _app_client(tmp_path, backend) as c:
         t0 = time.perf_counter()
         r = c.post("/v1/recordings", files={"file": ("r.zip", zip_dir(rec), "application/zip")})
         assert time.perf_counter() - t0 < 2.0
@@ -267,13 +266,13 @@ def test_mask_bomb_is_refused_from_its_header():
     assert time.perf_counter() - t0 < 0.5
 
 
-def test_errors_name_no_server_paths(tmp_path):
+def test_errors_name_no_server_paths(tmp_path, backend):
     from test_service_helpers import zip_dir, zip_members
 
     rec = _small_recording(tmp_path)
     good = zip_dir(rec, "myrec/")
     (rec / "frames" / "000001_ir.png").write_bytes(b"\x89PNG\r\n\x1a\ntruncated")
-    with _app_client(tmp_path) as c:
+    with _app_client(tmp_path, backend) as c:
         root = str(c.app.state.services.data.root)
         for prefix, name in (("", "frames/000001_ir.png"),
                              ("myrec/", "myrec/frames/000001_ir.png")):
@@ -313,8 +312,8 @@ def _invalid(resp, field: str, status: int = 422) -> dict:
     return body
 
 
-def test_requests_are_strict(tmp_path):
-    with _app_client(tmp_path) as c:
+def test_requests_are_strict(tmp_path, backend):
+    with _app_client(tmp_path, backend) as c:
         base = {"recording_id": "rec_0123456789abcdef", "calibration_id": "cal_0123456789abcdef"}
         problem = _invalid(c.post("/v1/dimensioning", json={**base, "frmae": 3}),
                            "frmae")["details"][0]["problem"]
@@ -336,8 +335,8 @@ def test_requests_are_strict(tmp_path):
         assert made.status_code == 201, made.text
 
 
-def test_invalid_roi_is_invalid_request(tmp_path):
-    with _app_client(tmp_path) as c:
+def test_invalid_roi_is_invalid_request(tmp_path, backend):
+    with _app_client(tmp_path, backend) as c:
         for roi in ([0, 0, 10], [0, 0, 10, 10, 1], [-1, 0, 10, 10], [0, 0, 1.5, 10]):
             _invalid(c.post("/v1/stations/st1/tare", json={"device_id": "dev0", "roi": roi}),
                      "roi")
@@ -347,8 +346,8 @@ def test_invalid_roi_is_invalid_request(tmp_path):
             assert "not inside the 64x48 image" in body["message"], body
 
 
-def test_malformed_json_and_multipart(tmp_path):
-    with _app_client(tmp_path) as c:
+def test_malformed_json_and_multipart(tmp_path, backend):
+    with _app_client(tmp_path, backend) as c:
         r = c.post("/v1/dimensioning", content=b'{"device_id": "dev0", "frame": ',
                    headers={"Content-Type": "application/json"})
         body = _invalid(r, "body")
@@ -410,7 +409,7 @@ def _fake_measurement(services, station_id, when=None):
     return m_id
 
 
-def test_lists_page_with_cursors(tmp_path):
+def test_lists_page_with_cursors(tmp_path, backend):
     import datetime as dt
 
     from test_service import small_calibration
@@ -420,7 +419,7 @@ def test_lists_page_with_cursors(tmp_path):
     from slcapture.service.db import JobRow
 
     save_calibration(small_calibration(), tmp_path / "cal")
-    with _app_client(tmp_path, start_jobs=False) as c:
+    with _app_client(tmp_path, backend, start_jobs=False) as c:
         services = c.app.state.services
         recs = [c.post("/v1/devices/dev0/recordings", json={"frames": 1}).json()["id"]
                 for _ in range(3)]
@@ -611,8 +610,8 @@ def test_health_says_whether_keys_are_needed_and_me_names_the_key(tmp_path):
 # -- 10. the small things -------------------------------------------------------------------
 
 
-def test_malformed_ids_say_what_their_ids_look_like(tmp_path):
-    with _app_client(tmp_path) as c:
+def test_malformed_ids_say_what_their_ids_look_like(tmp_path, backend):
+    with _app_client(tmp_path, backend) as c:
         for url, example in (("/v1/jobs/not-an-id", "job_0123456789abcdef"),
                              ("/v1/recordings/x", "rec_0123456789abcdef"),
                              ("/v1/calibrations/x", "cal_0123456789abcdef"),
@@ -624,8 +623,8 @@ def test_malformed_ids_say_what_their_ids_look_like(tmp_path):
             assert f"look like '{example}'" in r.json()["error"]["message"], r.text
 
 
-def test_too_large_says_megabytes(tmp_path):
-    with _app_client(tmp_path, max_upload_bytes=2 * 1024 * 1024) as c:
+def test_too_large_says_megabytes(tmp_path, backend):
+    with _app_client(tmp_path, backend, max_upload_bytes=2 * 1024 * 1024) as c:
         r = c.post("/v1/recordings", content=b"x" * (4 * 1024 * 1024),
                    headers={"Content-Type": "application/octet-stream"})
         assert _code(r, 413) == "too_large"
@@ -648,8 +647,8 @@ def test_answers_round_floats():
     assert tidy(float("inf")) == float("inf") and tidy(True) is True
 
 
-def test_session_coverage_bins_are_round(tmp_path):
-    with _app_client(tmp_path) as c:
+def test_session_coverage_bins_are_round(tmp_path, backend):
+    with _app_client(tmp_path, backend) as c:
         s = c.post("/v1/calibration-sessions", json={"device_id": "dev0"})
         assert s.status_code == 201
         assert "0000000" not in s.text and "9999999" not in s.text, s.text

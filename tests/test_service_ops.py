@@ -35,8 +35,9 @@ def _value(samples, name, **labels):
     return samples.get((name, frozenset(labels.items())))
 
 
-def test_metrics_count_requests_jobs_and_measurement_outcomes(tmp_path, box_data):  # noqa: F811
-    with service_client(tmp_path, "embedded") as c:
+def test_metrics_count_requests_jobs_and_measurement_outcomes(tmp_path, box_data,  # noqa: F811
+                                                             backend):
+    with service_client(tmp_path, backend) as c:
         rec_id, cal_id = _upload(c, box_data)
         for _ in range(3):
             assert c.get("/v1/health").status_code == 200
@@ -45,12 +46,13 @@ def test_metrics_count_requests_jobs_and_measurement_outcomes(tmp_path, box_data
         assert c.post("/v1/dimensioning", json=body).status_code == 200
         assert c.post("/v1/dimensioning", json={**body, "roi": list(FLOOR_ROI)}).status_code == 422
         services = c.app.state.services
-        services.jobs.stop()
-        services.jobs.kinds["echo"] = JobKind(lambda ctx: {"ok": True})
-        services.jobs.submit("echo", {})
-        queued = _samples(c.get("/metrics").text)
-        assert _value(queued, "slcapture_jobs", state="queued") == 1
-        services.jobs.run_one()
+        if backend == "embedded":  # a job run by hand: the worker thread is this process's
+            services.jobs.stop()
+            services.jobs.kinds["echo"] = JobKind(lambda ctx: {"ok": True})
+            services.jobs.submit("echo", {})
+            queued = _samples(c.get("/metrics").text)
+            assert _value(queued, "slcapture_jobs", state="queued") == 1
+            services.jobs.run_one()
         r = c.get("/metrics")
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/plain")
         m = _samples(r.text)
@@ -61,15 +63,22 @@ def test_metrics_count_requests_jobs_and_measurement_outcomes(tmp_path, box_data
     assert _value(m, req, method="POST", route="/v1/dimensioning", status="422") == 1
     assert _value(m, "slcapture_measurements_total", outcome="stored") == 1
     assert _value(m, "slcapture_measurements_total", outcome="no_box") == 1
-    assert _value(m, "slcapture_job_duration_seconds_count", kind="echo", state="done") == 1
     assert _value(m, "slcapture_jobs", state="queued") == 0
+    if backend == "embedded":
+        assert _value(m, "slcapture_job_duration_seconds_count", kind="echo",
+                      state="done") == 1
+    else:  # the jobs ran on the worker (its --metrics-port); here: the broker's queue
+        assert _value(m, "slcapture_broker_messages") == 0
+        assert _value(m, "slcapture_jobs", state="running") == 0
 
 
-def test_readyz_names_what_is_unreachable(tmp_path, monkeypatch):
-    with service_client(tmp_path, "embedded") as c:
+def test_readyz_names_what_is_unreachable(tmp_path, monkeypatch, backend):
+    with service_client(tmp_path, backend) as c:
         r = c.get("/readyz")
         assert r.status_code == 200
-        assert r.json() == {"status": "ready", "checks": {"database": "ok", "data_store": "ok"}}
+        assert r.json() == {"status": "ready", "checks": {
+            "database": "ok", "data_store": "ok",
+            **({"broker": "ok"} if backend == "redis-pg" else {})}}
 
         def full(*_):
             raise OSError(28, "No space left on device")
