@@ -49,7 +49,6 @@ REDIS_PG = pytest.param("redis-pg", marks=pytest.mark.integration)
 BACKENDS = ["embedded", "stub", REDIS_PG]
 API_BACKENDS = ["embedded", REDIS_PG]
 
-_databases: dict[Path, str] = {}
 
 
 def servers_or_skip() -> None:
@@ -171,14 +170,6 @@ def close_cluster() -> None:
 
 #: set by ``tests/conftest.py``: where the shared cluster keeps its data directory
 CLUSTER_ROOT: list = []
-
-
-def _database(tmp_path: Path, backend: str) -> str | None:
-    if backend != "redis-pg":
-        return None
-    if tmp_path not in _databases:
-        _databases[tmp_path] = fresh_pg_database()
-    return _databases[tmp_path]
 
 
 def worker_process(data_dir: Path, database: str, broker: str = REDIS_URL,

@@ -29,6 +29,9 @@ def _settings_from_args(args: argparse.Namespace):
         if args.device is None and "SLCAPTURE_DEVICES" not in os.environ:
             raise CliError("--edge needs --device URI (repeatable): the cameras plugged into "
                            "this machine")
+        if args.broker is None and "SLCAPTURE_BROKER" not in os.environ:
+            raise CliError("--edge needs --broker redis://HOST:6379/0: the queue its frames "
+                           "go to")
         given["edge"] = True
     workers = getattr(args, "compute_workers", None)
     if workers is not None:

@@ -58,6 +58,9 @@ class Services:
 
         if role not in ("api", "worker"):
             raise ValueError(f"role must be 'api' or 'worker', got {role!r}")
+        if settings.edge and role == "api" and broker is None and settings.broker is None:
+            raise StartupError("an edge node needs a broker: its frames go to workers on "
+                               "other machines (give --broker redis://HOST:6379/0)")
         self.settings = settings
         self.role = role
         # before anything else: a second server on this data dir would resume our jobs. On a

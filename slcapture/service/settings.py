@@ -98,13 +98,12 @@ class Settings(BaseSettings):
                            "replicas' job recovery")
 
     @model_validator(mode="after")
-    def _edge_shares_the_queue(self):
-        if self.edge and (self.broker is None or self.database is None):
-            missing = " and ".join(n for n, v in (("broker", self.broker),
-                                                  ("database", self.database)) if v is None)
-            raise ValueError(f"an edge node needs {missing}: its frames go to workers on "
-                             "other machines through the broker, its results to the shared "
-                             "database (give --broker redis://… and --database "
+    def _edge_shares_the_database(self):
+        # the broker is checked where it is known (``Services``: a URL here, or a broker
+        # object handed to ``create_app``)
+        if self.edge and self.database is None:
+            raise ValueError("an edge node needs database: its results go to the database "
+                             "the workers and replicas share (give --database "
                              "postgresql+psycopg://…)")
         return self
 
