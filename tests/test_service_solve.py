@@ -76,3 +76,37 @@ def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir, backend):
         assert j3["state"] == "done", j3
         assert j3["result"]["calibration_id"] != cal_id  # a new calibration from the same shots
     devices.close()
+
+
+def test_solve_cancelled_through_the_api(tmp_path, fixtures_dir, backend):
+    """``DELETE /v1/jobs/{id}`` right after the solve was submitted: queued, it is cancelled
+    at once; running, at its next progress report; either way nothing is stored."""
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    frames = [rec.load_frame(i) for i in range(8)]
+    cam = ShotCamera(frames)
+    devices = DeviceManager.from_cameras({"bench": cam})
+    with _client(tmp_path, devices, backend) as c:
+        sid = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()["id"]
+        for pose in range(4):
+            cam.pose = pose
+            plane = frames[2 * pose + 1].reference_plane.to_json()
+            assert c.post(f"/v1/calibration-sessions/{sid}/shots",
+                          json={"reference_plane": plane}).status_code == 201
+        job_id = c.post(f"/v1/calibration-sessions/{sid}/solve",
+                        json={"center_iterations": 3, "alternation_iterations": 0,
+                              "blur_levels_px": [2.0], "stride_px": 4}).json()["id"]
+        r = c.delete(f"/v1/jobs/{job_id}")
+        assert r.status_code == 200 and r.json()["state"] in ("queued", "running",
+                                                              "cancelled"), r.text
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            j = c.get(f"/v1/jobs/{job_id}").json()
+            if j["state"] in ("done", "failed", "cancelled"):
+                break
+            time.sleep(0.05)
+        assert j["state"] == "cancelled", j
+        assert j["result"] is None
+        assert c.get("/v1/calibrations", params={"source": "session"}).json()["items"] == []
+        again = c.delete(f"/v1/jobs/{job_id}")  # a finished job is unchanged
+        assert again.status_code == 200 and again.json()["state"] == "cancelled"
+    devices.close()
