@@ -13,9 +13,10 @@ def register(subparsers) -> None:
     from slcapture.cli.cmd_serve import add_log_flag, add_store_flags
 
     p = subparsers.add_parser(
-        "worker", help="run the service's jobs (measurements, calibration solves) from Redis",
+        "worker", help="run the service's jobs (measurements, solves, refinements …) from Redis",
         description="Run jobs that 'slcapture serve --broker URL' replicas submit: box "
-                    "measurements and calibration solves. Any number of workers on any "
+                    "measurements, calibration solves, refinements, station tares and "
+                    "verifications. Any number of workers on any "
                     "machine that shares the database and the data directory; each "
                     "measurement is stored once. Stops on SIGTERM or Ctrl-C after its "
                     "current jobs.")
