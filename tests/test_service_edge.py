@@ -136,3 +136,9 @@ def test_refinement_tare_verify_are_jobs_stored_once(tmp_path, box_data, backend
                                               "init": {"normal": [0, 0, 1],
                                                        "distance_m": 0.001}})
         assert bad.status_code == 422 and bad.json()["error"]["code"] == "refinement_failed"
+        from slcapture.service import measure
+
+        with pytest.raises(ValueError, match="a refinement on a broker queue needs its job_"):
+            measure.refinement(services, frame=services.caches.frame(rec_id, 0),
+                               calibration=services.caches.calibration(cal_id), kind="plane",
+                               init=None, mask=None, roi=None, method="fast")
