@@ -58,6 +58,9 @@ class Services:
 
         if role not in ("api", "worker"):
             raise ValueError(f"role must be 'api' or 'worker', got {role!r}")
+        if settings.edge and role == "api" and broker is None and settings.broker is None:
+            raise StartupError("an edge node needs a broker: its frames go to workers on "
+                               "other machines (give --broker redis://HOST:6379/0)")
         self.settings = settings
         self.role = role
         # before anything else: a second server on this data dir would resume our jobs. On a
@@ -95,7 +98,7 @@ class Services:
         if role == "api":
             self.metrics.watch_queue(self)
         self.leader: Leader | None = None
-        if self.jobs.remote and role == "api":
+        if self.jobs.remote and role == "api" and not settings.edge:
             self.leader = Leader(Lease(self.db, "recovery", ttl_s=settings.lease_ttl_s),
                                  self.jobs.recover)
         self._own_devices = devices is None
@@ -113,7 +116,9 @@ class Services:
 
     def recover(self) -> None:
         """Start-up recovery of jobs: here (embedded, under the data dir's lock) or by the
-        leader of the replicas (each of its turns)."""
+        leader of the replicas (each of its turns); an edge node leaves it to the replicas."""
+        if self.settings.edge:
+            return
         if self.leader is None:
             self.jobs.recover()
         else:

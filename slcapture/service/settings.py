@@ -15,7 +15,7 @@ import ipaddress
 import os
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 __all__ = ["DEFAULT_DEVICE", "Settings", "is_loopback"]
@@ -90,6 +90,22 @@ class Settings(BaseSettings):
                                 "replica takes over this long after its holder stopped")
     broker_heartbeat_s: float = Field(
         15.0, gt=0, description="a worker silent this long is dead: its jobs go to another")
+    edge: bool = Field(
+        False, description="an edge node: the server on the machine the cameras are plugged "
+                           "into; it captures, stages the frames in the shared data store and "
+                           "queues the work for 'slcapture worker' processes elsewhere; "
+                           "needs broker and a shared database; takes no part in the "
+                           "replicas' job recovery")
+
+    @model_validator(mode="after")
+    def _edge_shares_the_database(self):
+        # the broker is checked where it is known (``Services``: a URL here, or a broker
+        # object handed to ``create_app``)
+        if self.edge and self.database is None:
+            raise ValueError("an edge node needs database: its results go to the database "
+                             "the workers and replicas share (give --database "
+                             "postgresql+psycopg://…)")
+        return self
 
     @field_validator("broker")
     @classmethod
