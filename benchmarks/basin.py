@@ -1,6 +1,7 @@
 """Convergence basin: refine from the truth perturbed by realistic initial errors.
 
     .venv/bin/python benchmarks/basin.py [--quick] [--seed S] [--trials N] [--png PATH]
+        [--only box|sphere|plane]
 
 Frames of the ideal simulator (one Astra unit, seed 61, the exported true calibration):
 boxes of 32.4 × 26.4 × 10 cm on a floor seen by a station camera (1.4 and 1.7 m above it,
@@ -321,6 +322,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="noise and perturbation seed")
     ap.add_argument("--trials", type=int, default=None, help="runs per frame and size")
     ap.add_argument("--png", type=Path, default=DEFAULT_PNG, help=f"default {DEFAULT_PNG}")
+    ap.add_argument("--only", choices=("box", "sphere", "plane"), default=None,
+                    help="one primitive's frames alone")
     args = ap.parse_args(argv)
     print("$ " + " ".join(["python", "benchmarks/basin.py", *(argv or sys.argv[1:])]))
     n = 1 if args.quick else 2
@@ -330,8 +333,9 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    frames = (_box_frames(n, args.seed) + _sphere_frames(n, args.seed)
-              + _plane_frames(n, args.seed))
+    make = {"box": _box_frames, "sphere": _sphere_frames, "plane": _plane_frames}
+    frames = [f for kind, frames_of in make.items() if args.only in (None, kind)
+              for f in frames_of(n, args.seed)]
     results = run(frames, trials, args.seed, log)
     print(table(results))
     png = draw_png(results, args.png, f"convergence basin ({'quick' if args.quick else 'full'},"

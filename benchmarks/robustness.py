@@ -1,6 +1,7 @@
 """The model-mismatch sweep: every assumption the refiner's model does not share, one at a time.
 
     .venv/bin/python benchmarks/robustness.py [--quick] [--seed S] [--rows NAME,NAME…]
+        [--poses N] [--only box|sphere]
 
 The base condition is the ideal simulator (one Astra unit, seed 51) with the simulator's
 exported true calibration: a 32.4 × 26.4 × 10 cm box (albedo 0.8) on a floor (0.5) seen
@@ -19,8 +20,11 @@ Per row: the box's worst-dimension error (depth alone: ``core.detect.detect_box`
 the floor from the detection; refined: ``benchmarks.measure.refine_primitive`` on that
 floor) and the sphere's radius error (depth alone: ``core.detect.detect_sphere`` —
 background plane removed, RANSAC 2.5 mm and a least-squares polish, as
-``benchmarks/refine.py``; refined with the wall as background), means over the poses.
-Flags: ``WORSE`` where refined is worse than depth alone, ``>5`` where depth alone is
+``benchmarks/refine.py``; refined with the wall as background) and the sphere's centre
+error, means over the poses. ``--only`` runs the boxes or the spheres alone (the other
+columns then read —).
+Flags: ``WORSE`` where refined is worse than depth alone (``WORSE sphere centre`` for the
+centre), ``>5`` where depth alone is
 within 10 mm on a box and refined is not within 5 mm (a refused refinement counts as
 not within 5 mm), and poses where nothing was found or the refiner refused. Box errors are
 against the nominal ``size_m`` (a bulged top's highest point is ``top_bulge_m`` above it).
@@ -175,8 +179,9 @@ def sphere_doc(cond: Condition, pose: tuple) -> dict:
     return doc
 
 
-def measure_sphere(doc: dict, calibration, seed: int) -> tuple[float, float]:
-    """(depth-alone radius error mm, refined radius error mm); nan when not found."""
+def measure_sphere(doc: dict, calibration, seed: int) -> tuple[float, float, float, float]:
+    """(depth-alone radius error, refined radius error, depth-alone centre error, refined
+    centre error) in mm; nan when not found or refused."""
     sim = Simulator(parse_scene(doc, doc["name"]), seed=seed)
     cal = calibration if calibration is not None else sim.true_calibration()
     frame = sim.render(0)
@@ -184,32 +189,34 @@ def measure_sphere(doc: dict, calibration, seed: int) -> tuple[float, float]:
     try:
         det = detect_sphere(depth_m(frame), cal.camera)
     except DetectionError:
-        return float("nan"), float("nan")
-    e0 = 1000 * sphere_errors(det.primitive, truth).radius_m
+        return (float("nan"),) * 4
+    e0 = sphere_errors(det.primitive, truth)
     try:
         res = refine_primitive(frame.ir, cal, det.primitive,
                                background=det.extra.get("background_plane"))
     except RefineError:
-        return e0, float("nan")
-    return e0, 1000 * sphere_errors(res.refined, truth).radius_m
+        return 1000 * e0.radius_m, float("nan"), 1000 * e0.center_m, float("nan")
+    e1 = sphere_errors(res.refined, truth)
+    return 1000 * e0.radius_m, 1000 * e1.radius_m, 1000 * e0.center_m, 1000 * e1.center_m
 
 
-def run_row(name: str, cond: Condition, n_poses: int, seed: int, log) -> dict:
+def run_row(name: str, cond: Condition, n_poses: int, seed: int, log,
+            only: str | None = None) -> dict:
     t0 = time.perf_counter()
     box_rows, sphere_rows = [], []
     cal = _calibration(cond, log)
-    for pose in BOX_POSES[:n_poses]:
+    for pose in BOX_POSES[:n_poses] if only != "sphere" else ():
         r = measure_box(box_doc(cond, pose), cal, seed=seed)
         box_rows.append((r.detected_worst_mm, r.refined_worst_mm))
-    if not cond.box_only:
+    if not cond.box_only and only != "box":
         for pose in SPHERE_POSES[:n_poses]:
             sphere_rows.append(measure_sphere(sphere_doc(cond, pose), cal, seed))
     out = {"name": name, "box": np.array(box_rows, dtype=float).reshape(-1, 2),
-           "sphere": np.array(sphere_rows, dtype=float).reshape(-1, 2),
+           "sphere": np.array(sphere_rows, dtype=float).reshape(-1, 4),
            "elapsed_s": time.perf_counter() - t0}
-    b, s = _means(out["box"]), _means(out["sphere"])
+    b, s, c = _means(out["box"]), _means(out["sphere"]), _means(out["sphere"][:, 2:])
     log(f"  {name:42s} box {b[0]:5.1f} → {b[1]:5.1f} mm, sphere radius {s[0]:5.2f} → "
-        f"{s[1]:5.2f} mm ({out['elapsed_s']:.0f} s)")
+        f"{s[1]:5.2f} mm, centre {c[0]:5.2f} → {c[1]:5.2f} mm ({out['elapsed_s']:.0f} s)")
     return out
 
 
@@ -231,6 +238,9 @@ def flags(row: dict) -> list[str]:
         out.append("WORSE box")
     if np.isfinite(s[1]) and s[1] > s[0]:
         out.append("WORSE sphere")
+    c = _means(row["sphere"][:, 2:]) if row["sphere"].shape[1] >= 4 else (np.nan, np.nan)
+    if np.isfinite(c[1]) and c[1] > c[0]:
+        out.append("WORSE sphere centre")
     a = row["box"]
     if len(a) and np.any(np.isfinite(a[:, 0]) & (a[:, 0] <= 10.0) & ~(a[:, 1] <= 5.0)):
         out.append("box >5")
@@ -247,13 +257,15 @@ def flags(row: dict) -> list[str]:
 
 def table(rows: list[dict]) -> str:
     head = ("| condition | boxes | box worst dim, depth alone [mm] | refined [mm] | spheres | "
-            "sphere radius, depth alone [mm] | refined [mm] | flags |")
+            "sphere radius, depth alone [mm] | refined [mm] | sphere centre, depth alone [mm] | "
+            "refined [mm] | flags |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
-        b, s = _means(r["box"]), _means(r["sphere"])
-        sph = (f"{len(r['sphere'])} | {s[0]:.2f} | {s[1]:.2f}" if len(r["sphere"])
-               else "— | — | —")
-        lines.append(f"| {r['name']} | {len(r['box'])} | {b[0]:.1f} | {b[1]:.1f} | {sph} | "
+        b, s, c = _means(r["box"]), _means(r["sphere"]), _means(r["sphere"][:, 2:])
+        sph = (f"{len(r['sphere'])} | {s[0]:.2f} | {s[1]:.2f} | {c[0]:.2f} | {c[1]:.2f}"
+               if len(r["sphere"]) else "— | — | — | — | —")
+        box = (f"{len(r['box'])} | {b[0]:.1f} | {b[1]:.1f}" if len(r["box"]) else "— | — | —")
+        lines.append(f"| {r['name']} | {box} | {sph} | "
                      f"{', '.join(flags(r)) or ''} |")
     return "\n".join(lines)
 
@@ -266,6 +278,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rows", default=None, help="comma-separated row names (default: all)")
     ap.add_argument("--poses", type=int, default=None,
                     help="box and sphere poses per row (default 3, 1 with --quick)")
+    ap.add_argument("--only", choices=("box", "sphere"), default=None,
+                    help="run the boxes or the spheres alone")
     args = ap.parse_args(argv)
     print("$ " + " ".join(["python", "benchmarks/robustness.py", *(argv or sys.argv[1:])]))
     names = (args.rows.split(",") if args.rows else QUICK_ROWS if args.quick else tuple(ROWS))
@@ -278,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
-    rows = [run_row(n, ROWS[n], n_poses, args.seed, log) for n in names]
+    rows = [run_row(n, ROWS[n], n_poses, args.seed, log, args.only) for n in names]
     print(table(rows))
     print(f"\n{len(rows)} rows × {n_poses} box / sphere poses, "
           f"{time.perf_counter() - t0:.0f} s in all (seed {args.seed}); means over the poses; "

@@ -275,7 +275,8 @@ def prepare(calibration: Calibration, kind: str = "plane", background: bool = Fa
         levels = [(s, b) for s, b, _, _ in ON_FLOOR_LEVELS] + [(s, b) for s, b, _ in
                                                                 FLOOR_LEVELS]
     elif background:
-        levels = [(s, b) for s, b, _, _ in SILHOUETTE_LEVELS["sphere"]]
+        levels = [(s, b) for s, b, _, _ in (SPHERE_SCENE_LEVELS if SPHERE_SCENE and kind == "sphere"
+                                            else SILHOUETTE_LEVELS["sphere"])]
     else:
         levels = [(s, b) for s, b, _ in FAST_LEVELS]
     levels.append((1.0, 0.0))  # the full-resolution reference cost
@@ -571,6 +572,8 @@ class _Level:
 
         Labels: 0 nothing, 1 the lit background, 2 + face (a sphere: 2) the lit primitive,
         ``SHADOW_LABEL`` every surface the projector does not light."""
+        if isinstance(primitive, Sphere):
+            return self._render_sphere_scene(primitive, tr)
         b_value, b_valid, b_hit = self.background[0], self.background[1], self.background[5]
         labels = np.zeros(len(tr.valid), dtype=np.int8)
         labels[tr.valid] = 2
@@ -595,6 +598,98 @@ class _Level:
             self._scene_raw = (primitive, labels, raw)
         vimg = cv2.GaussianBlur(raw * gains, (0, 0), self.virtual_sigma)
         return tr, labels, vimg
+
+    def _render_sphere_scene(self, sphere: Sphere, tr) -> tuple:
+        """``_render_scene`` of a sphere, anti-aliased: ``(trace, labels, virtual image)``.
+
+        Every pixel mixes the sphere and what lies behind it by the sphere's *coverage*, a
+        ramp of one pixel across its projected outline from the signed angular distance of
+        the pixel's ray to the limb cone (``_sphere_coverage``); behind it the wall mixes its
+        lit dots and the sphere's projector shadow by the shadow's coverage, from the same
+        cone seen from the projector (``_sphere_shadow``). A rim pixel whose ray misses the
+        sphere takes the pattern at the sphere's point nearest to the ray (the limb point: the
+        same value its neighbour inside tends to). So the view, and the cost, change
+        smoothly under sub-pixel motion of the limb and of the shadow's edge, where a
+        point-sampled view is a staircase that stops forward differences early. Each region
+        (lit sphere, lit wall, shadow) is scaled by its local brightness in the observed
+        image (``_label_gain_fields`` on the hard labels, coverage ≥ ½), then the whole view
+        is blurred by the level's blur and the PSF. Labels as ``_render_scene``'s."""
+        b = self.bundle
+        c, rho = sphere.center_m, sphere.radius_m
+        cov = _sphere_coverage(b, c, rho, self.camera.fx)
+        n = len(cov)
+        # the sphere's value on every ray it (partly) covers
+        s_val = np.where(tr.valid, tr.value, 0.0).astype(np.float32)
+        s_lit = tr.valid.copy()
+        rim = np.flatnonzero((cov > 0.0) & ~tr.hit)
+        if rim.size:
+            val, lit = self._limb_values(sphere, b.rays[rim])
+            s_val[rim] = val
+            s_lit[rim] = lit
+        b_value, b_valid, b_points, b_u, b_v, b_hit = self.background
+        shadow = np.zeros(n, dtype=np.float32)
+        idx = np.flatnonzero(b_hit)
+        box = _pattern_box(self.calibration, sphere)
+        if box is not None:
+            u0, u1, v0, v1 = box
+            bu, bv = b_u[idx], b_v[idx]
+            # 2 pattern pixels more: the shadow's anti-aliased edge reaches beyond its box
+            idx = idx[(bu >= u0 - 2) & (bu <= u1 + 2) & (bv >= v0 - 2) & (bv <= v1 + 2)]
+        shadow[idx] = _sphere_shadow(b_points[idx], c, rho,
+                                     self.calibration.projector_center_c, self.camera.fx)
+        # hard labels (coverage ≥ ½): what ``render`` reports
+        labels = np.zeros(n, dtype=np.int8)
+        on_wall = b_hit & (cov < 0.5)
+        labels[on_wall] = SHADOW_LABEL
+        labels[on_wall & b_valid & (shadow < 0.5)] = 1
+        on_sphere = cov >= 0.5
+        labels[on_sphere] = SHADOW_LABEL
+        labels[on_sphere & s_lit] = 2
+        labels = self._image(labels, np.int8)
+        # each region's share of every pixel: lit sphere, lit wall, the unlit rest
+        cov_i = self._image(cov, np.float32)
+        w_sph = cov_i * self._image(s_lit, np.float32)
+        lit_wall = self._image(b_valid, np.float32) * (1.0 - self._image(shadow, np.float32))
+        w_wall = (1.0 - cov_i) * lit_wall
+        w_dark = (1.0 - cov_i) * (self._image(b_hit, np.float32) - lit_wall) + cov_i - w_sph
+        v_sph = self._image(s_val, np.float32)
+        v_wall = self._image(b_value.astype(np.float32), np.float32)
+        if self._frozen_gains is not None:
+            g_sph, g_wall, g_dark = self._frozen_gains
+        else:
+            g_sph, g_wall, g_dark = (
+                _soft_gain(self._observed_sharp, v, wk, self.gain_window)
+                for v, wk in ((v_sph, w_sph), (v_wall, w_wall), (None, w_dark)))
+            # the gains at this sphere, held while a Jacobian is taken (``evaluate_fd``)
+            self._scene_raw = (sphere, None, (g_sph, g_wall, g_dark))
+        view = w_sph * g_sph * v_sph + w_wall * g_wall * v_wall + w_dark * g_dark
+        vimg = cv2.GaussianBlur(view, (0, 0), self.virtual_sigma)
+        return tr, labels, vimg
+
+    def _limb_values(self, sphere: Sphere, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(pattern value float32 (M,), lit bool (M,))`` at the points of ``sphere``
+        nearest to ``rays`` ``(M, 3)`` (rays that just miss it: their rim pixels are partly
+        covered)."""
+        c, rho = sphere.center_m, sphere.radius_m
+        d = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        closest = d * (d @ c)[:, None]
+        off = closest - c
+        off /= np.maximum(np.linalg.norm(off, axis=1, keepdims=True), 1e-12)
+        q = c + rho * off
+        cal = self.calibration
+        o = cal.projector_center_c
+        lit = np.einsum("ij,ij->i", q - c, o - q) > 0.0
+        xp = cal.camera_to_projector.apply(q)
+        proj = cal.projector
+        z = np.where(xp[:, 2] > 1e-9, xp[:, 2], 1.0)
+        u = proj.f * xp[:, 0] / z + proj.cx
+        v = proj.f * xp[:, 1] / z + proj.cy
+        lit &= ((xp[:, 2] > 1e-9) & (u >= 0) & (u <= proj.width - 1) & (v >= 0)
+                & (v <= proj.height - 1))
+        val = np.zeros(len(q), dtype=np.float32)
+        if lit.any():
+            val[lit] = self.lookup.sample(u[lit], v[lit], False)[0]
+        return val, lit
 
     def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """``img`` normalised over ``valid`` (bool), or per region of a label image (a scene
@@ -665,8 +760,8 @@ class _Level:
                 self._last_view = None
                 valid, vimg = self._render_view(primitive)
             _, labels, raw = self._scene_raw
-            self._frozen_gains = _label_gain_fields(self._observed_sharp, raw, labels,
-                                                    self.gain_window, self._boxes(labels))
+            self._frozen_gains = raw if labels is None else _label_gain_fields(  # None: a sphere's
+                self._observed_sharp, raw, labels, self.gain_window, self._boxes(labels))
         try:
             for k, h in enumerate(steps):
                 e = np.zeros(len(steps))
@@ -744,6 +839,64 @@ class _Level:
         res = ((obs_n - v_n) * w).reshape(-1)
         jw = (j_n * w).reshape(len(jac), -1)
         return _Eval(primitive, _dot(res, res) / n, n, _gram(jw), _matvec(jw, res), jw, res)
+
+
+def _soft_gain(observed: np.ndarray, virtual: np.ndarray | None, weight: np.ndarray,
+               window: int) -> np.ndarray:
+    """``(H, W)`` float32: a region's local brightness gain for soft region weights ``weight``
+    (its share of each pixel): ``(B(I w) + a G) / (B(V w) + a)`` over a ``window`` box, ``G``
+    the region's ratio over the whole crop and ``a`` two pixels' worth of its mean virtual
+    value — so that the gain changes smoothly as pixels enter or leave the region and stays
+    bounded where the region has few pixels near. ``virtual`` None: a flat region (1)."""
+    v = np.ones_like(weight) if virtual is None else virtual
+    vw = v * weight
+    tot_w, tot_vw = float(weight.sum()), float(vw.sum())
+    if tot_w <= 1e-6 or tot_vw <= 1e-9:
+        return np.zeros_like(weight)
+    big = float((observed * weight).sum()) / tot_vw
+    a = 2.0 * tot_vw / tot_w
+    num = cv2.boxFilter(observed * weight, -1, (window, window), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(vw, -1, (window, window), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    return ((num + a * big) / (den + a)).astype(np.float32)
+
+
+def _sphere_coverage(bundle: RayBundle, center_m: np.ndarray, radius_m: float,
+                     focal_px: float) -> np.ndarray:
+    """``(N,)`` float32 in [0, 1]: the share of each ray's pixel covered by the sphere's
+    image, a one-pixel ramp ``½ + s`` of the signed distance ``s`` (pixels, > 0 inside) of
+    the ray to the sphere's limb cone: ``(asin(r/|c|) − ∠(ray, c)) · focal_px``. A ray
+    meets the sphere exactly where ``s > 0`` (coverage above ½)."""
+    cn = float(np.linalg.norm(center_m))
+    if cn <= radius_m:  # the camera inside the sphere: every ray meets it
+        return np.ones(len(bundle), dtype=np.float32)
+    cos_t = bundle.dot(center_m) / (np.sqrt(bundle.norm2) * cn)
+    s = (np.arcsin(radius_m / cn) - np.arccos(np.clip(cos_t, -1.0, 1.0))) * focal_px
+    return np.clip(0.5 + s, 0.0, 1.0).astype(np.float32)
+
+
+def _sphere_shadow(points_c: np.ndarray, center_m: np.ndarray, radius_m: float,
+                   projector_c: np.ndarray, focal_px: float) -> np.ndarray:
+    """``(M,)`` float32 in [0, 1]: how much of each background point's pixel (points
+    ``(M, 3)``, camera frame) lies in the sphere's projector shadow — the ramp of
+    ``_sphere_coverage`` for the cone from the projector centre ``projector_c`` around the
+    sphere, its angular distance turned into metres at the point and into camera pixels
+    (``focal_px / z``). 0 for points nearer the projector than the sphere's centre."""
+    if len(points_c) == 0:
+        return np.zeros(0, dtype=np.float32)
+    cc = center_m - projector_c
+    ccn = float(np.linalg.norm(cc))
+    if ccn <= radius_m:
+        return np.ones(len(points_c), dtype=np.float32)
+    q = points_c - projector_c
+    qn = np.maximum(np.linalg.norm(q, axis=1), 1e-12)
+    cos_t = (q @ cc) / (qn * ccn)
+    ang = np.arcsin(radius_m / ccn) - np.arccos(np.clip(cos_t, -1.0, 1.0))
+    s = ang * qn * focal_px / np.maximum(points_c[:, 2], 1e-9)
+    out = np.clip(0.5 + s, 0.0, 1.0)
+    out[qn <= ccn] = 0.0
+    return out.astype(np.float32)
 
 
 # -- input checks ----------------------------------------------------------------------------
@@ -1277,11 +1430,22 @@ GAIN_WINDOW = 21
 """Window (px) of the per-region brightness gains of a scene level's virtual view."""
 SHADOW_LABEL = 8
 """A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
-SPHERE_SCENE = False
-"""Spheres with a background refined by the scene cost (``SPHERE_SCENE_LEVELS``) instead of
-the silhouette levels: not yet the default (README, the refiner's known gaps)."""
-SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 1.0, 1.0, 8),
+SPHERE_SCENE = True
+"""Spheres with a background are refined by ``SPHERE_SCENE_LEVELS`` (their image-blurred
+levels on the anti-aliased scene cost, ``_Level._render_sphere_scene``); False: the
+silhouette levels of the second session (``SILHOUETTE_LEVELS["sphere"]``)."""
+SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.25, 4.0, 2.0, 8),
+                                                                    (0.5, 1.0, 1.0, 8),
+                                                                    (1.0, 1.0, 0.0, 3),
                                                                     (1.0, 0.5, 0.5, 8))
+"""A sphere before its background: ``(scale, pattern blur σ, image blur σ, iterations)``.
+The image-blurred levels compare the scene (sphere, wall, the sphere's projector shadow;
+anti-aliased limb and shadow edge; per-region gains; the PSF) over the fixed region (the
+initial silhouette grown by 16 px): quarter size at 2 px (the detector's centres start
+5–6 mm off), half size at 1 px, then — after the analytic level on the dots, which fixes the
+front surface's depth that the scene levels see only weakly (their cost has a long valley
+in centre depth against radius) — full size at 0.5 px, where the limb is measured. Measured
+on the robustness sweep's spheres (README, *Decisions*)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the

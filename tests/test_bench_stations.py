@@ -163,6 +163,9 @@ def test_robustness_flags():
     assert robustness.flags(row) == ["WORSE sphere", "box >5"]
     row = {"box": np.array([[12.0, 6.0], [np.nan, np.nan]]), "sphere": np.zeros((0, 2))}
     assert robustness.flags(row) == ["1 box(es) not found"]
+    # spheres with their centre errors (depth alone, refined): radius better, centre worse
+    row = {"box": np.zeros((0, 2)), "sphere": np.array([[0.5, 0.3, 1.0, 1.5]])}
+    assert robustness.flags(row) == ["WORSE sphere centre"]
     row = {"box": np.array([[4.0, 4.5]]), "sphere": np.zeros((0, 2))}
     assert robustness.flags(row) == ["WORSE box"]
     # a refinement the refiner refused: not within 5 mm, and said so
