@@ -292,6 +292,8 @@ def main(argv: list[str] | None = None) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    if args.only == "sphere":  # the rows without spheres
+        names = [n for n in names if not ROWS[n].box_only]
     rows = [run_row(n, ROWS[n], n_poses, args.seed, log, args.only) for n in names]
     print(table(rows))
     print(f"\n{len(rows)} rows × {n_poses} box / sphere poses, "

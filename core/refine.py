@@ -621,6 +621,16 @@ class _Level:
         # the sphere's value on every ray it (partly) covers
         s_val = np.where(tr.valid, tr.value, 0.0).astype(np.float32)
         s_lit = tr.valid.copy()
+        o = self.calibration.projector_center_c
+        if SPHERE_SHADING:
+            # Lambertian: the projector's irradiance falls with the cosine of its incidence,
+            # to 0 at the sphere's terminator near the limb
+            idx = np.flatnonzero(s_lit)
+            x = b.rays[idx] * tr.t[idx, None]
+            to_p = o - x
+            cos_i = (np.einsum("ij,ij->i", tr.normals[idx], to_p)
+                     / np.linalg.norm(to_p, axis=1))
+            s_val[idx] *= np.maximum(cos_i, 0.0).astype(np.float32)
         rim = np.flatnonzero((cov > 0.0) & ~tr.hit)
         if rim.size:
             val, lit = self._limb_values(sphere, b.rays[rim])
@@ -689,6 +699,10 @@ class _Level:
         val = np.zeros(len(q), dtype=np.float32)
         if lit.any():
             val[lit] = self.lookup.sample(u[lit], v[lit], False)[0]
+        if SPHERE_SHADING:
+            to_p = o - q
+            val *= np.maximum(np.einsum("ij,ij->i", off, to_p) / np.linalg.norm(to_p, axis=1),
+                              0.0).astype(np.float32)
         return val, lit
 
     def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
@@ -1076,6 +1090,93 @@ class _Free:
         return None  # the primitive's own step parameters
 
 
+class _SphereCone:
+    """A sphere's step parameters in its scene levels: the centre's move ``δ[:3]`` with the
+    radius scaled along (``r' = (r + δ[3]) |c'| / |c|``), so that moving the centre along the
+    line of sight keeps the silhouette: the scene cost's long valley (centre depth against
+    radius, which only the dots separate) lies along one parameter's axis instead of across
+    two, where Levenberg–Marquardt's diagonal damping stalled. The prior as ``_Free``'s."""
+
+    sigma = _PRIOR_SIGMA["sphere"]
+
+    @staticmethod
+    def step(sphere: Sphere, delta: np.ndarray) -> Sphere:
+        c = sphere.center_m + np.asarray(delta[:3], dtype=np.float64)
+        return Sphere(c, (sphere.radius_m + float(delta[3])) * float(np.linalg.norm(c))
+                      / float(np.linalg.norm(sphere.center_m)))
+
+    @staticmethod
+    def prior_residual(sphere: Sphere, initial: Sphere) -> np.ndarray:
+        return _prior_residual(sphere, initial)
+
+    @staticmethod
+    def fd_steps(sphere: Sphere, focal_px: float) -> np.ndarray:
+        return _fd_steps(sphere, focal_px)
+
+    @staticmethod
+    def free_map(sphere: Sphere) -> np.ndarray:
+        """``(4, 4)`` ∂(centre, radius)/∂δ at δ = 0."""
+        c = sphere.center_m
+        m = np.eye(4)
+        m[3, :3] = sphere.radius_m * c / float(c @ c)
+        return m
+
+
+SPHERE_SIGHT_STEP_M = 0.004
+"""The first step (m) of a sphere scene level's search along the line of sight
+(``_along_sight``): the detector's spheres start up to 5–6 mm deep."""
+
+
+def _along_sight(lev: _Level, sphere: Sphere, cost: float | None = None,
+                 step_m: float = SPHERE_SIGHT_STEP_M, max_evals: int = 8) -> tuple[Sphere, float]:
+    """``(sphere, cost)``: ``sphere`` moved along its line of sight with its radius scaled
+    (``_SphereCone``'s valley: the silhouette kept, only the dots and the shadow change) to
+    the lowest cost of ``lev`` found by a 1-D search: a bracket ``0, ±step`` walked downhill,
+    then the vertex of the parabola through the lowest three, then once more with the step
+    halved — at most ``max_evals`` renders. Levenberg–Marquardt stalls along this valley
+    (its cost changes by ~1e-3 per millimetre, its finite differences by less than the
+    cost's roughness); a search on the cost itself does not."""
+    unit = sphere.center_m / float(np.linalg.norm(sphere.center_m))
+    seen: dict[float, float] = {}
+
+    def cost_at(s: float) -> float:
+        if s not in seen:
+            try:
+                seen[s] = lev.evaluate(_SphereCone.step(sphere, np.r_[s * unit, 0.0]),
+                                       jacobian=False).cost
+            except (_TooFewPixels, ValueError):
+                seen[s] = np.inf
+        return seen[s]
+
+    if cost is not None:
+        seen[0.0] = cost
+    best = 0.0
+    h = step_m
+    for _round in range(2):
+        while len(seen) < max_evals:
+            fm, f0, fp = cost_at(best - h), cost_at(best), cost_at(best + h)
+            if f0 <= fm and f0 <= fp:
+                curv = fm - 2.0 * f0 + fp
+                if curv > 0:
+                    v = best + 0.5 * h * (fm - fp) / curv
+                    if cost_at(v) < f0:
+                        best = v
+                break
+            best = best - h if fm < fp else best + h  # walk downhill
+        h *= 0.5
+        if len(seen) >= max_evals:
+            break
+    best = min(seen, key=seen.get)
+    if best == 0.0:
+        return sphere, cost_at(0.0)
+    return _SphereCone.step(sphere, np.r_[best * unit, 0.0]), seen[best]
+
+
+SPHERE_SCENE_REL_TOL = 1e-5
+"""A sphere's scene level stops when an accepted step lowers its cost by less than this
+(relative): along the centre-depth valley (``_SphereCone``) a step of a millimetre lowers it
+by only a few 1e-4, below the boxes' ``SCENE_REL_TOL``."""
+
 FOCAL_PRIOR_REL = 0.01
 """With ``refine_projector_f``: the prior's spread of the projector focal length, relative
 (1 %, against wavelength drifts of about 3e-4 per K: it only keeps the step finite)."""
@@ -1434,10 +1535,12 @@ SPHERE_SCENE = True
 """Spheres with a background are refined by ``SPHERE_SCENE_LEVELS`` (their image-blurred
 levels on the anti-aliased scene cost, ``_Level._render_sphere_scene``); False: the
 silhouette levels of the second session (``SILHOUETTE_LEVELS["sphere"]``)."""
-SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.25, 4.0, 2.0, 8),
-                                                                    (0.5, 1.0, 1.0, 8),
-                                                                    (1.0, 1.0, 0.0, 3),
-                                                                    (1.0, 0.5, 0.5, 8))
+SPHERE_SHADING = True
+"""The sphere's view in its scene levels carries Lambertian shading (the cosine of the
+projector's incidence): without it the limb, where the simulator's irradiance falls to 0,
+looked darker than the model and the sphere came out small and close (README, *Decisions*)."""
+SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 1.0, 1.0, 10),
+                                                                    (1.0, 0.5, 0.5, 10))
 """A sphere before its background: ``(scale, pattern blur σ, image blur σ, iterations)``.
 The image-blurred levels compare the scene (sphere, wall, the sphere's projector shadow;
 anti-aliased limb and shadow edge; per-region gains; the PSF) over the fixed region (the
@@ -1739,7 +1842,10 @@ def refine(
                         lev.fix_support(current, FACE_MARGIN_PX)
                     ev = None
                 refresh = complete = None
-                lparam = _Footprint(param) if scene and on_floor else param
+                lparam = (_Footprint(param) if scene and on_floor
+                          else _SphereCone() if scene and isinstance(current, Sphere) else param)
+                if isinstance(lparam, _SphereCone):  # first along the valley LM stalls in
+                    current, _ = _along_sight(lev, current, step_m=SPHERE_SIGHT_STEP_M * scale**2)
                 if image_sigma > 0:
                     prm = _Free(current.kind) if lparam is None else lparam
                     refresh = partial(lev.evaluate_fd, steps=prm.fd_steps(current, lev.camera.fx),
@@ -1762,9 +1868,15 @@ def refine(
                 continue  # too small at this scale: start finer
             ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh,
                                  param=lparam, complete=None if refresh else complete,
-                                 rel_tol=SCENE_REL_TOL if lev.scene
+                                 rel_tol=(SPHERE_SCENE_REL_TOL if isinstance(lparam, _SphereCone)
+                                          else SCENE_REL_TOL) if lev.scene
                                  else ON_FLOOR_REL_TOL if isinstance(param, _OnFloor)
                                  else 1e-4)
+            if isinstance(lparam, _SphereCone) and scale == 1.0:  # once more where LM stopped
+                moved, cost = _along_sight(lev, ev.primitive, ev.cost, SPHERE_SIGHT_STEP_M / 8,
+                                           max_evals=5)
+                if moved is not ev.primitive:
+                    ev = _Eval(moved, cost, ev.n)
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it
@@ -1849,7 +1961,7 @@ def _uncertainty(ran: list, primitive, refined: Primitive) -> Uncertainty | None
             source = ("faces" if isinstance(lparam, _OnFloor) else
                       refined.kind if isinstance(refined, Plane | Sphere) else "cuboid")
             cov = cov * NOISE_FACTOR[source] ** 2
-        if isinstance(lparam, _OnFloor):
+        if isinstance(lparam, _OnFloor | _SphereCone):
             m = lparam.free_map(primitive)
             cov = m @ cov @ m.T
     except (ValueError, _TooFewPixels, np.linalg.LinAlgError):
