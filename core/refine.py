@@ -489,6 +489,7 @@ class _Level:
         self.support = None
         self._frozen_gains = None  # per-region gain fields held during a Jacobian
         self._scene_raw = None     # (primitive, labels, ungained view) of the last scene render
+        self._wall_images = None   # a sphere's scene: the background's images
         if scene:
             if background is None or self.image_sigma <= 0:
                 raise ValueError("a scene level needs a background plane and an image blur")
@@ -612,8 +613,10 @@ class _Level:
         smoothly under sub-pixel motion of the limb and of the shadow's edge, where a
         point-sampled view is a staircase that stops forward differences early. Each region
         (lit sphere, lit wall, shadow) is scaled by its local brightness in the observed
-        image (``_label_gain_fields`` on the hard labels, coverage ≥ ½), then the whole view
-        is blurred by the level's blur and the PSF. Labels as ``_render_scene``'s."""
+        image (``_soft_gain`` of its share of each pixel), the sphere's dots shaded by the
+        cosine of the projector's incidence (``SPHERE_SHADING``), then the whole view is
+        blurred by the level's blur and the PSF. Labels as ``_render_scene``'s (by the
+        larger share)."""
         b = self.bundle
         c, rho = sphere.center_m, sphere.radius_m
         cov = _sphere_coverage(b, c, rho, self.camera.fx)
@@ -629,7 +632,7 @@ class _Level:
             x = b.rays[idx] * tr.t[idx, None]
             to_p = o - x
             cos_i = (np.einsum("ij,ij->i", tr.normals[idx], to_p)
-                     / np.linalg.norm(to_p, axis=1))
+                     / np.sqrt(np.einsum("ij,ij->i", to_p, to_p)))
             s_val[idx] *= np.maximum(cos_i, 0.0).astype(np.float32)
         rim = np.flatnonzero((cov > 0.0) & ~tr.hit)
         if rim.size:
@@ -647,23 +650,22 @@ class _Level:
             idx = idx[(bu >= u0 - 2) & (bu <= u1 + 2) & (bv >= v0 - 2) & (bv <= v1 + 2)]
         shadow[idx] = _sphere_shadow(b_points[idx], c, rho,
                                      self.calibration.projector_center_c, self.camera.fx)
-        # hard labels (coverage ≥ ½): what ``render`` reports
-        labels = np.zeros(n, dtype=np.int8)
-        on_wall = b_hit & (cov < 0.5)
-        labels[on_wall] = SHADOW_LABEL
-        labels[on_wall & b_valid & (shadow < 0.5)] = 1
-        on_sphere = cov >= 0.5
-        labels[on_sphere] = SHADOW_LABEL
-        labels[on_sphere & s_lit] = 2
-        labels = self._image(labels, np.int8)
+        if self._wall_images is None:  # the fixed background's images, made once per level
+            self._wall_images = (self._image(b_valid, np.float32),
+                                 self._image(b_value.astype(np.float32), np.float32),
+                                 self._image(b_hit, np.float32))
+        wall_valid, v_wall, wall_hit = self._wall_images
         # each region's share of every pixel: lit sphere, lit wall, the unlit rest
         cov_i = self._image(cov, np.float32)
         w_sph = cov_i * self._image(s_lit, np.float32)
-        lit_wall = self._image(b_valid, np.float32) * (1.0 - self._image(shadow, np.float32))
+        lit_wall = wall_valid * (1.0 - self._image(shadow, np.float32))
         w_wall = (1.0 - cov_i) * lit_wall
-        w_dark = (1.0 - cov_i) * (self._image(b_hit, np.float32) - lit_wall) + cov_i - w_sph
+        w_dark = (1.0 - cov_i) * (wall_hit - lit_wall) + cov_i - w_sph
+        # hard labels (the larger share): what ``render`` reports
+        labels = np.where(cov_i >= 0.5, np.where(w_sph > 0, 2, SHADOW_LABEL),
+                          np.where(wall_hit > 0, np.where(w_wall >= 0.5 * (1.0 - cov_i), 1,
+                                                          SHADOW_LABEL), 0)).astype(np.int8)
         v_sph = self._image(s_val, np.float32)
-        v_wall = self._image(b_value.astype(np.float32), np.float32)
         if self._frozen_gains is not None:
             g_sph, g_wall, g_dark = self._frozen_gains
         else:
@@ -904,8 +906,8 @@ def _sphere_shadow(points_c: np.ndarray, center_m: np.ndarray, radius_m: float,
     if ccn <= radius_m:
         return np.ones(len(points_c), dtype=np.float32)
     q = points_c - projector_c
-    qn = np.maximum(np.linalg.norm(q, axis=1), 1e-12)
-    cos_t = (q @ cc) / (qn * ccn)
+    qn = np.maximum(np.sqrt(np.einsum("ij,ij->i", q, q)), 1e-12)
+    cos_t = np.einsum("ij,j->i", q, cc) / (qn * ccn)
     ang = np.arcsin(radius_m / ccn) - np.arccos(np.clip(cos_t, -1.0, 1.0))
     s = ang * qn * focal_px / np.maximum(points_c[:, 2], 1e-9)
     out = np.clip(0.5 + s, 0.0, 1.0)

@@ -1,10 +1,16 @@
-"""The scene cost of a box on its floor, and the camera PSF a calibration estimates.
+"""The scene cost of a box on its floor and of a sphere before its wall, and the camera PSF a
+calibration estimates.
 
 A dimensioning station looks down at a box on the floor. The box's length and width are
 measured at its edges, so the cost must compare a fixed set of pixels (not the current
 estimate's eroded silhouette, which a shrinking box leaves behind) and model both sides of
 every edge. Checked on the simulator (an independent forward model): the truth stays where
 it is, and a box started 10 mm short in length and width is pulled out to the truth.
+
+A sphere's radius is measured at its limb: the view must change smoothly when the limb moves
+by a fraction of a pixel (a point-sampled view is a staircase there), and the wall and the
+sphere's projector shadow are rendered where the sphere does not cover; the geometry is
+checked against analytic answers (the projected disc's area, the brute-force shadow test).
 """
 
 from __future__ import annotations
@@ -14,11 +20,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+import core.refine as R
 from core.calib_refine import CalibrationShot
 from core.calibrate import estimate_psf
-from core.metrics import cuboid_errors
-from core.primitives import Cuboid
+from core.camera import CameraModel
+from core.metrics import cuboid_errors, sphere_errors
+from core.primitives import Cuboid, Plane, Sphere
 from core.refine import refine
+from core.render import RayBundle, camera_rays, shadowed_by
 from drivers.sim import Simulator, parse_scene
 
 
@@ -111,7 +120,7 @@ def test_the_truth_is_a_fixed_point_of_every_primitive(scenes, name, noisy):
     # (clean), with the true calibration and the unit's PSF: the result stays within the
     # models' differences (measured: wall 0.025° / 0.07 mm; the sphere's start returned,
     # no_improvement; box dimensions 0.45 mm, centre 0.47 mm)
-    from core.metrics import plane_errors, sphere_errors
+    from core.metrics import plane_errors
 
     sim = scenes[name]
     cal = replace(sim.true_calibration(), psf_sigma_px=0.6)
@@ -120,33 +129,101 @@ def test_the_truth_is_a_fixed_point_of_every_primitive(scenes, name, noisy):
     if name.startswith("white"):
         e = plane_errors(refine(ir, cal, truth["plane"]).refined, truth["plane"])
         assert e.angle_deg < 0.05 and abs(e.distance_m) < 2e-4
-    elif name == "sphere_on_wall":
+    elif name == "sphere_on_wall":  # the scene levels (anti-aliased limb and shadow)
         r = refine(ir, cal, truth["sphere"], background=truth["plane"])
+        assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [True] * len(
+            R.SPHERE_SCENE_LEVELS)
         e = sphere_errors(r.refined, truth["sphere"])
-        assert abs(e.radius_m) < 5e-4 and e.center_m < 1e-3
+        assert abs(e.radius_m) < 3e-4 and e.center_m < 8e-4
     else:
         r = refine(ir, cal, truth["cuboid"], background=truth["plane"])
         assert _worst_dimension_mm(r.refined, truth["cuboid"]) < 1.0
         assert cuboid_errors(r.refined, truth["cuboid"]).center_m < 1e-3
 
 
-def test_spheres_on_the_scene_cost_keep_the_truth_and_improve_a_detection(scenes, monkeypatch):
-    # the opt-in scene levels for spheres (core.refine.SPHERE_SCENE, not yet the default:
-    # README, the refiner's known gaps): the truth stays, a start 3 mm small is pulled out
-    import core.refine as R
-    from core.metrics import sphere_errors
-    from core.primitives import Sphere
+CAM = CameraModel(320, 240, 300.0, 300.0, 159.5, 119.5)
 
-    monkeypatch.setattr(R, "SPHERE_SCENE", True)
+
+def test_the_coverage_is_the_hit_test_and_integrates_to_the_discs_area():
+    # a sphere on the optical axis images as a disc of radius f tan(asin(r/d))
+    rays = camera_rays(CAM).reshape(-1, 3)
+    bundle = RayBundle.make(rays, np.eye(3))
+    c, r = np.array([0.0, 0.0, 1.0]), 0.105
+    cov = R._sphere_coverage(bundle, c, r, CAM.fx)
+    d = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+    hit = (d @ c) ** 2 - (c @ c - r * r) > 0  # the ray meets the sphere
+    assert np.array_equal(cov > 0.5, hit)
+    area = np.pi * (CAM.fx * np.tan(np.arcsin(r / 1.0))) ** 2
+    assert float(cov.sum()) == pytest.approx(area, rel=2e-3)  # a hard mask: ±perimeter/2
+    assert 0 < np.count_nonzero((cov > 0) & (cov < 1)) < 3 * 2 * np.pi * np.sqrt(area / np.pi)
+
+
+def test_the_shadow_coverage_is_the_brute_force_shadow_test():
+    # points on a wall 0.45 m behind the sphere, the projector 7.5 cm to the side
+    projector = np.array([0.075, 0.0, 0.0])
+    c, r = np.array([0.02, -0.01, 1.0]), 0.105
+    g = np.linspace(-0.3, 0.3, 241)
+    pts = np.stack([*np.meshgrid(g, g), np.full((241, 241), 1.45)], axis=-1).reshape(-1, 3)
+    sh = R._sphere_shadow(pts, c, r, projector, CAM.fx)
+    truth = shadowed_by(Sphere(c, r), pts, projector)
+    agree = (sh > 0.5) == truth
+    # they may differ only within half a pixel of the shadow's edge
+    assert np.all(agree | ((sh > 0.0) & (sh < 1.0)))
+    assert np.count_nonzero(truth) > 1000 and np.mean(agree) > 0.995
+
+
+@pytest.fixture(scope="module")
+def sphere_scene(scenes):
     sim = scenes["sphere_on_wall"]
     cal = replace(sim.true_calibration(), psf_sigma_px=0.6)
     truth = {t["kind"]: t["primitive"] for t in sim.truth(0)}
-    ir = sim.render(0).ir
-    r = refine(ir, cal, truth["sphere"], background=truth["plane"])
-    assert [lv["image_sigma_px"] > 0 for lv in r.levels] == [True, True] or (
-        r.stop_reason == "no_improvement")
-    assert abs(sphere_errors(r.refined, truth["sphere"]).radius_m) < 5e-4
-    small = Sphere(truth["sphere"].center_m, truth["sphere"].radius_m - 0.003)
-    e = sphere_errors(refine(ir, cal, small, background=truth["plane"]).refined,
-                      truth["sphere"])
-    assert abs(e.radius_m) < 1e-3 and e.center_m < 2e-3
+    return sim, cal, truth["sphere"], truth["plane"], sim.render(0).ir
+
+
+def _scene_level(sim, cal, ir, sphere: Sphere, wall: Plane) -> R._Level:
+    region = R._auto_region(cal, sphere)
+    return R._Level(cal, ir.astype(np.float32), region, 1.0, 0.5, 11, 3, R.MIN_PIXELS, wall,
+                    0.5, scene=True, psf_sigma_px=cal.psf_sigma_px)
+
+
+def test_the_scene_view_moves_smoothly_with_the_limb(sphere_scene):
+    # a point-sampled view jumps by a dot's full value where a pixel centre crosses the limb;
+    # the anti-aliased one changes in proportion to the move
+    sim, cal, truth, wall, ir = sphere_scene
+    lev = _scene_level(sim, cal, ir, truth, wall)
+    px = truth.center_m[2] / cal.camera.fx  # one pixel at the sphere, metres
+
+    def view(dx_px: float) -> np.ndarray:
+        s = Sphere(truth.center_m + np.array([dx_px * px, 0.0, 0.0]), truth.radius_m)
+        return lev.render(s, False)[2]
+
+    v0 = view(0.0)
+    small, large = (float(np.abs(view(e) - v0).max()) for e in (0.01, 0.2))
+    assert small > 0 and small < 0.12 * large  # 0.05 if linear
+
+
+def test_the_cone_parametrisation_and_its_map(sphere_scene):
+    _, _, truth, _, _ = sphere_scene
+    cone = R._SphereCone()
+    # along the line of sight the silhouette (angular radius) is kept
+    unit = truth.center_m / np.linalg.norm(truth.center_m)
+    moved = cone.step(truth, np.r_[0.01 * unit, 0.0])
+    assert (moved.radius_m / np.linalg.norm(moved.center_m)
+            == pytest.approx(truth.radius_m / np.linalg.norm(truth.center_m), rel=1e-12))
+    # free_map is d(centre, radius)/d(delta): against central differences
+    h = 1e-6
+    fd = np.stack([(cone.step(truth, h * e).to_params() - cone.step(truth, -h * e).to_params())
+                   / (2 * h) for e in np.eye(4)], axis=1)
+    assert np.allclose(cone.free_map(truth), fd, atol=1e-8)
+
+
+def test_a_detector_like_start_is_pulled_to_the_truth(sphere_scene):
+    # the depth's typical error: the whole sphere 5 mm too deep (its radius scaled along,
+    # the silhouette unchanged) and 2 mm to the side — the valley the old levels stopped in
+    _, cal, truth, wall, ir = sphere_scene
+    unit = truth.center_m / np.linalg.norm(truth.center_m)
+    start = R._SphereCone.step(truth, np.r_[0.005 * unit + np.array([0.002, 0.0, 0.0]), 0.0])
+    r = R.refine(ir, cal, start, background=wall)
+    e0, e = sphere_errors(start, truth), sphere_errors(r.refined, truth)
+    assert e0.center_m > 5e-3
+    assert e.center_m < 1.5e-3 and e.radius_m < 4e-4
