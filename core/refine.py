@@ -274,9 +274,10 @@ def prepare(calibration: Calibration, kind: str = "plane", background: bool = Fa
     elif kind == "cuboid" and background:
         levels = [(s, b) for s, b, _, _ in ON_FLOOR_LEVELS] + [(s, b) for s, b, _ in
                                                                 FLOOR_LEVELS]
+    elif background and SPHERE_SCENE and kind == "sphere":
+        levels = [(s, 0.0) for s, _, _, _ in SPHERE_SCENE_LEVELS]  # blurred in image space
     elif background:
-        levels = [(s, b) for s, b, _, _ in (SPHERE_SCENE_LEVELS if SPHERE_SCENE and kind == "sphere"
-                                            else SILHOUETTE_LEVELS["sphere"])]
+        levels = [(s, b) for s, b, _, _ in SILHOUETTE_LEVELS["sphere"]]
     else:
         levels = [(s, b) for s, b, _ in FAST_LEVELS]
     levels.append((1.0, 0.0))  # the full-resolution reference cost
@@ -1092,6 +1093,14 @@ class _Free:
         return None  # the primitive's own step parameters
 
 
+SPHERE_FD_STEP_PX = 0.125
+"""Forward-difference steps of a sphere's scene levels, in pixels of image motion: a
+one-sided difference puts the Gauss–Newton model's minimum about half a step on its side
+where the cost curves at that scale; with half-pixel steps (the boxes') spheres ended
++0.3 mm in radius and +0.7 mm deep, with these −0.02 / +0.08 mm (7 rows of the sweep). The
+anti-aliased view is smooth enough for them."""
+
+
 class _SphereCone:
     """A sphere's step parameters in its scene levels: the centre's move ``δ[:3]`` with the
     radius scaled along (``r' = (r + δ[3]) |c'| / |c|``), so that moving the centre along the
@@ -1113,7 +1122,7 @@ class _SphereCone:
 
     @staticmethod
     def fd_steps(sphere: Sphere, focal_px: float) -> np.ndarray:
-        return _fd_steps(sphere, focal_px)
+        return _fd_steps(sphere, focal_px) * (SPHERE_FD_STEP_PX / 0.5)
 
     @staticmethod
     def free_map(sphere: Sphere) -> np.ndarray:
@@ -1122,6 +1131,42 @@ class _SphereCone:
         m = np.eye(4)
         m[3, :3] = sphere.radius_m * c / float(c @ c)
         return m
+
+
+class _SphereAcross:
+    """``_SphereCone`` without its move along the line of sight: the centre moved across it
+    (two directions ``e1, e2`` perpendicular to the line of sight at the level's start) and
+    the radius (3 step parameters). For a coarse level whose blur leaves only the silhouette
+    and the shadow, which say nothing about the centre's depth along the valley (a quarter-
+    size level free in all four drove a sphere 28 mm deep)."""
+
+    def __init__(self, start: Sphere) -> None:
+        u = start.center_m / float(np.linalg.norm(start.center_m))
+        e1 = np.cross(u, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        self.basis = np.stack([e1, np.cross(u, e1)], axis=1)  # (3, 2)
+        self.sigma = _PRIOR_SIGMA["sphere"][1:]
+
+    def _full(self, delta: np.ndarray) -> np.ndarray:
+        return np.r_[self.basis @ np.asarray(delta[:2], dtype=np.float64), delta[2]]
+
+    def step(self, sphere: Sphere, delta: np.ndarray) -> Sphere:
+        return _SphereCone.step(sphere, self._full(delta))
+
+    def prior_residual(self, sphere: Sphere, initial: Sphere) -> np.ndarray:
+        e = _prior_residual(sphere, initial)
+        return np.r_[self.basis.T @ e[:3], e[3]]
+
+    @staticmethod
+    def fd_steps(sphere: Sphere, focal_px: float) -> np.ndarray:
+        return _SphereCone.fd_steps(sphere, focal_px)[:3]
+
+    def free_map(self, sphere: Sphere) -> np.ndarray:
+        """``(4, 3)`` ∂(centre, radius)/∂δ at δ = 0."""
+        full = np.zeros((4, 3))
+        full[:3, :2] = self.basis
+        full[3, 2] = 1.0
+        return _SphereCone.free_map(sphere) @ full
 
 
 SPHERE_SIGHT_STEP_M = 0.004
@@ -1178,6 +1223,9 @@ SPHERE_SCENE_REL_TOL = 1e-5
 """A sphere's scene level stops when an accepted step lowers its cost by less than this
 (relative): along the centre-depth valley (``_SphereCone``) a step of a millimetre lowers it
 by only a few 1e-4, below the boxes' ``SCENE_REL_TOL``."""
+SPHERE_ACROSS_BLUR_PX = 3.0
+"""A sphere's scene level whose blur (``hypot`` of its two) is at least this moves the sphere
+across its line of sight only (``_SphereAcross``): the dots are blurred away there."""
 
 FOCAL_PRIOR_REL = 0.01
 """With ``refine_projector_f``: the prior's spread of the projector focal length, relative
@@ -1541,16 +1589,19 @@ SPHERE_SHADING = True
 """The sphere's view in its scene levels carries Lambertian shading (the cosine of the
 projector's incidence): without it the limb, where the simulator's irradiance falls to 0,
 looked darker than the model and the sphere came out small and close (README, *Decisions*)."""
-SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 1.0, 1.0, 10),
-                                                                    (1.0, 0.5, 0.5, 10))
-"""A sphere before its background: ``(scale, pattern blur σ, image blur σ, iterations)``.
-The image-blurred levels compare the scene (sphere, wall, the sphere's projector shadow;
-anti-aliased limb and shadow edge; per-region gains; the PSF) over the fixed region (the
-initial silhouette grown by 16 px): quarter size at 2 px (the detector's centres start
-5–6 mm off), half size at 1 px, then — after the analytic level on the dots, which fixes the
-front surface's depth that the scene levels see only weakly (their cost has a long valley
-in centre depth against radius) — full size at 0.5 px, where the limb is measured. Measured
-on the robustness sweep's spheres (README, *Decisions*)."""
+SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 3.0, 2.0, 6),
+                                                                    (1.0, 0.5, 0.5, 8))
+"""A sphere before its background: ``(scale, blur σ, image blur σ, iterations)``, both blurs
+applied in image space (``hypot`` of the two, on the observed image and on the rendered
+view; the pattern keeps only the resampling's blur), the view blurred by the PSF on top.
+Both levels compare the scene (sphere, wall, the sphere's projector shadow, anti-aliased
+limb and shadow edge, Lambertian shading, per-region gains) over the fixed region (the
+initial silhouette grown by 16 px). Wide (half size, 3.6 px): the dots are blurred away
+and the silhouette and shadow move the centre across the line of sight and the radius
+(``_SphereAcross``: with the dots gone nothing fixes the depth along the valley); sharp
+(full size, 0.7 px): all four (``_SphereCone``), after and before a search along the line
+of sight (``_along_sight``). Measured on 7 rows of the robustness sweep and the basin's
+sphere frames (README, the refiner's *Decisions*)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
@@ -1835,8 +1886,13 @@ def refine(
                     lev_region = region
                     if scene and on_floor:  # the edges' band: where the extent is measured
                         lev_region = region & _edge_band(calibration, current, SCENE_BAND_PX)
-                    lev = _Level(calibration, ir, lev_region, scale, sigma, window, erode_px,
-                                 MIN_PIXELS, lev_background, image_sigma,
+                    lev_sigma, lev_image_sigma = sigma, image_sigma
+                    if scene and not on_floor:
+                        # a sphere: the level's whole blur in image space (its edges blurred
+                        # as much as its dots; the pattern keeps only the resampling's)
+                        lev_sigma, lev_image_sigma = 0.0, float(np.hypot(sigma, image_sigma))
+                    lev = _Level(calibration, ir, lev_region, scale, lev_sigma, window, erode_px,
+                                 MIN_PIXELS, lev_background, lev_image_sigma,
                                  per_face=on_floor,
                                  gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
                                  psf_sigma_px=calibration.psf_sigma_px)
@@ -1845,7 +1901,10 @@ def refine(
                     ev = None
                 refresh = complete = None
                 lparam = (_Footprint(param) if scene and on_floor
-                          else _SphereCone() if scene and isinstance(current, Sphere) else param)
+                          else (_SphereAcross(current)
+                                if np.hypot(sigma, image_sigma) >= SPHERE_ACROSS_BLUR_PX
+                                else _SphereCone()) if scene and isinstance(current, Sphere)
+                          else param)
                 if isinstance(lparam, _SphereCone):  # first along the valley LM stalls in
                     current, _ = _along_sight(lev, current, step_m=SPHERE_SIGHT_STEP_M * scale**2)
                 if image_sigma > 0:
@@ -1870,7 +1929,8 @@ def refine(
                 continue  # too small at this scale: start finer
             ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh,
                                  param=lparam, complete=None if refresh else complete,
-                                 rel_tol=(SPHERE_SCENE_REL_TOL if isinstance(lparam, _SphereCone)
+                                 rel_tol=(SPHERE_SCENE_REL_TOL
+                                          if isinstance(lparam, _SphereCone | _SphereAcross)
                                           else SCENE_REL_TOL) if lev.scene
                                  else ON_FLOOR_REL_TOL if isinstance(param, _OnFloor)
                                  else 1e-4)
@@ -1963,7 +2023,7 @@ def _uncertainty(ran: list, primitive, refined: Primitive) -> Uncertainty | None
             source = ("faces" if isinstance(lparam, _OnFloor) else
                       refined.kind if isinstance(refined, Plane | Sphere) else "cuboid")
             cov = cov * NOISE_FACTOR[source] ** 2
-        if isinstance(lparam, _OnFloor | _SphereCone):
+        if isinstance(lparam, _OnFloor | _SphereCone | _SphereAcross):
             m = lparam.free_map(primitive)
             cov = m @ cov @ m.T
     except (ValueError, _TooFewPixels, np.linalg.LinAlgError):
