@@ -1219,10 +1219,12 @@ def _along_sight(lev: _Level, sphere: Sphere, cost: float | None = None,
     return _SphereCone.step(sphere, np.r_[best * unit, 0.0]), seen[best]
 
 
-SPHERE_SCENE_REL_TOL = 1e-5
+SPHERE_SCENE_REL_TOL = 1e-4
 """A sphere's scene level stops when an accepted step lowers its cost by less than this
-(relative): along the centre-depth valley (``_SphereCone``) a step of a millimetre lowers it
-by only a few 1e-4, below the boxes' ``SCENE_REL_TOL``."""
+(relative; below the boxes' ``SCENE_REL_TOL``: the sphere's cost has more pixels of dots that
+its parameters do not move). 1e-5 gave the same results on the basin and 7 sweep rows but
+ended most sharp levels at their iteration limit (``max_iterations``, which
+``core.trust.result_checks`` refuses above the calibration's reference cost)."""
 SPHERE_ACROSS_BLUR_PX = 3.0
 """A sphere's scene level whose blur (``hypot`` of its two) is at least this moves the sphere
 across its line of sight only (``_SphereAcross``): the dots are blurred away there."""
@@ -1590,7 +1592,7 @@ SPHERE_SHADING = True
 projector's incidence): without it the limb, where the simulator's irradiance falls to 0,
 looked darker than the model and the sphere came out small and close (README, *Decisions*)."""
 SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 3.0, 2.0, 6),
-                                                                    (1.0, 0.5, 0.5, 8))
+                                                                    (1.0, 0.5, 0.5, 10))
 """A sphere before its background: ``(scale, blur σ, image blur σ, iterations)``, both blurs
 applied in image space (``hypot`` of the two, on the observed image and on the rendered
 view; the pattern keeps only the resampling's blur), the view blurred by the PSF on top.
