@@ -1225,6 +1225,13 @@ SPHERE_SCENE_REL_TOL = 1e-4
 its parameters do not move). 1e-5 gave the same results on the basin and 7 sweep rows but
 ended most sharp levels at their iteration limit (``max_iterations``, which
 ``core.trust.result_checks`` refuses above the calibration's reference cost)."""
+SPHERE_MAX_MOVE_M = 0.015
+"""A sphere refined before its background whose centre ends farther than this from its start
+is returned as it started, with ``stop_reason`` ``moved_too_far``: 1.5 × the realistic error
+of a start from depth (issue 11: centre ±10 mm; the detector's are 4–6 mm). On the sweep's
+row with the camera intrinsics 0.3 % / 1 px off the projector calibration, the sharp level's
+search along the line of sight went 16–29 mm deep (the dots' disparity under a wrong
+calibration), a radius 2.3 mm and a centre 22 mm off."""
 SPHERE_ACROSS_BLUR_PX = 3.0
 """A sphere's scene level whose blur (``hypot`` of its two) is at least this moves the sphere
 across its line of sight only (``_SphereAcross``): the dots are blurred away there."""
@@ -1958,6 +1965,12 @@ def refine(
             if at_start <= level_log[-1]["cost"]:
                 final, final_is_reference, reason = start, True, "no_improvement"
                 projector_f = None
+            elif (isinstance(first, Sphere) and background is not None and SPHERE_SCENE
+                  and np.linalg.norm(_unwrap(final.primitive).center_m - first.center_m)
+                  > SPHERE_MAX_MOVE_M):
+                # far beyond any start's error: the model disagrees with the data (a wrong
+                # calibration); the start, and say so, rather than a confident wrong sphere
+                final, final_is_reference, reason = start, True, "moved_too_far"
         if final is not start and not final_is_reference:
             final = ref.evaluate(final.primitive, jacobian=False)
     refined = _unwrap(final.primitive)

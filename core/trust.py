@@ -212,7 +212,7 @@ def measurement_checks(
                           MIN_DOT_DENSITY,
                           f"{dots_per_px:.4f} dots per pixel of the faces (at least "
                           f"{MIN_DOT_DENSITY:g}): a dark or reflective surface, or no pattern"))
-    worse = stop_reason == "no_improvement" or cost_final > cost_initial
+    worse = stop_reason in ("no_improvement", "moved_too_far") or cost_final > cost_initial
     out.append(_check("refinement_worse_than_start", not worse, cost_final, cost_initial,
                       f"the refinement stopped with {stop_reason!r}, cost {cost_initial:.3f} → "
                       f"{cost_final:.3f}: the IR does not support a better result"))

@@ -227,3 +227,16 @@ def test_a_detector_like_start_is_pulled_to_the_truth(sphere_scene):
     e0, e = sphere_errors(start, truth), sphere_errors(r.refined, truth)
     assert e0.center_m > 5e-3
     assert e.center_m < 1.5e-3 and e.radius_m < 4e-4
+
+
+def test_a_sphere_that_moves_farther_than_any_start_error_returns_its_start(sphere_scene,
+                                                                            monkeypatch):
+    # the guard against a calibration the data disagrees with (SPHERE_MAX_MOVE_M), here
+    # tripped by a limit below the 5 mm the truth is away
+    _, cal, truth, wall, ir = sphere_scene
+    monkeypatch.setattr(R, "SPHERE_MAX_MOVE_M", 0.002)
+    start = Sphere(truth.center_m + np.array([0.0, 0.0, 0.005]), truth.radius_m)
+    r = R.refine(ir, cal, start, background=wall)
+    assert r.stop_reason == "moved_too_far"
+    assert np.array_equal(r.refined.center_m, start.center_m)
+    assert r.refined.radius_m == start.radius_m
