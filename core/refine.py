@@ -31,8 +31,15 @@ observed image ``I'`` and virtual view ``V'(θ)`` over the primitive's mask
   region by the observed brightness, blurred in image space by the level's blur and
   the calibration's PSF (``Calibration.psf_sigma_px``) and normalised over the one
   fixed support — so that the edges count on both sides and a shrinking box cannot
-  lower the cost. A fast refinement that cannot lower its last level's cost from the
-  start returns the start (``stop_reason`` ``no_improvement``).
+  lower the cost. A sphere before its background runs ``SPHERE_SCENE_LEVELS``: the
+  sphere, the wall and the sphere's projector shadow over the initial silhouette grown
+  by 16 px, with an anti-aliased limb and shadow edge (``_sphere_coverage``,
+  ``_sphere_shadow``), Lambertian shading, soft per-region gains and the whole blur in
+  image space, a wide level across the line of sight and a sharp one with searches along
+  it (``_SphereAcross``, ``_SphereCone``, ``_along_sight``). A fast refinement that
+  cannot lower its last level's cost from the start returns the start (``stop_reason``
+  ``no_improvement``); a sphere that moves farther than ``SPHERE_MAX_MOVE_M`` does too
+  (``moved_too_far``).
 
 ``cost_initial`` and ``cost_final`` are always the paper's cost at full
 resolution (raw pattern, raw image), so that both methods compare directly.
