@@ -31,8 +31,15 @@ observed image ``I'`` and virtual view ``V'(θ)`` over the primitive's mask
   region by the observed brightness, blurred in image space by the level's blur and
   the calibration's PSF (``Calibration.psf_sigma_px``) and normalised over the one
   fixed support — so that the edges count on both sides and a shrinking box cannot
-  lower the cost. A fast refinement that cannot lower its last level's cost from the
-  start returns the start (``stop_reason`` ``no_improvement``).
+  lower the cost. A sphere before its background runs ``SPHERE_SCENE_LEVELS``: the
+  sphere, the wall and the sphere's projector shadow over the initial silhouette grown
+  by 16 px, with an anti-aliased limb and shadow edge (``_sphere_coverage``,
+  ``_sphere_shadow``), Lambertian shading, soft per-region gains and the whole blur in
+  image space, a wide level across the line of sight and a sharp one with searches along
+  it (``_SphereAcross``, ``_SphereCone``, ``_along_sight``). A fast refinement that
+  cannot lower its last level's cost from the start returns the start (``stop_reason``
+  ``no_improvement``); a sphere that moves farther than ``SPHERE_MAX_MOVE_M`` does too
+  (``moved_too_far``).
 
 ``cost_initial`` and ``cost_final`` are always the paper's cost at full
 resolution (raw pattern, raw image), so that both methods compare directly.
@@ -275,6 +282,8 @@ def prepare(calibration: Calibration, kind: str = "plane", background: bool = Fa
     elif kind == "cuboid" and background:
         levels = [(s, b) for s, b, _, _ in ON_FLOOR_LEVELS] + [(s, b) for s, b, _ in
                                                                 FLOOR_LEVELS]
+    elif background and SPHERE_SCENE and kind == "sphere":
+        levels = [(s, 0.0) for s, _, _, _ in SPHERE_SCENE_LEVELS]  # blurred in image space
     elif background:
         levels = [(s, b) for s, b, _, _ in SILHOUETTE_LEVELS["sphere"]]
     else:
@@ -492,7 +501,8 @@ class _Level:
         self.support = None
         self._frozen_gains = None  # per-region gain fields held during a Jacobian
         self._scene_raw = None     # (primitive, labels, ungained view, gain fields) of the
-        # last scene render
+        # last scene render (a sphere's: labels and view None, its three gains)
+        self._wall_images = None   # a sphere's scene: the background's images
         if scene:
             if background is None or self.image_sigma <= 0:
                 raise ValueError("a scene level needs a background plane and an image blur")
@@ -580,6 +590,8 @@ class _Level:
 
         Labels: 0 nothing, 1 the lit background, 2 + face (a sphere: 2) the lit primitive,
         ``SHADOW_LABEL`` every surface the projector does not light."""
+        if isinstance(primitive, Sphere):
+            return self._render_sphere_scene(primitive, tr)
         labels, value = self._scene_values(primitive, tr, self.background)
         labels = self._image(labels, np.int8)
         raw = self._image(value, np.float32)
@@ -678,6 +690,113 @@ class _Level:
             g[inside] = np.where(gv > 0, gv, fallback)
             sub_gains[rows] = np.where(sel[rows], g[:, None], sub_gains[rows])
         view[ys, xs] = (sub_values.reshape(len(ys), k * k) * sub_gains).mean(axis=1)
+
+    def _render_sphere_scene(self, sphere: Sphere, tr) -> tuple:
+        """``_render_scene`` of a sphere, anti-aliased: ``(trace, labels, virtual image)``.
+
+        Every pixel mixes the sphere and what lies behind it by the sphere's *coverage*, a
+        ramp of one pixel across its projected outline from the signed angular distance of
+        the pixel's ray to the limb cone (``_sphere_coverage``); behind it the wall mixes its
+        lit dots and the sphere's projector shadow by the shadow's coverage, from the same
+        cone seen from the projector (``_sphere_shadow``). A rim pixel whose ray misses the
+        sphere takes the pattern at the sphere's point nearest to the ray (the limb point: the
+        same value its neighbour inside tends to). So the view, and the cost, change
+        smoothly under sub-pixel motion of the limb and of the shadow's edge, where a
+        point-sampled view is a staircase that stops forward differences early. Each region
+        (lit sphere, lit wall, shadow) is scaled by its local brightness in the observed
+        image (``_soft_gain`` of its share of each pixel), the sphere's dots shaded by the
+        cosine of the projector's incidence (``SPHERE_SHADING``), then the whole view is
+        blurred by the level's blur and the PSF. Labels as ``_render_scene``'s (by the
+        larger share)."""
+        b = self.bundle
+        c, rho = sphere.center_m, sphere.radius_m
+        cov = _sphere_coverage(b, c, rho, self.camera.fx)
+        n = len(cov)
+        # the sphere's value on every ray it (partly) covers
+        s_val = np.where(tr.valid, tr.value, 0.0).astype(np.float32)
+        s_lit = tr.valid.copy()
+        o = self.calibration.projector_center_c
+        if SPHERE_SHADING:
+            # Lambertian: the projector's irradiance falls with the cosine of its incidence,
+            # to 0 at the sphere's terminator near the limb
+            idx = np.flatnonzero(s_lit)
+            x = b.rays[idx] * tr.t[idx, None]
+            to_p = o - x
+            cos_i = (np.einsum("ij,ij->i", tr.normals[idx], to_p)
+                     / np.sqrt(np.einsum("ij,ij->i", to_p, to_p)))
+            s_val[idx] *= np.maximum(cos_i, 0.0).astype(np.float32)
+        rim = np.flatnonzero((cov > 0.0) & ~tr.hit)
+        if rim.size:
+            val, lit = self._limb_values(sphere, b.rays[rim])
+            s_val[rim] = val
+            s_lit[rim] = lit
+        b_value, b_valid, b_points, b_u, b_v, b_hit = self.background
+        shadow = np.zeros(n, dtype=np.float32)
+        idx = np.flatnonzero(b_hit)
+        box = _pattern_box(self.calibration, sphere)
+        if box is not None:
+            u0, u1, v0, v1 = box
+            bu, bv = b_u[idx], b_v[idx]
+            # 2 pattern pixels more: the shadow's anti-aliased edge reaches beyond its box
+            idx = idx[(bu >= u0 - 2) & (bu <= u1 + 2) & (bv >= v0 - 2) & (bv <= v1 + 2)]
+        shadow[idx] = _sphere_shadow(b_points[idx], c, rho,
+                                     self.calibration.projector_center_c, self.camera.fx)
+        if self._wall_images is None:  # the fixed background's images, made once per level
+            self._wall_images = (self._image(b_valid, np.float32),
+                                 self._image(b_value.astype(np.float32), np.float32),
+                                 self._image(b_hit, np.float32))
+        wall_valid, v_wall, wall_hit = self._wall_images
+        # each region's share of every pixel: lit sphere, lit wall, the unlit rest
+        cov_i = self._image(cov, np.float32)
+        w_sph = cov_i * self._image(s_lit, np.float32)
+        lit_wall = wall_valid * (1.0 - self._image(shadow, np.float32))
+        w_wall = (1.0 - cov_i) * lit_wall
+        w_dark = (1.0 - cov_i) * (wall_hit - lit_wall) + cov_i - w_sph
+        # hard labels (the larger share): what ``render`` reports
+        labels = np.where(cov_i >= 0.5, np.where(w_sph > 0, 2, SHADOW_LABEL),
+                          np.where(wall_hit > 0, np.where(w_wall >= 0.5 * (1.0 - cov_i), 1,
+                                                          SHADOW_LABEL), 0)).astype(np.int8)
+        v_sph = self._image(s_val, np.float32)
+        if self._frozen_gains is not None:
+            g_sph, g_wall, g_dark = self._frozen_gains
+        else:
+            g_sph, g_wall, g_dark = (
+                _soft_gain(self._observed_sharp, v, wk, self.gain_window)
+                for v, wk in ((v_sph, w_sph), (v_wall, w_wall), (None, w_dark)))
+            # the gains at this sphere, held while a Jacobian is taken (``evaluate_fd``)
+            self._scene_raw = (sphere, None, None, (g_sph, g_wall, g_dark))
+        view = w_sph * g_sph * v_sph + w_wall * g_wall * v_wall + w_dark * g_dark
+        vimg = cv2.GaussianBlur(view, (0, 0), self.virtual_sigma)
+        return tr, labels, vimg
+
+    def _limb_values(self, sphere: Sphere, rays: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(pattern value float32 (M,), lit bool (M,))`` at the points of ``sphere``
+        nearest to ``rays`` ``(M, 3)`` (rays that just miss it: their rim pixels are partly
+        covered)."""
+        c, rho = sphere.center_m, sphere.radius_m
+        d = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        closest = d * (d @ c)[:, None]
+        off = closest - c
+        off /= np.maximum(np.linalg.norm(off, axis=1, keepdims=True), 1e-12)
+        q = c + rho * off
+        cal = self.calibration
+        o = cal.projector_center_c
+        lit = np.einsum("ij,ij->i", q - c, o - q) > 0.0
+        xp = cal.camera_to_projector.apply(q)
+        proj = cal.projector
+        z = np.where(xp[:, 2] > 1e-9, xp[:, 2], 1.0)
+        u = proj.f * xp[:, 0] / z + proj.cx
+        v = proj.f * xp[:, 1] / z + proj.cy
+        lit &= ((xp[:, 2] > 1e-9) & (u >= 0) & (u <= proj.width - 1) & (v >= 0)
+                & (v <= proj.height - 1))
+        val = np.zeros(len(q), dtype=np.float32)
+        if lit.any():
+            val[lit] = self.lookup.sample(u[lit], v[lit], False)[0]
+        if SPHERE_SHADING:
+            to_p = o - q
+            val *= np.maximum(np.einsum("ij,ij->i", off, to_p) / np.linalg.norm(to_p, axis=1),
+                              0.0).astype(np.float32)
+        return val, lit
 
     def _normalize(self, img: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """``img`` normalised over ``valid`` (bool), or per region of a label image (a scene
@@ -825,6 +944,64 @@ class _Level:
         res = ((obs_n - v_n) * w).reshape(-1)
         jw = (j_n * w).reshape(len(jac), -1)
         return _Eval(primitive, _dot(res, res) / n, n, _gram(jw), _matvec(jw, res), jw, res)
+
+
+def _soft_gain(observed: np.ndarray, virtual: np.ndarray | None, weight: np.ndarray,
+               window: int) -> np.ndarray:
+    """``(H, W)`` float32: a region's local brightness gain for soft region weights ``weight``
+    (its share of each pixel): ``(B(I w) + a G) / (B(V w) + a)`` over a ``window`` box, ``G``
+    the region's ratio over the whole crop and ``a`` two pixels' worth of its mean virtual
+    value — so that the gain changes smoothly as pixels enter or leave the region and stays
+    bounded where the region has few pixels near. ``virtual`` None: a flat region (1)."""
+    v = np.ones_like(weight) if virtual is None else virtual
+    vw = v * weight
+    tot_w, tot_vw = float(weight.sum()), float(vw.sum())
+    if tot_w <= 1e-6 or tot_vw <= 1e-9:
+        return np.zeros_like(weight)
+    big = float((observed * weight).sum()) / tot_vw
+    a = 2.0 * tot_vw / tot_w
+    num = cv2.boxFilter(observed * weight, -1, (window, window), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    den = cv2.boxFilter(vw, -1, (window, window), normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    return ((num + a * big) / (den + a)).astype(np.float32)
+
+
+def _sphere_coverage(bundle: RayBundle, center_m: np.ndarray, radius_m: float,
+                     focal_px: float) -> np.ndarray:
+    """``(N,)`` float32 in [0, 1]: the share of each ray's pixel covered by the sphere's
+    image, a one-pixel ramp ``½ + s`` of the signed distance ``s`` (pixels, > 0 inside) of
+    the ray to the sphere's limb cone: ``(asin(r/|c|) − ∠(ray, c)) · focal_px``. A ray
+    meets the sphere exactly where ``s > 0`` (coverage above ½)."""
+    cn = float(np.linalg.norm(center_m))
+    if cn <= radius_m:  # the camera inside the sphere: every ray meets it
+        return np.ones(len(bundle), dtype=np.float32)
+    cos_t = bundle.dot(center_m) / (np.sqrt(bundle.norm2) * cn)
+    s = (np.arcsin(radius_m / cn) - np.arccos(np.clip(cos_t, -1.0, 1.0))) * focal_px
+    return np.clip(0.5 + s, 0.0, 1.0).astype(np.float32)
+
+
+def _sphere_shadow(points_c: np.ndarray, center_m: np.ndarray, radius_m: float,
+                   projector_c: np.ndarray, focal_px: float) -> np.ndarray:
+    """``(M,)`` float32 in [0, 1]: how much of each background point's pixel (points
+    ``(M, 3)``, camera frame) lies in the sphere's projector shadow — the ramp of
+    ``_sphere_coverage`` for the cone from the projector centre ``projector_c`` around the
+    sphere, its angular distance turned into metres at the point and into camera pixels
+    (``focal_px / z``). 0 for points nearer the projector than the sphere's centre."""
+    if len(points_c) == 0:
+        return np.zeros(0, dtype=np.float32)
+    cc = center_m - projector_c
+    ccn = float(np.linalg.norm(cc))
+    if ccn <= radius_m:
+        return np.ones(len(points_c), dtype=np.float32)
+    q = points_c - projector_c
+    qn = np.maximum(np.sqrt(np.einsum("ij,ij->i", q, q)), 1e-12)
+    cos_t = np.einsum("ij,j->i", q, cc) / (qn * ccn)
+    ang = np.arcsin(radius_m / ccn) - np.arccos(np.clip(cos_t, -1.0, 1.0))
+    s = ang * qn * focal_px / np.maximum(points_c[:, 2], 1e-9)
+    out = np.clip(0.5 + s, 0.0, 1.0)
+    out[qn <= ccn] = 0.0
+    return out.astype(np.float32)
 
 
 # -- input checks ----------------------------------------------------------------------------
@@ -1005,6 +1182,149 @@ class _Free:
     def free_map(primitive: Primitive) -> None:
         return None  # the primitive's own step parameters
 
+
+SPHERE_FD_STEP_PX = 0.125
+"""Forward-difference steps of a sphere's scene levels, in pixels of image motion: a
+one-sided difference puts the Gauss–Newton model's minimum about half a step on its side
+where the cost curves at that scale; with half-pixel steps (the boxes') spheres ended
++0.3 mm in radius and +0.7 mm deep, with these −0.02 / +0.08 mm (7 rows of the sweep). The
+anti-aliased view is smooth enough for them."""
+
+
+class _SphereCone:
+    """A sphere's step parameters in its scene levels: the centre's move ``δ[:3]`` with the
+    radius scaled along (``r' = (r + δ[3]) |c'| / |c|``), so that moving the centre along the
+    line of sight keeps the silhouette: the scene cost's long valley (centre depth against
+    radius, which only the dots separate) lies along one parameter's axis instead of across
+    two, where Levenberg–Marquardt's diagonal damping stalled. The prior as ``_Free``'s."""
+
+    sigma = _PRIOR_SIGMA["sphere"]
+
+    @staticmethod
+    def step(sphere: Sphere, delta: np.ndarray) -> Sphere:
+        c = sphere.center_m + np.asarray(delta[:3], dtype=np.float64)
+        return Sphere(c, (sphere.radius_m + float(delta[3])) * float(np.linalg.norm(c))
+                      / float(np.linalg.norm(sphere.center_m)))
+
+    @staticmethod
+    def prior_residual(sphere: Sphere, initial: Sphere) -> np.ndarray:
+        return _prior_residual(sphere, initial)
+
+    @staticmethod
+    def fd_steps(sphere: Sphere, focal_px: float) -> np.ndarray:
+        return _fd_steps(sphere, focal_px) * (SPHERE_FD_STEP_PX / 0.5)
+
+    @staticmethod
+    def free_map(sphere: Sphere) -> np.ndarray:
+        """``(4, 4)`` ∂(centre, radius)/∂δ at δ = 0."""
+        c = sphere.center_m
+        m = np.eye(4)
+        m[3, :3] = sphere.radius_m * c / float(c @ c)
+        return m
+
+
+class _SphereAcross:
+    """``_SphereCone`` without its move along the line of sight: the centre moved across it
+    (two directions ``e1, e2`` perpendicular to the line of sight at the level's start) and
+    the radius (3 step parameters). For a coarse level whose blur leaves only the silhouette
+    and the shadow, which say nothing about the centre's depth along the valley (a quarter-
+    size level free in all four drove a sphere 28 mm deep)."""
+
+    def __init__(self, start: Sphere) -> None:
+        u = start.center_m / float(np.linalg.norm(start.center_m))
+        e1 = np.cross(u, [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        self.basis = np.stack([e1, np.cross(u, e1)], axis=1)  # (3, 2)
+        self.sigma = _PRIOR_SIGMA["sphere"][1:]
+
+    def _full(self, delta: np.ndarray) -> np.ndarray:
+        return np.r_[self.basis @ np.asarray(delta[:2], dtype=np.float64), delta[2]]
+
+    def step(self, sphere: Sphere, delta: np.ndarray) -> Sphere:
+        return _SphereCone.step(sphere, self._full(delta))
+
+    def prior_residual(self, sphere: Sphere, initial: Sphere) -> np.ndarray:
+        e = _prior_residual(sphere, initial)
+        return np.r_[self.basis.T @ e[:3], e[3]]
+
+    @staticmethod
+    def fd_steps(sphere: Sphere, focal_px: float) -> np.ndarray:
+        return _SphereCone.fd_steps(sphere, focal_px)[:3]
+
+    def free_map(self, sphere: Sphere) -> np.ndarray:
+        """``(4, 3)`` ∂(centre, radius)/∂δ at δ = 0."""
+        full = np.zeros((4, 3))
+        full[:3, :2] = self.basis
+        full[3, 2] = 1.0
+        return _SphereCone.free_map(sphere) @ full
+
+
+SPHERE_SIGHT_STEP_M = 0.004
+"""The first step (m) of a sphere scene level's search along the line of sight
+(``_along_sight``): the detector's spheres start up to 5–6 mm deep."""
+
+
+def _along_sight(lev: _Level, sphere: Sphere, cost: float | None = None,
+                 step_m: float = SPHERE_SIGHT_STEP_M, max_evals: int = 8) -> tuple[Sphere, float]:
+    """``(sphere, cost)``: ``sphere`` moved along its line of sight with its radius scaled
+    (``_SphereCone``'s valley: the silhouette kept, only the dots and the shadow change) to
+    the lowest cost of ``lev`` found by a 1-D search: a bracket ``0, ±step`` walked downhill,
+    then the vertex of the parabola through the lowest three, then once more with the step
+    halved — at most ``max_evals`` renders. Levenberg–Marquardt stalls along this valley
+    (its cost changes by ~1e-3 per millimetre, its finite differences by less than the
+    cost's roughness); a search on the cost itself does not."""
+    unit = sphere.center_m / float(np.linalg.norm(sphere.center_m))
+    seen: dict[float, float] = {}
+
+    def cost_at(s: float) -> float:
+        if s not in seen:
+            try:
+                seen[s] = lev.evaluate(_SphereCone.step(sphere, np.r_[s * unit, 0.0]),
+                                       jacobian=False).cost
+            except (_TooFewPixels, ValueError):
+                seen[s] = np.inf
+        return seen[s]
+
+    if cost is not None:
+        seen[0.0] = cost
+    best = 0.0
+    h = step_m
+    for _round in range(2):
+        while len(seen) < max_evals:
+            fm, f0, fp = cost_at(best - h), cost_at(best), cost_at(best + h)
+            if f0 <= fm and f0 <= fp:
+                curv = fm - 2.0 * f0 + fp
+                if curv > 0:
+                    v = best + 0.5 * h * (fm - fp) / curv
+                    if cost_at(v) < f0:
+                        best = v
+                break
+            best = best - h if fm < fp else best + h  # walk downhill
+        h *= 0.5
+        if len(seen) >= max_evals:
+            break
+    best = min(seen, key=seen.get)
+    if best == 0.0:
+        return sphere, cost_at(0.0)
+    return _SphereCone.step(sphere, np.r_[best * unit, 0.0]), seen[best]
+
+
+SPHERE_SCENE_REL_TOL = 1e-4
+"""A sphere's scene level stops when an accepted step lowers its cost by less than this
+(relative; below the boxes' ``SCENE_REL_TOL``: the sphere's cost has more pixels of dots that
+its parameters do not move). 1e-5 gave the same results on the basin and 7 sweep rows but
+ended most sharp levels at their iteration limit (``max_iterations``, which
+``core.trust.result_checks`` refuses above the calibration's reference cost)."""
+SPHERE_MAX_MOVE_M = 0.015
+"""A sphere refined before its background whose centre ends farther than this from its start
+is returned as it started, with ``stop_reason`` ``moved_too_far``: 1.5 × the realistic error
+of a start from depth (issue 11: centre ±10 mm; the detector's are 4–6 mm). On the sweep's
+row with the camera intrinsics 0.3 % / 1 px off the projector calibration, the sharp level's
+search along the line of sight went 16–29 mm deep (the dots' disparity under a wrong
+calibration), a radius 2.3 mm and a centre 22 mm off."""
+SPHERE_ACROSS_BLUR_PX = 3.0
+"""A sphere's scene level whose blur (``hypot`` of its two) is at least this moves the sphere
+across its line of sight only (``_SphereAcross``): the dots are blurred away there."""
 
 FOCAL_PRIOR_REL = 0.01
 """With ``refine_projector_f``: the prior's spread of the projector focal length, relative
@@ -1384,23 +1704,39 @@ GAIN_WINDOW = 21
 """Window (px) of the per-region brightness gains of a scene level's virtual view."""
 SHADOW_LABEL = 8
 """A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
-SPHERE_SCENE = False
-"""Spheres with a background refined by the scene cost (``SPHERE_SCENE_LEVELS``) instead of
-the silhouette levels: not yet the default (README, the refiner's known gaps)."""
-SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 1.0, 1.0, 8),
-                                                                    (1.0, 0.5, 0.5, 8))
+SPHERE_SCENE = True
+"""Spheres with a background are refined by ``SPHERE_SCENE_LEVELS`` (their image-blurred
+levels on the anti-aliased scene cost, ``_Level._render_sphere_scene``); False: the
+silhouette levels of the second session (``SILHOUETTE_LEVELS["sphere"]``)."""
+SPHERE_SHADING = True
+"""The sphere's view in its scene levels carries Lambertian shading (the cosine of the
+projector's incidence): without it the limb, where the simulator's irradiance falls to 0,
+looked darker than the model and the sphere came out small and close (README, *Decisions*)."""
+SPHERE_SCENE_LEVELS: tuple[tuple[float, float, float, int], ...] = ((0.5, 3.0, 2.0, 6),
+                                                                    (1.0, 0.5, 0.5, 10))
+"""A sphere before its background: ``(scale, blur σ, image blur σ, iterations)``, both blurs
+applied in image space (``hypot`` of the two, on the observed image and on the rendered
+view; the pattern keeps only the resampling's blur), the view blurred by the PSF on top.
+Both levels compare the scene (sphere, wall, the sphere's projector shadow, anti-aliased
+limb and shadow edge, Lambertian shading, per-region gains) over the fixed region (the
+initial silhouette grown by 16 px). Wide (half size, 3.6 px): the dots are blurred away
+and the silhouette and shadow move the centre across the line of sight and the radius
+(``_SphereAcross``: with the dots gone nothing fixes the depth along the valley); sharp
+(full size, 0.7 px): all four (``_SphereCone``), after and before a search along the line
+of sight (``_along_sight``). Measured on 7 rows of the robustness sweep and the basin's
+sphere frames (README, the refiner's *Decisions*)."""
 SCENE_SUPERSAMPLE = 3
 """A scene level renders each pixel that a region border crosses (the primitive's outline,
 its shadow's, a face's) with k × k rays and averages them (``_Level._antialias``): the
 pixel holds each side in proportion to its area, as a camera pixel does. With one ray per
 pixel the cost was a staircase in the edges' positions — along a box's length at 0.05 mm
 steps it jumped by up to 0.5 % — and the footprint's steps stopped a millimetre short.
-Cuboids only, so far (the spheres' opt-in scene levels are measured without it)."""
+Cuboids only: a sphere's scene levels take the limb's and the shadow edge's coverage
+of each pixel analytically (``_Level._render_sphere_scene``)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
 pose and height on the level before)."""
-"""A scene level's label of the surfaces the projector does not light (faces are 2…7)."""
 _STANDS_ON_ANGLE = np.deg2rad(10.0)
 """A cuboid stands on its background plane when an axis is within this of the plane's normal…"""
 _STANDS_ON_GAP = 0.25
@@ -1681,8 +2017,13 @@ def refine(
                     lev_region = region
                     if scene and on_floor:  # the edges' band: where the extent is measured
                         lev_region = region & _edge_band(calibration, current, SCENE_BAND_PX)
-                    lev = _Level(calibration, ir, lev_region, scale, sigma, window, erode_px,
-                                 MIN_PIXELS, lev_background, image_sigma,
+                    lev_sigma, lev_image_sigma = sigma, image_sigma
+                    if scene and not on_floor:
+                        # a sphere: the level's whole blur in image space (its edges blurred
+                        # as much as its dots; the pattern keeps only the resampling's)
+                        lev_sigma, lev_image_sigma = 0.0, float(np.hypot(sigma, image_sigma))
+                    lev = _Level(calibration, ir, lev_region, scale, lev_sigma, window, erode_px,
+                                 MIN_PIXELS, lev_background, lev_image_sigma,
                                  per_face=on_floor,
                                  gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
                                  psf_sigma_px=calibration.psf_sigma_px)
@@ -1690,10 +2031,17 @@ def refine(
                         lev.fix_support(current, FACE_MARGIN_PX)
                     ev = None
                 refresh = complete = None
-                lparam = param
                 if on_floor:
                     lparam = (_Footprint(param) if scene else _Height(param) if any(
                         isinstance(p, _Footprint) for _, p in ran) else param)
+                elif scene and isinstance(current, Sphere):
+                    lparam = (_SphereAcross(current)
+                              if np.hypot(sigma, image_sigma) >= SPHERE_ACROSS_BLUR_PX
+                              else _SphereCone())
+                else:
+                    lparam = param
+                if isinstance(lparam, _SphereCone):  # first along the valley LM stalls in
+                    current, _ = _along_sight(lev, current, step_m=SPHERE_SIGHT_STEP_M * scale**2)
                 if image_sigma > 0:
                     prm = _Free(current.kind) if lparam is None else lparam
                     refresh = partial(lev.evaluate_fd, steps=prm.fd_steps(current, lev.camera.fx),
@@ -1716,9 +2064,16 @@ def refine(
                 continue  # too small at this scale: start finer
             ev, it, reason = _lm(evaluate, ev, max_it, history, current, refresh=refresh,
                                  param=lparam, complete=None if refresh else complete,
-                                 rel_tol=SCENE_REL_TOL if lev.scene
+                                 rel_tol=(SPHERE_SCENE_REL_TOL
+                                          if isinstance(lparam, _SphereCone | _SphereAcross)
+                                          else SCENE_REL_TOL) if lev.scene
                                  else ON_FLOOR_REL_TOL if isinstance(param, _OnFloor)
                                  else 1e-4)
+            if isinstance(lparam, _SphereCone) and scale == 1.0:  # once more where LM stopped
+                moved, cost = _along_sight(lev, ev.primitive, ev.cost, SPHERE_SIGHT_STEP_M / 8,
+                                           max_evals=5)
+                if moved is not ev.primitive:
+                    ev = _Eval(moved, cost, ev.n)
             level_log.append({"scale": scale, "sigma_px": sigma, "image_sigma_px": image_sigma,
                               "iterations": it, "cost": ev.cost, "stop_reason": reason})
             iterations += it
@@ -1737,6 +2092,12 @@ def refine(
             if at_start <= level_log[-1]["cost"]:
                 final, final_is_reference, reason = start, True, "no_improvement"
                 projector_f = None
+            elif (isinstance(first, Sphere) and background is not None and SPHERE_SCENE
+                  and np.linalg.norm(_unwrap(final.primitive).center_m - first.center_m)
+                  > SPHERE_MAX_MOVE_M):
+                # far beyond any start's error: the model disagrees with the data (a wrong
+                # calibration); the start, and say so, rather than a confident wrong sphere
+                final, final_is_reference, reason = start, True, "moved_too_far"
         if final is not start and not final_is_reference:
             final = ref.evaluate(final.primitive, jacobian=False)
     refined = _unwrap(final.primitive)
@@ -1807,7 +2168,7 @@ def _uncertainty(ran: list, primitive, refined: Primitive) -> Uncertainty | None
             source = ("faces" if isinstance(lparam, _OnFloor) else
                       refined.kind if isinstance(refined, Plane | Sphere) else "cuboid")
             cov = cov * NOISE_FACTOR[source] ** 2
-        if isinstance(lparam, _OnFloor):
+        if isinstance(lparam, _OnFloor | _SphereCone | _SphereAcross):
             m = lparam.free_map(primitive)
             cov = m @ cov @ m.T
     except (ValueError, _TooFewPixels, np.linalg.LinAlgError):
