@@ -25,9 +25,10 @@ serve: $(STAMP)
 fixtures: $(STAMP)
 	$(BIN)/python fixtures/regenerate.py
 
+# on every core (pytest-xdist); the tests on PostgreSQL and Redis together on one of them
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

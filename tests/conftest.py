@@ -112,6 +112,44 @@ def simulate():
     return _simulate
 
 
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) every test marked
+    ``integration`` runs on one worker: they share one PostgreSQL server, one Redis db and
+    the session's ``slcapture worker`` (``service_backends.RedisPgCluster``), which a second
+    worker would empty under them."""
+    for item in items:
+        if item.get_closest_marker("integration") is not None:
+            item.add_marker(pytest.mark.xdist_group("servers"))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """An xdist worker hands its conformance record to the controller (``workeroutput``)."""
+    exercised = getattr(session.config, "_slcapture_backends", None)
+    if exercised and hasattr(session.config, "workeroutput"):
+        session.config.workeroutput["slcapture_backends"] = dict(exercised)
+
+
+def pytest_configure(config):
+    if config.pluginmanager.hasplugin("xdist"):
+        config.pluginmanager.register(_XdistBackends(config), "slcapture-xdist-backends")
+
+
+class _XdistBackends:
+    """Merges the workers' conformance records into the controller's (its summary)."""
+
+    def __init__(self, config) -> None:
+        self.config = config
+
+    def pytest_testnodedown(self, node, error):
+        got = getattr(node, "workeroutput", {}).get("slcapture_backends") or {}
+        store = getattr(self.config, "_slcapture_backends", None)
+        if store is None:
+            store = self.config._slcapture_backends = {}
+        for name, state in got.items():
+            if not store.get(name, "").startswith("exercised"):
+                store[name] = state
+
+
 def pytest_terminal_summary(terminalreporter, exitstatus, config):
     """Print which device backends the conformance suite exercised (tests/test_conformance.py)."""
     exercised = getattr(config, "_slcapture_backends", None)
