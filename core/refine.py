@@ -492,6 +492,9 @@ class _Level:
         self._background_plane = background
         self._region_img = region_c
         self._ray_field = None  # the crop's rays and their derivatives (``_antialias``)
+        # [k, slot per crop pixel (-1: none yet), sub-rays and background trace per slot,
+        # slots used] (``_sub_rays``)
+        self._sub_cache = None
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
@@ -649,13 +652,59 @@ class _Level:
         ys, xs = np.nonzero(self._edge_pixels(labels))
         if len(ys) == 0:
             return
+        k2 = SCENE_SUPERSAMPLE * SCENE_SUPERSAMPLE
+        bundle, background = self._sub_rays(ys, xs)
+        tr = trace_rays(self.calibration, primitive, bundle, self.lookup, False)
+        sub_labels, sub_values = self._scene_values(primitive, tr, background)
+        sub_labels = sub_labels.reshape(len(ys), k2)
+        # each ray's gain: its region's field at the pixel (a region that no pixel centre
+        # holds has no field: the pixel's own gain), looked up in a table of every label's
+        # gain per pixel
+        table = np.repeat(gains[ys, xs][:, None], SHADOW_LABEL + 1, axis=1)
+        for lab, box, gain_field, fallback in fields:
+            fy, fx = ys - box[0].start, xs - box[1].start
+            inside = (fy >= 0) & (fy < gain_field.shape[0]) & (fx >= 0) & (fx < gain_field.shape[1])
+            g = np.full(len(ys), fallback, dtype=np.float32)
+            gv = gain_field[fy[inside], fx[inside]]
+            g[inside] = np.where(gv > 0, gv, fallback)
+            table[:, lab] = g
+        sub_gains = np.take_along_axis(table, sub_labels.astype(np.intp), axis=1)
+        view[ys, xs] = (sub_values.reshape(len(ys), k2) * sub_gains).mean(axis=1)
+
+    def _sub_rays(self, ys: np.ndarray, xs: np.ndarray) -> tuple[RayBundle, tuple]:
+        """The ``SCENE_SUPERSAMPLE``² rays spread over each crop pixel ``(ys, xs)`` ``(M,)``
+        (pixel by pixel, ``M k²`` rays) and the background plane's trace along them (its
+        ``(value, valid, points, u, v, hit)``, as ``self.background``). Neither depends on
+        the primitive, so each pixel's are computed the first time it is an edge pixel and
+        kept (the edge pixels change little from one render to the next)."""
         k = SCENE_SUPERSAMPLE
-        off = (np.arange(k) + 0.5) / k - 0.5
-        oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
+        h, w = self.shape
+        if self._sub_cache is None or self._sub_cache[0] != k:
+            self._sub_cache = [k, np.full(h * w, -1, dtype=np.intp), {}, 0]
+        _, slots, store, _ = self._sub_cache
+        flat = ys * w + xs
+        new = flat[slots[flat] < 0]
+        if len(new):
+            self._add_sub_rays(new, k)
+        idx = slots[flat]
+        get = {name: arr.take(idx, axis=0) for name, arr in store.items()}
+        n = len(idx) * k * k
+        rays = get["rays"].reshape(n, 3)
+        rx, ry, rz, qx, qy, qz, norm2 = (get[name].reshape(n) for name in
+                                         ("rx", "ry", "rz", "qx", "qy", "qz", "norm2"))
+        bundle = RayBundle(rays, rx, ry, rz, qx, qy, qz, norm2,
+                           self.calibration.camera_to_projector.rotation, True)
+        background = tuple(get[name].reshape((n, 3) if name == "points" else n)
+                           for name in ("value", "valid", "points", "u", "v", "hit"))
+        return bundle, background
+
+    def _add_sub_rays(self, flat: np.ndarray, k: int) -> None:
+        """Compute ``_sub_rays``' rays and background trace of the crop pixels ``flat``
+        (flat indices not seen before) and keep them in the next free slots."""
+        h, w = self.shape
         if self._ray_field is None:
             # the crop's ray image and its derivatives along x and y: within a pixel the ray
             # is linear in the offset (the lens's distortion is smooth) to far below a µrad
-            h, w = self.shape
             y0, x0 = self.origin
             rays = subpixel_rays(self.camera, *np.meshgrid(np.arange(x0 - 1, x0 + w + 1),
                                                            np.arange(y0 - 1, y0 + h + 1)))
@@ -663,33 +712,36 @@ class _Level:
             self._ray_field = (np.ascontiguousarray(rays[1:-1, 1:-1]),
                                0.5 * (rays[1:-1, 2:] - rays[1:-1, :-2]),
                                0.5 * (rays[2:, 1:-1] - rays[:-2, 1:-1]))
+        ys, xs = np.divmod(flat, w)
+        off = (np.arange(k) + 0.5) / k - 0.5
+        oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
         base, d_x, d_y = (f[ys, xs] for f in self._ray_field)
-        sub = np.empty((len(ys), k * k, 3))
+        m = len(flat)
+        sub = np.empty((m, k * k, 3))
         sub[..., :2] = (base[:, None] + ox[None, :, None] * d_x[:, None]
                         + oy[None, :, None] * d_y[:, None])
         sub[..., 2] = 1.0
         cal = self.calibration
         bundle = RayBundle.make(sub.reshape(-1, 3), cal.camera_to_projector.rotation)
-        tr = trace_rays(cal, primitive, bundle, self.lookup, False)
         bt = trace_rays(cal, self._background_plane, bundle, self.lookup, False)
-        sub_labels, sub_values = self._scene_values(
-            primitive, tr, (bt.value, bt.valid, bt.points_c, bt.u, bt.v, bt.hit))
-        sub_labels = sub_labels.reshape(len(ys), k * k)
-        # each ray's gain: its region's field at the pixel (a region that no pixel centre
-        # holds has no field: the pixel's own gain)
-        sub_gains = np.repeat(gains[ys, xs][:, None], k * k, axis=1)
-        for lab, box, gain_field, fallback in fields:
-            sel = sub_labels == lab
-            rows = np.flatnonzero(sel.any(axis=1))
-            if len(rows) == 0:
-                continue
-            fy, fx = ys[rows] - box[0].start, xs[rows] - box[1].start
-            inside = (fy >= 0) & (fy < gain_field.shape[0]) & (fx >= 0) & (fx < gain_field.shape[1])
-            g = np.full(len(rows), fallback, dtype=np.float32)
-            gv = gain_field[fy[inside], fx[inside]]
-            g[inside] = np.where(gv > 0, gv, fallback)
-            sub_gains[rows] = np.where(sel[rows], g[:, None], sub_gains[rows])
-        view[ys, xs] = (sub_values.reshape(len(ys), k * k) * sub_gains).mean(axis=1)
+        rows = {"rays": sub, "rx": bundle.rx, "ry": bundle.ry, "rz": bundle.rz,
+                "qx": bundle.qx, "qy": bundle.qy, "qz": bundle.qz, "norm2": bundle.norm2,
+                "value": bt.value, "valid": bt.valid, "points": bt.points_c, "u": bt.u,
+                "v": bt.v, "hit": bt.hit}
+        _, slots, store, used = self._sub_cache
+        cap = len(store["rx"]) if store else 0
+        if used + m > cap:  # grow by doubling: a copy of the store now and then, not per render
+            cap = max(2 * cap, used + m, 256)
+            for name, arr in rows.items():
+                grown = np.empty((cap, k * k, *arr.shape[2 if name == "rays" else 1:]),
+                                 dtype=arr.dtype)
+                if name in store:
+                    grown[:used] = store[name][:used]
+                store[name] = grown
+        for name, arr in rows.items():
+            store[name][used:used + m] = arr.reshape((m, *store[name].shape[1:]))
+        slots[flat] = np.arange(used, used + m)
+        self._sub_cache[3] = used + m
 
     def _render_sphere_scene(self, sphere: Sphere, tr) -> tuple:
         """``_render_scene`` of a sphere, anti-aliased: ``(trace, labels, virtual image)``.
