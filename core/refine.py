@@ -495,6 +495,7 @@ class _Level:
         # [k, slot per crop pixel (-1: none yet), sub-rays and background trace per slot,
         # slots used] (``_sub_rays``)
         self._sub_cache = None
+        self._last_pattern_box = None  # (primitive, _pattern_box) of the last shadow test
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
@@ -573,7 +574,9 @@ class _Level:
         background's per-ray trace (default the level's own rays, ``self.background``)."""
         _, _, b_points, b_u, b_v, _ = self.background if background is None else background
         idx = np.flatnonzero(seen)
-        box = _pattern_box(self.calibration, primitive)
+        if self._last_pattern_box is None or self._last_pattern_box[0] is not primitive:
+            self._last_pattern_box = (primitive, _pattern_box(self.calibration, primitive))
+        box = self._last_pattern_box[1]
         if box is not None:
             u0, u1, v0, v1 = box
             bu, bv = b_u[idx], b_v[idx]
@@ -606,8 +609,9 @@ class _Level:
             self._scene_raw = (primitive, labels, raw, fields)
         gains = _apply_gain_fields(labels, fields)
         view = raw * gains
-        if SCENE_SUPERSAMPLE > 1 and isinstance(primitive, Cuboid):
-            self._antialias(primitive, labels, gains, fields, view)
+        k = self._supersample()
+        if k > 1 and isinstance(primitive, Cuboid):
+            self._antialias(primitive, labels, raw, gains, fields, view, k)
         vimg = cv2.GaussianBlur(view, (0, 0), self.virtual_sigma)
         return tr, labels, vimg
 
@@ -642,21 +646,39 @@ class _Level:
         kernel = np.ones((3, 3), np.uint8)
         return self._region_img & (cv2.dilate(hi, kernel) != cv2.erode(lo, kernel))
 
-    def _antialias(self, primitive: Primitive, labels: np.ndarray, gains: np.ndarray,
-                   fields: list, view: np.ndarray) -> None:
+    def _supersample(self) -> int:
+        """``k``: the level's edge pixels are rendered with k × k rays each."""
+        return SCENE_SUPERSAMPLE
+
+    def _antialias(self, primitive: Primitive, labels: np.ndarray, raw: np.ndarray,
+                   gains: np.ndarray, fields: list, view: np.ndarray, k: int) -> None:
         """Overwrite ``view``'s edge pixels (``_edge_pixels``) with the mean of
-        ``SCENE_SUPERSAMPLE``² rays spread over each pixel, every ray's value scaled by the
+        ``k``² rays spread over each pixel, every ray's value scaled by the
         gain of its own region at that pixel: the pixel then holds each region in proportion
         to the share of it that the region covers, and the cost moves smoothly as an edge
-        moves within a pixel (one ray per pixel made it a staircase)."""
+        moves within a pixel (one ray per pixel made it a staircase). ``labels``, ``raw``:
+        the render's labels and ungained values (an odd k's middle ray is the pixel's own,
+        so it is not traced again)."""
         ys, xs = np.nonzero(self._edge_pixels(labels))
         if len(ys) == 0:
             return
-        k2 = SCENE_SUPERSAMPLE * SCENE_SUPERSAMPLE
-        bundle, background = self._sub_rays(ys, xs)
+        n, k2 = len(ys), k * k
+        bundle, background = self._sub_rays(ys, xs, k)
         tr = trace_rays(self.calibration, primitive, bundle, self.lookup, False)
-        sub_labels, sub_values = self._scene_values(primitive, tr, background)
-        sub_labels = sub_labels.reshape(len(ys), k2)
+        traced_labels, traced_values = self._scene_values(primitive, tr, background)
+        if k % 2:
+            mid = k2 // 2
+            sub_labels = np.empty((n, k2), dtype=np.int8)
+            sub_values = np.empty((n, k2), dtype=np.float32)
+            for sub, traced, own in ((sub_labels, traced_labels, labels),
+                                     (sub_values, traced_values, raw)):
+                traced = traced.reshape(n, k2 - 1)
+                sub[:, :mid] = traced[:, :mid]
+                sub[:, mid] = own[ys, xs]
+                sub[:, mid + 1:] = traced[:, mid:]
+        else:
+            sub_labels = traced_labels.reshape(n, k2)
+            sub_values = traced_values.reshape(n, k2)
         # each ray's gain: its region's field at the pixel (a region that no pixel centre
         # holds has no field: the pixel's own gain), looked up in a table of every label's
         # gain per pixel
@@ -669,15 +691,15 @@ class _Level:
             g[inside] = np.where(gv > 0, gv, fallback)
             table[:, lab] = g
         sub_gains = np.take_along_axis(table, sub_labels.astype(np.intp), axis=1)
-        view[ys, xs] = (sub_values.reshape(len(ys), k2) * sub_gains).mean(axis=1)
+        view[ys, xs] = (sub_values * sub_gains).mean(axis=1)
 
-    def _sub_rays(self, ys: np.ndarray, xs: np.ndarray) -> tuple[RayBundle, tuple]:
-        """The ``SCENE_SUPERSAMPLE``² rays spread over each crop pixel ``(ys, xs)`` ``(M,)``
-        (pixel by pixel, ``M k²`` rays) and the background plane's trace along them (its
+    def _sub_rays(self, ys: np.ndarray, xs: np.ndarray, k: int) -> tuple[RayBundle, tuple]:
+        """The ``k``² rays spread over each crop pixel ``(ys, xs)`` ``(M,)`` but an odd k's
+        middle one (the pixel's own ray; pixel by pixel, ``M (k² - k mod 2)`` rays) and the
+        background plane's trace along them (its
         ``(value, valid, points, u, v, hit)``, as ``self.background``). Neither depends on
         the primitive, so each pixel's are computed the first time it is an edge pixel and
         kept (the edge pixels change little from one render to the next)."""
-        k = SCENE_SUPERSAMPLE
         h, w = self.shape
         if self._sub_cache is None or self._sub_cache[0] != k:
             self._sub_cache = [k, np.full(h * w, -1, dtype=np.intp), {}, 0]
@@ -688,7 +710,7 @@ class _Level:
             self._add_sub_rays(new, k)
         idx = slots[flat]
         get = {name: arr.take(idx, axis=0) for name, arr in store.items()}
-        n = len(idx) * k * k
+        n = len(idx) * (k * k - k % 2)
         rays = get["rays"].reshape(n, 3)
         rx, ry, rz, qx, qy, qz, norm2 = (get[name].reshape(n) for name in
                                          ("rx", "ry", "rz", "qx", "qy", "qz", "norm2"))
@@ -715,9 +737,12 @@ class _Level:
         ys, xs = np.divmod(flat, w)
         off = (np.arange(k) + 0.5) / k - 0.5
         oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
+        r = k * k - k % 2
+        if k % 2:  # not the middle ray (the pixel's own)
+            oy, ox = np.delete(oy, k * k // 2), np.delete(ox, k * k // 2)
         base, d_x, d_y = (f[ys, xs] for f in self._ray_field)
         m = len(flat)
-        sub = np.empty((m, k * k, 3))
+        sub = np.empty((m, r, 3))
         sub[..., :2] = (base[:, None] + ox[None, :, None] * d_x[:, None]
                         + oy[None, :, None] * d_y[:, None])
         sub[..., 2] = 1.0
@@ -733,7 +758,7 @@ class _Level:
         if used + m > cap:  # grow by doubling: a copy of the store now and then, not per render
             cap = max(2 * cap, used + m, 256)
             for name, arr in rows.items():
-                grown = np.empty((cap, k * k, *arr.shape[2 if name == "rays" else 1:]),
+                grown = np.empty((cap, r, *arr.shape[2 if name == "rays" else 1:]),
                                  dtype=arr.dtype)
                 if name in store:
                     grown[:used] = store[name][:used]
