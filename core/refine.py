@@ -74,7 +74,6 @@ from core.render import (
     depth_jacobian,
     primitive_step,
     shadowed_by,
-    subpixel_rays,
     trace_rays,
 )
 from core.sensor import Calibration
@@ -492,8 +491,8 @@ class _Level:
         self._background_plane = background
         self._region_img = region_c
         self._ray_field = None  # the crop's rays and their derivatives (``_antialias``)
-        # [k, slot per crop pixel (-1: none yet), sub-rays and background trace per slot,
-        # slots used] (``_sub_rays``)
+        # [k, slot per crop pixel (-1: none yet), (float64 fields (12, slots, rays), value
+        # (slots, rays), valid and hit (2, slots, rays)), slots used] (``_sub_rays``)
         self._sub_cache = None
         self._last_pattern_box = None  # (primitive, _pattern_box) of the last shadow test
         if background is not None:
@@ -702,23 +701,21 @@ class _Level:
         kept (the edge pixels change little from one render to the next)."""
         h, w = self.shape
         if self._sub_cache is None or self._sub_cache[0] != k:
-            self._sub_cache = [k, np.full(h * w, -1, dtype=np.intp), {}, 0]
-        _, slots, store, _ = self._sub_cache
+            self._sub_cache = [k, np.full(h * w, -1, dtype=np.intp), None, 0]
+        _, slots, _, _ = self._sub_cache
         flat = ys * w + xs
         new = flat[slots[flat] < 0]
         if len(new):
             self._add_sub_rays(new, k)
-        idx = slots[flat]
-        get = {name: arr.take(idx, axis=0) for name, arr in store.items()}
-        n = len(idx) * (k * k - k % 2)
-        rays = get["rays"].reshape(n, 3)
-        rx, ry, rz, qx, qy, qz, norm2 = (get[name].reshape(n) for name in
-                                         ("rx", "ry", "rz", "qx", "qy", "qz", "norm2"))
-        bundle = RayBundle(rays, rx, ry, rz, qx, qy, qz, norm2,
+        f64, value, flags = (block.take(slots[flat], axis=-2) for block in self._sub_cache[2])
+        n = value.size
+        rx, ry, rz, qx, qy, qz, norm2, _, _, _, u, v = f64.reshape(12, n)
+        # the (N, 3) views are strided: the primitive's trace does not read its rays, the
+        # shadow test reads the points by row
+        bundle = RayBundle(f64[:3].reshape(3, n).T, rx, ry, rz, qx, qy, qz, norm2,
                            self.calibration.camera_to_projector.rotation, True)
-        background = tuple(get[name].reshape((n, 3) if name == "points" else n)
-                           for name in ("value", "valid", "points", "u", "v", "hit"))
-        return bundle, background
+        valid, hit = flags.reshape(2, n)
+        return bundle, (value.reshape(n), valid, f64[7:10].reshape(3, n).T, u, v, hit)
 
     def _add_sub_rays(self, flat: np.ndarray, k: int) -> None:
         """Compute ``_sub_rays``' rays and background trace of the crop pixels ``flat``
@@ -727,10 +724,13 @@ class _Level:
         if self._ray_field is None:
             # the crop's ray image and its derivatives along x and y: within a pixel the ray
             # is linear in the offset (the lens's distortion is smooth) to far below a µrad
+            # (the pixel centres' rays, a border of one pixel around the crop, clamped to the
+            # image: what ``subpixel_rays`` gives at whole pixels, without its interpolation)
             y0, x0 = self.origin
-            rays = subpixel_rays(self.camera, *np.meshgrid(np.arange(x0 - 1, x0 + w + 1),
-                                                           np.arange(y0 - 1, y0 + h + 1)))
-            rays = rays.reshape(h + 2, w + 2, 3)[..., :2]
+            img = camera_rays(self.camera)
+            rows = np.clip(np.arange(y0 - 1, y0 + h + 1), 0, img.shape[0] - 1)
+            cols = np.clip(np.arange(x0 - 1, x0 + w + 1), 0, img.shape[1] - 1)
+            rays = img[np.ix_(rows, cols)][..., :2]
             self._ray_field = (np.ascontiguousarray(rays[1:-1, 1:-1]),
                                0.5 * (rays[1:-1, 2:] - rays[1:-1, :-2]),
                                0.5 * (rays[2:, 1:-1] - rays[:-2, 1:-1]))
@@ -749,22 +749,21 @@ class _Level:
         cal = self.calibration
         bundle = RayBundle.make(sub.reshape(-1, 3), cal.camera_to_projector.rotation)
         bt = trace_rays(cal, self._background_plane, bundle, self.lookup, False)
-        rows = {"rays": sub, "rx": bundle.rx, "ry": bundle.ry, "rz": bundle.rz,
-                "qx": bundle.qx, "qy": bundle.qy, "qz": bundle.qz, "norm2": bundle.norm2,
-                "value": bt.value, "valid": bt.valid, "points": bt.points_c, "u": bt.u,
-                "v": bt.v, "hit": bt.hit}
+        points = bt.points_c
+        rows = (np.stack([bundle.rx, bundle.ry, bundle.rz, bundle.qx, bundle.qy, bundle.qz,
+                          bundle.norm2, points[:, 0], points[:, 1], points[:, 2], bt.u, bt.v]),
+                bt.value, np.stack([bt.valid, bt.hit]))
         _, slots, store, used = self._sub_cache
-        cap = len(store["rx"]) if store else 0
+        cap = 0 if store is None else store[1].shape[0]
         if used + m > cap:  # grow by doubling: a copy of the store now and then, not per render
             cap = max(2 * cap, used + m, 256)
-            for name, arr in rows.items():
-                grown = np.empty((cap, r, *arr.shape[2 if name == "rays" else 1:]),
-                                 dtype=arr.dtype)
-                if name in store:
-                    grown[:used] = store[name][:used]
-                store[name] = grown
-        for name, arr in rows.items():
-            store[name][used:used + m] = arr.reshape((m, *store[name].shape[1:]))
+            grown = tuple(np.empty((*arr.shape[:-1], cap, r), dtype=arr.dtype) for arr in rows)
+            if store is not None:
+                for old, big in zip(store, grown, strict=True):
+                    big[..., :used, :] = old[..., :used, :]
+            store = self._sub_cache[2] = grown
+        for arr, block in zip(rows, store, strict=True):
+            block[..., used:used + m, :] = arr.reshape((*arr.shape[:-1], m, r))
         slots[flat] = np.arange(used, used + m)
         self._sub_cache[3] = used + m
 

@@ -478,14 +478,20 @@ def shadowed_by(primitive: Plane | Sphere | Cuboid, points_c: np.ndarray,
     points_c = np.asarray(points_c, dtype=np.float64).reshape(-1, 3)
     if len(points_c) == 0:
         return np.zeros(0, dtype=bool)
-    d = center_p - points_c
     if isinstance(primitive, Cuboid):
-        rot = primitive.rotation
-        o = np.einsum("ij,jk->ik", points_c - primitive.center_m, rot)  # no BLAS threads
-        dl = np.einsum("ij,jk->ik", d, rot)
-        t_enter, t_exit, _ = _slabs(primitive, tuple(o.T), tuple(dl.T), len(points_c))
+        # in box coordinates, component-wise (contiguous per axis; the same sums, in the same
+        # order, as an einsum over (N, 3) @ (3, 3), at half its time and without BLAS)
+        rot, c = primitive.rotation, primitive.center_m
+        rel = [points_c[:, j] - c[j] for j in range(3)]
+        seg = [center_p[j] - points_c[:, j] for j in range(3)]
+        o = tuple(rel[0] * rot[0, k] + rel[1] * rot[1, k] + rel[2] * rot[2, k]
+                  for k in range(3))
+        dl = tuple(seg[0] * rot[0, k] + seg[1] * rot[1, k] + seg[2] * rot[2, k]
+                   for k in range(3))
+        t_enter, t_exit, _ = _slabs(primitive, o, dl, len(points_c))
         # the segment (0 < t < 1) meets the box: entry before its end, exit after its start
         return (t_exit >= t_enter) & (t_enter < 1.0 - 1e-9) & (t_exit > 1e-9)
+    d = center_p - points_c
     if isinstance(primitive, Sphere):
         # the segment's closest point to the centre lies inside the sphere
         c = primitive.center_m
