@@ -1808,7 +1808,12 @@ pixel holds each side in proportion to its area, as a camera pixel does. With on
 pixel the cost was a staircase in the edges' positions — along a box's length at 0.05 mm
 steps it jumped by up to 0.5 % — and the footprint's steps stopped a millimetre short.
 Cuboids only: a sphere's scene levels take the limb's and the shadow edge's coverage
-of each pixel analytically (``_Level._render_sphere_scene``)."""
+of each pixel analytically (``_Level._render_sphere_scene``). An odd k's middle ray is the
+pixel's own; the others and the floor's trace along them are kept per pixel for the level
+(``_Level._sub_rays``). Measured and not taken (README, scene levels): the edge pixels by
+their 4-neighbours (the sharp level's cost rougher: largest jump 0.28 % instead of 0.15 %),
+k = 2 on every level (0.34 %, as many local minima as one ray per pixel) or on the coarse
+level (the basin benchmark's box success at a quarter of the start error 92 → 50 %)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
