@@ -3,16 +3,18 @@
     .venv/bin/python benchmarks/scene_edges.py [--boxes N] [--repeats R]
 
 Two things, each for ``core.refine.SCENE_SUPERSAMPLE`` = 1 (one ray per pixel, the
-baseline) and the current value (k × k rays on the pixels a region border crosses), run in
-the same process on the same frames:
+baseline), k × k rays on the pixels a region border crosses on every scene level
+(``SCENE_SUPERSAMPLE_WIDE`` = ``SCENE_SUPERSAMPLE``), and the current values (the wide level
+with ``SCENE_SUPERSAMPLE_WIDE``), run in the same process on the same frames:
 
-- **smoothness**: the sharp scene level's cost along a box's length, ±1 mm around where
-  the refinement from the truth ends, at 0.05 mm steps (the basin benchmark's first box:
-  ideal simulator, true calibration) — the largest jump between neighbouring steps and the
-  number of local minima. A staircase stops finite-difference steps short of the minimum.
+- **smoothness**: the sharp and the wide scene level's cost along a box's length, ±1 mm
+  around where the refinement from the truth ends, at 0.05 mm steps (the basin benchmark's
+  first box: ideal simulator, true calibration) — the largest jump between neighbouring
+  steps and the number of local minima. A staircase stops finite-difference steps short of
+  the minimum.
 - **time and accuracy**: ``N`` overhead station boxes (``benchmarks/stations.py``'s set,
   realistic profile, self-calibrated cold, checkerboard intrinsics) detected and refined on
-  their floor with either setting, alternately, ``R`` times: median CPU ms per box, the
+  their floor with each setting, alternately, ``R`` times: median CPU ms per box, the
   ratio to the baseline, and the worst-dimension error of each.
 """
 
@@ -36,11 +38,17 @@ from core.metrics import cuboid_errors
 from drivers.sim import Simulator, parse_scene
 
 CURRENT = R.SCENE_SUPERSAMPLE
+CURRENT_WIDE = R.SCENE_SUPERSAMPLE_WIDE
 
 
-def cost_profile(supersample: int) -> np.ndarray:
-    """The sharp scene level's cost at length offsets −1…+1 mm (0.05 mm steps)."""
-    R.SCENE_SUPERSAMPLE = supersample
+def _use(supersample: int, wide: int) -> None:
+    R.SCENE_SUPERSAMPLE, R.SCENE_SUPERSAMPLE_WIDE = supersample, wide
+
+
+def cost_profile(supersample: int, wide: int | None = None, level: str = "sharp") -> np.ndarray:
+    """The sharp (or wide) scene level's cost at length offsets −1…+1 mm (0.05 mm steps)."""
+    wide = supersample if wide is None else wide
+    _use(supersample, wide)
     fr = basin._box_frames(1, 0)[0]
     cal = fr.calibration
     end = refine_primitive(fr.ir, cal, fr.truth, fr.background).refined
@@ -48,16 +56,19 @@ def cost_profile(supersample: int) -> np.ndarray:
     on_floor = R._OnFloor(floor)
     box = on_floor.canonical(end)
     region = R._auto_region(cal, fr.truth) & R._edge_band(cal, box, R.SCENE_BAND_PX)
-    scale, sigma, image_sigma, _ = next(lv for lv in reversed(R.ON_FLOOR_LEVELS) if lv[2] > 0)
-    level = R._Level(cal, fr.ir, region, scale, sigma, 11, 3, R.MIN_PIXELS, floor, image_sigma,
-                     per_face=True, gain_window=R.GAIN_WINDOW, scene=True,
-                     psf_sigma_px=cal.psf_sigma_px)
+    scene = [lv for lv in R.ON_FLOOR_LEVELS if lv[2] > 0]
+    scale, sigma, image_sigma, _ = scene[-1] if level == "sharp" else next(
+        lv for lv in scene if lv[0] == 1.0 and lv[2] >= 1.0)
+    lev = R._Level(cal, fr.ir, region, scale, sigma, 11, 3, R.MIN_PIXELS, floor, image_sigma,
+                   per_face=True, gain_window=R.GAIN_WINDOW, scene=True,
+                   psf_sigma_px=cal.psf_sigma_px,
+                   supersample=R.SCENE_SUPERSAMPLE_WIDE if level == "wide" else None)
     footprint = R._Footprint(on_floor)
     costs = []
     for d_mm in np.arange(-1.0, 1.0001, 0.05):
         step = np.zeros(5)
         step[0] = d_mm / 1000
-        costs.append(level.evaluate(footprint.step(box, step), jacobian=False).cost)
+        costs.append(lev.evaluate(footprint.step(box, step), jacobian=False).cost)
     return np.array(costs)
 
 
@@ -73,8 +84,8 @@ def station_cases(n: int) -> list:
     return cases
 
 
-def timed(cases: list, supersample: int) -> tuple[list[float], list[float]]:
-    R.SCENE_SUPERSAMPLE = supersample
+def timed(cases: list, supersample: int, wide: int) -> tuple[list[float], list[float]]:
+    _use(supersample, wide)
     cpu, worst = [], []
     for ir, cal, start, floor, truth in cases:
         t0 = time.process_time()
@@ -89,38 +100,44 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--boxes", type=int, default=6, help="station boxes timed (default 6)")
     ap.add_argument("--repeats", type=int, default=3, help="alternating runs (default 3)")
     args = ap.parse_args(argv)
-    settings = [("one ray per pixel (baseline)", 1),
-                (f"{CURRENT} × {CURRENT} rays at edges (current)", CURRENT)]
+    settings = [("one ray per pixel (baseline)", (1, 1)),
+                (f"{CURRENT} × {CURRENT} rays at edges on every scene level", (CURRENT, CURRENT)),
+                (f"{CURRENT} × {CURRENT}, the wide level {CURRENT_WIDE} × {CURRENT_WIDE} (current)",
+                 (CURRENT, CURRENT_WIDE))]
     print("$ python benchmarks/scene_edges.py " + " ".join(argv or sys.argv[1:]))
-    print("\nthe sharp scene level's cost along a box's length, ±1 mm at 0.05 mm steps:")
-    print("| rays | largest jump between neighbouring steps | local minima |")
-    print("|---|---|---|")
-    for name, k in settings:
-        c = cost_profile(k)
-        jump = float(np.max(np.abs(np.diff(c))) / np.min(c))
-        minima = int(np.sum((c[1:-1] < c[:-2]) & (c[1:-1] < c[2:])))
-        print(f"| {name} | {100 * jump:.2f} % of the cost | {minima} |")
+    print("\nthe scene levels' cost along a box's length, ±1 mm at 0.05 mm steps:")
+    print("| rays | sharp level: largest jump between neighbouring steps | local minima | "
+          "wide level: largest jump | local minima |")
+    print("|---|---|---|---|---|")
+    for name, ks in settings:
+        cells = []
+        for level in ("sharp", "wide"):
+            c = cost_profile(*ks, level=level)
+            jump = float(np.max(np.abs(np.diff(c))) / np.min(c))
+            minima = int(np.sum((c[1:-1] < c[:-2]) & (c[1:-1] < c[2:])))
+            cells += [f"{100 * jump:.2f} % of the cost", str(minima)]
+        print(f"| {name} | " + " | ".join(cells) + " |")
     cases = station_cases(args.boxes)
-    timed(cases, CURRENT)  # warm: ray images, patterns
-    runs = {k: [] for _, k in settings}
+    timed(cases, CURRENT, CURRENT_WIDE)  # warm: ray images, patterns
+    runs = {ks: [] for _, ks in settings}
     worst = {}
     for _ in range(args.repeats):
-        for _, k in settings:
-            cpu, worst[k] = timed(cases, k)
-            runs[k].append(cpu)
-    base = np.median(runs[1], axis=0)
+        for _, ks in settings:
+            cpu, worst[ks] = timed(cases, *ks)
+            runs[ks].append(cpu)
+    base = np.median(runs[(1, 1)], axis=0)
     print(f"\n{len(cases)} overhead station boxes (realistic, self-calibrated cold), median of "
           f"{args.repeats} runs:")
     print("| rays | CPU ms per box (median over boxes) | ratio to the baseline (median, range) | "
           "worst dimension, median / max [mm] |")
     print("|---|---|---|---|")
-    for name, k in settings:
-        m = np.median(runs[k], axis=0)
+    for name, ks in settings:
+        m = np.median(runs[ks], axis=0)
         ratio = m / base
         print(f"| {name} | {1000 * np.median(m):.0f} | {np.median(ratio):.2f}× "
-              f"({ratio.min():.2f}–{ratio.max():.2f}) | {np.median(worst[k]):.1f} / "
-              f"{np.max(worst[k]):.1f} |")
-    R.SCENE_SUPERSAMPLE = CURRENT
+              f"({ratio.min():.2f}–{ratio.max():.2f}) | {np.median(worst[ks]):.1f} / "
+              f"{np.max(worst[ks]):.1f} |")
+    _use(CURRENT, CURRENT_WIDE)
     return 0
 
 

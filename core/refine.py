@@ -426,7 +426,8 @@ class _Level:
                  scale: float, sigma_px: float, window: int, erode_px: int,
                  min_pixels: int, background: Plane | None = None,
                  image_sigma_px: float = 0.0, per_face: bool = False,
-                 gain_window: int = 0, scene: bool = False, psf_sigma_px: float = 0.0) -> None:
+                 gain_window: int = 0, scene: bool = False, psf_sigma_px: float = 0.0,
+                 supersample: int | None = None) -> None:
         cam = calibration.camera if scale == 1.0 else calibration.camera.scaled(scale)
         self.camera: CameraModel = cam
         self.scale = scale
@@ -491,6 +492,7 @@ class _Level:
         self._background_plane = background
         self._region_img = region_c
         self._ray_field = None  # the crop's rays and their derivatives (``_antialias``)
+        self._supersample_k = supersample  # None: SCENE_SUPERSAMPLE (``_supersample``)
         # [k, slot per crop pixel (-1: none yet), (float64 fields (12, slots, rays), value
         # (slots, rays), valid and hit (2, slots, rays)), slots used] (``_sub_rays``)
         self._sub_cache = None
@@ -646,8 +648,11 @@ class _Level:
         return self._region_img & (cv2.dilate(hi, kernel) != cv2.erode(lo, kernel))
 
     def _supersample(self) -> int:
-        """``k``: the level's edge pixels are rendered with k × k rays each."""
-        return SCENE_SUPERSAMPLE
+        """``k``: the level's edge pixels are rendered with k × k rays each (its own k, never
+        more than ``SCENE_SUPERSAMPLE``)."""
+        if self._supersample_k is None:
+            return SCENE_SUPERSAMPLE
+        return min(self._supersample_k, SCENE_SUPERSAMPLE)
 
     def _antialias(self, primitive: Primitive, labels: np.ndarray, raw: np.ndarray,
                    gains: np.ndarray, fields: list, view: np.ndarray, k: int) -> None:
@@ -1814,6 +1819,17 @@ pixel's own; the others and the floor's trace along them are kept per pixel for 
 their 4-neighbours (the sharp level's cost rougher: largest jump 0.28 % instead of 0.15 %),
 k = 2 on every level (0.34 %, as many local minima as one ray per pixel) or on the coarse
 level (the basin benchmark's box success at a quarter of the start error 92 → 50 %)."""
+SCENE_SUPERSAMPLE_WIDE = 2
+"""The k of the box's wide scene level (full size, an image blur of 1 px or more; at most
+``SCENE_SUPERSAMPLE``): 2 × 2 rays per edge pixel. Its 1 px blur hides the coarser coverage
+steps, and the sharp level after it (k = 3) takes the edges to the minimum. With 2 instead
+of 3: the basin benchmark's box success 92/50/0/0 % (yaw aside 100/67/8/0) instead of
+92/50/0/0 (92/67/8/0); at 24 runs per size 92/58/12/0 (100/71/12/0) instead of 92/62/4/0
+(92/75/8/0) — within its noise; 10 station boxes (6 overhead, 4 oblique) no worse (worst
+dimension medians 2.5 / 1.0 mm instead of 2.5 / 1.6); a box refinement 0.88× the CPU (same
+process, 6 station boxes, 8 % fewer renders). The price: the wide level's cost along a
+box's length is rougher (largest jump between 0.05 mm steps 0.25 % instead of 0.16 %; one
+ray per pixel 0.53 %)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
@@ -2107,7 +2123,10 @@ def refine(
                                  MIN_PIXELS, lev_background, lev_image_sigma,
                                  per_face=on_floor,
                                  gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
-                                 psf_sigma_px=calibration.psf_sigma_px)
+                                 psf_sigma_px=calibration.psf_sigma_px,
+                                 supersample=SCENE_SUPERSAMPLE_WIDE if (
+                                     scene and on_floor and scale == 1.0
+                                     and image_sigma >= 1.0) else None)
                     if on_floor and not scene:  # the faces' pixels fixed at the level's start
                         lev.fix_support(current, FACE_MARGIN_PX)
                     ev = None
