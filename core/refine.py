@@ -74,7 +74,6 @@ from core.render import (
     depth_jacobian,
     primitive_step,
     shadowed_by,
-    subpixel_rays,
     trace_rays,
 )
 from core.sensor import Calibration
@@ -427,7 +426,8 @@ class _Level:
                  scale: float, sigma_px: float, window: int, erode_px: int,
                  min_pixels: int, background: Plane | None = None,
                  image_sigma_px: float = 0.0, per_face: bool = False,
-                 gain_window: int = 0, scene: bool = False, psf_sigma_px: float = 0.0) -> None:
+                 gain_window: int = 0, scene: bool = False, psf_sigma_px: float = 0.0,
+                 supersample: int | None = None) -> None:
         cam = calibration.camera if scale == 1.0 else calibration.camera.scaled(scale)
         self.camera: CameraModel = cam
         self.scale = scale
@@ -492,6 +492,11 @@ class _Level:
         self._background_plane = background
         self._region_img = region_c
         self._ray_field = None  # the crop's rays and their derivatives (``_antialias``)
+        self._supersample_k = supersample  # None: SCENE_SUPERSAMPLE (``_supersample``)
+        # [k, slot per crop pixel (-1: none yet), (float64 fields (12, slots, rays), value
+        # (slots, rays), valid and hit (2, slots, rays)), slots used] (``_sub_rays``)
+        self._sub_cache = None
+        self._last_pattern_box = None  # (primitive, _pattern_box) of the last shadow test
         if background is not None:
             # the fixed background, rendered once: value, validity and points of every ray
             bt = trace_rays(self.calibration, background, self.bundle, self.lookup, False)
@@ -570,7 +575,9 @@ class _Level:
         background's per-ray trace (default the level's own rays, ``self.background``)."""
         _, _, b_points, b_u, b_v, _ = self.background if background is None else background
         idx = np.flatnonzero(seen)
-        box = _pattern_box(self.calibration, primitive)
+        if self._last_pattern_box is None or self._last_pattern_box[0] is not primitive:
+            self._last_pattern_box = (primitive, _pattern_box(self.calibration, primitive))
+        box = self._last_pattern_box[1]
         if box is not None:
             u0, u1, v0, v1 = box
             bu, bv = b_u[idx], b_v[idx]
@@ -603,8 +610,9 @@ class _Level:
             self._scene_raw = (primitive, labels, raw, fields)
         gains = _apply_gain_fields(labels, fields)
         view = raw * gains
-        if SCENE_SUPERSAMPLE > 1 and isinstance(primitive, Cuboid):
-            self._antialias(primitive, labels, gains, fields, view)
+        k = self._supersample()
+        if k > 1 and isinstance(primitive, Cuboid):
+            self._antialias(primitive, labels, raw, gains, fields, view, k)
         vimg = cv2.GaussianBlur(view, (0, 0), self.virtual_sigma)
         return tr, labels, vimg
 
@@ -639,57 +647,130 @@ class _Level:
         kernel = np.ones((3, 3), np.uint8)
         return self._region_img & (cv2.dilate(hi, kernel) != cv2.erode(lo, kernel))
 
-    def _antialias(self, primitive: Primitive, labels: np.ndarray, gains: np.ndarray,
-                   fields: list, view: np.ndarray) -> None:
+    def _supersample(self) -> int:
+        """``k``: the level's edge pixels are rendered with k × k rays each (its own k, never
+        more than ``SCENE_SUPERSAMPLE``)."""
+        if self._supersample_k is None:
+            return SCENE_SUPERSAMPLE
+        return min(self._supersample_k, SCENE_SUPERSAMPLE)
+
+    def _antialias(self, primitive: Primitive, labels: np.ndarray, raw: np.ndarray,
+                   gains: np.ndarray, fields: list, view: np.ndarray, k: int) -> None:
         """Overwrite ``view``'s edge pixels (``_edge_pixels``) with the mean of
-        ``SCENE_SUPERSAMPLE``² rays spread over each pixel, every ray's value scaled by the
+        ``k``² rays spread over each pixel, every ray's value scaled by the
         gain of its own region at that pixel: the pixel then holds each region in proportion
         to the share of it that the region covers, and the cost moves smoothly as an edge
-        moves within a pixel (one ray per pixel made it a staircase)."""
+        moves within a pixel (one ray per pixel made it a staircase). ``labels``, ``raw``:
+        the render's labels and ungained values (an odd k's middle ray is the pixel's own,
+        so it is not traced again)."""
         ys, xs = np.nonzero(self._edge_pixels(labels))
         if len(ys) == 0:
             return
-        k = SCENE_SUPERSAMPLE
-        off = (np.arange(k) + 0.5) / k - 0.5
-        oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
+        n, k2 = len(ys), k * k
+        bundle, background = self._sub_rays(ys, xs, k)
+        tr = trace_rays(self.calibration, primitive, bundle, self.lookup, False)
+        traced_labels, traced_values = self._scene_values(primitive, tr, background)
+        if k % 2:
+            mid = k2 // 2
+            sub_labels = np.empty((n, k2), dtype=np.int8)
+            sub_values = np.empty((n, k2), dtype=np.float32)
+            for sub, traced, own in ((sub_labels, traced_labels, labels),
+                                     (sub_values, traced_values, raw)):
+                traced = traced.reshape(n, k2 - 1)
+                sub[:, :mid] = traced[:, :mid]
+                sub[:, mid] = own[ys, xs]
+                sub[:, mid + 1:] = traced[:, mid:]
+        else:
+            sub_labels = traced_labels.reshape(n, k2)
+            sub_values = traced_values.reshape(n, k2)
+        # each ray's gain: its region's field at the pixel (a region that no pixel centre
+        # holds has no field: the pixel's own gain), looked up in a table of every label's
+        # gain per pixel
+        table = np.repeat(gains[ys, xs][:, None], SHADOW_LABEL + 1, axis=1)
+        for lab, box, gain_field, fallback in fields:
+            fy, fx = ys - box[0].start, xs - box[1].start
+            inside = (fy >= 0) & (fy < gain_field.shape[0]) & (fx >= 0) & (fx < gain_field.shape[1])
+            g = np.full(len(ys), fallback, dtype=np.float32)
+            gv = gain_field[fy[inside], fx[inside]]
+            g[inside] = np.where(gv > 0, gv, fallback)
+            table[:, lab] = g
+        sub_gains = np.take_along_axis(table, sub_labels.astype(np.intp), axis=1)
+        view[ys, xs] = (sub_values * sub_gains).mean(axis=1)
+
+    def _sub_rays(self, ys: np.ndarray, xs: np.ndarray, k: int) -> tuple[RayBundle, tuple]:
+        """The ``k``² rays spread over each crop pixel ``(ys, xs)`` ``(M,)`` but an odd k's
+        middle one (the pixel's own ray; pixel by pixel, ``M (k² - k mod 2)`` rays) and the
+        background plane's trace along them (its
+        ``(value, valid, points, u, v, hit)``, as ``self.background``). Neither depends on
+        the primitive, so each pixel's are computed the first time it is an edge pixel and
+        kept (the edge pixels change little from one render to the next)."""
+        h, w = self.shape
+        if self._sub_cache is None or self._sub_cache[0] != k:
+            self._sub_cache = [k, np.full(h * w, -1, dtype=np.intp), None, 0]
+        _, slots, _, _ = self._sub_cache
+        flat = ys * w + xs
+        new = flat[slots[flat] < 0]
+        if len(new):
+            self._add_sub_rays(new, k)
+        f64, value, flags = (block.take(slots[flat], axis=-2) for block in self._sub_cache[2])
+        n = value.size
+        rx, ry, rz, qx, qy, qz, norm2, _, _, _, u, v = f64.reshape(12, n)
+        # the (N, 3) views are strided: the primitive's trace does not read its rays, the
+        # shadow test reads the points by row
+        bundle = RayBundle(f64[:3].reshape(3, n).T, rx, ry, rz, qx, qy, qz, norm2,
+                           self.calibration.camera_to_projector.rotation, True)
+        valid, hit = flags.reshape(2, n)
+        return bundle, (value.reshape(n), valid, f64[7:10].reshape(3, n).T, u, v, hit)
+
+    def _add_sub_rays(self, flat: np.ndarray, k: int) -> None:
+        """Compute ``_sub_rays``' rays and background trace of the crop pixels ``flat``
+        (flat indices not seen before) and keep them in the next free slots."""
+        h, w = self.shape
         if self._ray_field is None:
             # the crop's ray image and its derivatives along x and y: within a pixel the ray
             # is linear in the offset (the lens's distortion is smooth) to far below a µrad
-            h, w = self.shape
+            # (the pixel centres' rays, a border of one pixel around the crop, clamped to the
+            # image: what ``subpixel_rays`` gives at whole pixels, without its interpolation)
             y0, x0 = self.origin
-            rays = subpixel_rays(self.camera, *np.meshgrid(np.arange(x0 - 1, x0 + w + 1),
-                                                           np.arange(y0 - 1, y0 + h + 1)))
-            rays = rays.reshape(h + 2, w + 2, 3)[..., :2]
+            img = camera_rays(self.camera)
+            rows = np.clip(np.arange(y0 - 1, y0 + h + 1), 0, img.shape[0] - 1)
+            cols = np.clip(np.arange(x0 - 1, x0 + w + 1), 0, img.shape[1] - 1)
+            rays = img[np.ix_(rows, cols)][..., :2]
             self._ray_field = (np.ascontiguousarray(rays[1:-1, 1:-1]),
                                0.5 * (rays[1:-1, 2:] - rays[1:-1, :-2]),
                                0.5 * (rays[2:, 1:-1] - rays[:-2, 1:-1]))
+        ys, xs = np.divmod(flat, w)
+        off = (np.arange(k) + 0.5) / k - 0.5
+        oy, ox = (g.reshape(-1) for g in np.meshgrid(off, off, indexing="ij"))
+        r = k * k - k % 2
+        if k % 2:  # not the middle ray (the pixel's own)
+            oy, ox = np.delete(oy, k * k // 2), np.delete(ox, k * k // 2)
         base, d_x, d_y = (f[ys, xs] for f in self._ray_field)
-        sub = np.empty((len(ys), k * k, 3))
+        m = len(flat)
+        sub = np.empty((m, r, 3))
         sub[..., :2] = (base[:, None] + ox[None, :, None] * d_x[:, None]
                         + oy[None, :, None] * d_y[:, None])
         sub[..., 2] = 1.0
         cal = self.calibration
         bundle = RayBundle.make(sub.reshape(-1, 3), cal.camera_to_projector.rotation)
-        tr = trace_rays(cal, primitive, bundle, self.lookup, False)
         bt = trace_rays(cal, self._background_plane, bundle, self.lookup, False)
-        sub_labels, sub_values = self._scene_values(
-            primitive, tr, (bt.value, bt.valid, bt.points_c, bt.u, bt.v, bt.hit))
-        sub_labels = sub_labels.reshape(len(ys), k * k)
-        # each ray's gain: its region's field at the pixel (a region that no pixel centre
-        # holds has no field: the pixel's own gain)
-        sub_gains = np.repeat(gains[ys, xs][:, None], k * k, axis=1)
-        for lab, box, gain_field, fallback in fields:
-            sel = sub_labels == lab
-            rows = np.flatnonzero(sel.any(axis=1))
-            if len(rows) == 0:
-                continue
-            fy, fx = ys[rows] - box[0].start, xs[rows] - box[1].start
-            inside = (fy >= 0) & (fy < gain_field.shape[0]) & (fx >= 0) & (fx < gain_field.shape[1])
-            g = np.full(len(rows), fallback, dtype=np.float32)
-            gv = gain_field[fy[inside], fx[inside]]
-            g[inside] = np.where(gv > 0, gv, fallback)
-            sub_gains[rows] = np.where(sel[rows], g[:, None], sub_gains[rows])
-        view[ys, xs] = (sub_values.reshape(len(ys), k * k) * sub_gains).mean(axis=1)
+        points = bt.points_c
+        rows = (np.stack([bundle.rx, bundle.ry, bundle.rz, bundle.qx, bundle.qy, bundle.qz,
+                          bundle.norm2, points[:, 0], points[:, 1], points[:, 2], bt.u, bt.v]),
+                bt.value, np.stack([bt.valid, bt.hit]))
+        _, slots, store, used = self._sub_cache
+        cap = 0 if store is None else store[1].shape[0]
+        if used + m > cap:  # grow by doubling: a copy of the store now and then, not per render
+            cap = max(2 * cap, used + m, 256)
+            grown = tuple(np.empty((*arr.shape[:-1], cap, r), dtype=arr.dtype) for arr in rows)
+            if store is not None:
+                for old, big in zip(store, grown, strict=True):
+                    big[..., :used, :] = old[..., :used, :]
+            store = self._sub_cache[2] = grown
+        for arr, block in zip(rows, store, strict=True):
+            block[..., used:used + m, :] = arr.reshape((*arr.shape[:-1], m, r))
+        slots[flat] = np.arange(used, used + m)
+        self._sub_cache[3] = used + m
 
     def _render_sphere_scene(self, sphere: Sphere, tr) -> tuple:
         """``_render_scene`` of a sphere, anti-aliased: ``(trace, labels, virtual image)``.
@@ -1732,7 +1813,23 @@ pixel holds each side in proportion to its area, as a camera pixel does. With on
 pixel the cost was a staircase in the edges' positions — along a box's length at 0.05 mm
 steps it jumped by up to 0.5 % — and the footprint's steps stopped a millimetre short.
 Cuboids only: a sphere's scene levels take the limb's and the shadow edge's coverage
-of each pixel analytically (``_Level._render_sphere_scene``)."""
+of each pixel analytically (``_Level._render_sphere_scene``). An odd k's middle ray is the
+pixel's own; the others and the floor's trace along them are kept per pixel for the level
+(``_Level._sub_rays``). Measured and not taken (README, scene levels): the edge pixels by
+their 4-neighbours (the sharp level's cost rougher: largest jump 0.28 % instead of 0.15 %),
+k = 2 on every level (0.34 %, as many local minima as one ray per pixel) or on the coarse
+level (the basin benchmark's box success at a quarter of the start error 92 → 50 %)."""
+SCENE_SUPERSAMPLE_WIDE = 2
+"""The k of the box's wide scene level (full size, an image blur of 1 px or more; at most
+``SCENE_SUPERSAMPLE``): 2 × 2 rays per edge pixel. Its 1 px blur hides the coarser coverage
+steps, and the sharp level after it (k = 3) takes the edges to the minimum. With 2 instead
+of 3: the basin benchmark's box success 92/50/0/0 % (yaw aside 100/67/8/0) instead of
+92/50/0/0 (92/67/8/0); at 24 runs per size 92/58/12/0 (100/71/12/0) instead of 92/62/4/0
+(92/75/8/0) — within its noise; 10 station boxes (6 overhead, 4 oblique) no worse (worst
+dimension medians 2.5 / 1.0 mm instead of 2.5 / 1.6); a box refinement 0.88× the CPU (same
+process, 6 station boxes, 8 % fewer renders). The price: the wide level's cost along a
+box's length is rougher (largest jump between 0.05 mm steps 0.25 % instead of 0.16 %; one
+ray per pixel 0.53 %)."""
 SCENE_BAND_PX = 16
 """A box's scene level compares the pixels within this of its starting silhouette's border
 (inside and out): the edges, where its extent is measured (the faces' insides gave the
@@ -2026,7 +2123,10 @@ def refine(
                                  MIN_PIXELS, lev_background, lev_image_sigma,
                                  per_face=on_floor,
                                  gain_window=GAIN_WINDOW if on_floor else 0, scene=scene,
-                                 psf_sigma_px=calibration.psf_sigma_px)
+                                 psf_sigma_px=calibration.psf_sigma_px,
+                                 supersample=SCENE_SUPERSAMPLE_WIDE if (
+                                     scene and on_floor and scale == 1.0
+                                     and image_sigma >= 1.0) else None)
                     if on_floor and not scene:  # the faces' pixels fixed at the level's start
                         lev.fix_support(current, FACE_MARGIN_PX)
                     ev = None
