@@ -92,21 +92,27 @@ def test_a_measurement_carries_its_provenance(station_rec, tmp_path, monkeypatch
         assert c.get(f"/v1/recordings/{p['recording_id']}", headers=h).status_code == 404
         assert c.get(f"/v1/measurements/{m['id']}", headers=h).json()["provenance"] == p
 
-        # σ, when the refinement has one, is stored and drawn
+        # σ, when the refinement has one, is stored and drawn: the label with "± σ" holds
+        # more text than the same measurement's label without a σ
         real = compute.refine
 
-        def with_sigma(*args, **kw):
-            res = real(*args, **kw)
-            return SimpleNamespace(**{f: getattr(res, f) for f in res.__dataclass_fields__},
-                                   sigma={"size_m": [0.0011, 0.0012, 0.0009]})
+        def refine_with(sigma):
+            def refine(*args, **kw):
+                res = real(*args, **kw)
+                return SimpleNamespace(**{f: getattr(res, f) for f in res.__dataclass_fields__}
+                                       | {"sigma": sigma})
+            return refine
 
-        monkeypatch.setattr(compute, "refine", with_sigma)
-        m = c.post("/v1/dimensioning", headers=h,
-                   json={"recording_id": rec_id, "calibration_id": cal_id}).json()
-        got = c.get(f"/v1/measurements/{m['id']}", headers=h).json()
+        labels = {}
+        for name, sigma in (("without", None), ("with", {"size_m": [0.0011, 0.0012, 0.0009]})):
+            monkeypatch.setattr(compute, "refine", refine_with(sigma))
+            m = c.post("/v1/dimensioning", headers=h,
+                       json={"recording_id": rec_id, "calibration_id": cal_id}).json()
+            got = c.get(f"/v1/measurements/{m['id']}", headers=h).json()
+            labels[name] = _green_label(c.get(got["overlay_url"], headers=h).content)
         assert got["sigma"] == got["provenance"]["sigma"] == {"size_m": [0.0011, 0.0012,
                                                                          0.0009]}
-        assert _green_label(c.get(got["overlay_url"], headers=h).content) > _green_label(png)
+        assert labels["with"] > labels["without"] + 50, labels
     devices.close()
 
 

@@ -76,12 +76,15 @@ def test_station_flow_tare_measure_list(tmp_path, box_data, backend):
         assert set(m) >= {"id", "size_m", "center_m", "rotation", "initial", "refined",
                           "elapsed_s", "overlay_url"}
         assert m["floor_check"]["moved"] is False
-        # the refinement is what core.refine gives on the same frame and initial box
+        # the refinement is what core.refine gives on the same frame and initial box — to
+        # 0.1 mm, not bit for bit: the answer's floats are rounded to 12 digits
+        # (slcapture.service.tidy), and a start that differs in its 13th digit ends the
+        # box's refinement up to ~30 µm elsewhere (other iterations; far below its σ)
         direct = refine(box_data["frame"].ir, load_calibration(box_data["cal"]),
                         canonical_box(_cuboid(m["initial"])), method="fast",
                         background=Plane(**m["floor"]))
         np.testing.assert_allclose(sorted(m["size_m"]), sorted(direct.refined.size_m),
-                                   atol=1e-6)
+                                   atol=1e-4)
         # a retry returns the first result and stores nothing twice
         again = c.post("/v1/dimensioning", json=body, headers={"Idempotency-Key": "k1"})
         assert again.json() == m
