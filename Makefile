@@ -25,10 +25,13 @@ serve: $(STAMP)
 fixtures: $(STAMP)
 	$(BIN)/python fixtures/regenerate.py
 
-# on every core (pytest-xdist); the tests on PostgreSQL and Redis together on one of them
+# on every core (pytest-xdist), one thread per worker (OpenCV's and the BLAS's threads
+# only compete with the other workers: 18 % more CPU time); the tests on PostgreSQL and
+# Redis together on one worker
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q -n auto --dist loadgroup
+	OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 \
+	  $(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

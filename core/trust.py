@@ -40,6 +40,7 @@ __all__ = [
     "calibration_problem",
     "cost_reference",
     "dot_density",
+    "dots_refusal",
     "first_refusal",
     "measurement_checks",
     "refinement_checks",
@@ -266,6 +267,17 @@ def measurement_checks(
                           f"the tare (at most {FLOOR_MOVED_DEG:g}° and "
                           f"{FLOOR_MOVED_M * 100:g} cm): tare the station again"))
     return out
+
+
+def dots_refusal(ir: np.ndarray, detection) -> Refused | None:
+    """``too_few_dots`` of a detected primitive (``detection.mask`` its pixels) before it is
+    refined: the first of ``measurement_checks`` needs only the IR, so a frame without dots
+    is refused at once instead of after a refinement that cannot succeed (a second or more
+    of a station's CPU on a dotless frame). None when the dots are there."""
+    dots = dot_density(ir, detection.mask)[1]
+    check = measurement_checks(stop_reason="converged", cost_initial=0.0, cost_final=0.0,
+                               cost_ref=1.0, dots_per_px=dots)[0]
+    return None if check.passed else Refused(check.code, check.message, detection, [check])
 
 
 def first_refusal(checks: Sequence[Check], detection=None) -> Refused | None:

@@ -112,14 +112,28 @@ def simulate():
     return _simulate
 
 
+#: the modules that take longest (CPU seconds on 2 busy cores, ``pytest --durations``): they
+#: start first, so that no worker is left with one of them while the other idles at the end
+HEAVY_FIRST = ("test_trust", "test_service_http", "test_service_sigma", "test_verify",
+               "test_uncertainty", "test_service_solve", "test_sim_effects", "test_calib_sim",
+               "test_detect_station", "test_demo", "test_sim_device", "test_service_ops")
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """Under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``) every test marked
+    """Under pytest-xdist (``make test`` runs ``-n auto --dist loadgroup``) every test marked
     ``integration`` runs on one worker: they share one PostgreSQL server, one Redis db and
     the session's ``slcapture worker`` (``service_backends.RedisPgCluster``), which a second
-    worker would empty under them."""
+    worker would empty under them. The other tests of a module run on one worker too (their
+    module-scoped fixtures — rendered frames, recordings — are then made once), the modules
+    of ``HEAVY_FIRST`` first."""
     for item in items:
         if item.get_closest_marker("integration") is not None:
             item.add_marker(pytest.mark.xdist_group("servers"))
+        else:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(it.module.__name__.rsplit(".", 1)[-1], len(rank)))
 
 
 def pytest_sessionfinish(session, exitstatus):
@@ -130,6 +144,12 @@ def pytest_sessionfinish(session, exitstatus):
 
 
 def pytest_configure(config):
+    import os
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):  # one of several workers: one OpenCV thread
+        import cv2
+
+        cv2.setNumThreads(1)
     if config.pluginmanager.hasplugin("xdist"):
         config.pluginmanager.register(_XdistBackends(config), "slcapture-xdist-backends")
 

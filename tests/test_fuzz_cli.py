@@ -518,6 +518,8 @@ def test_a_device_that_fails_mid_recording_leaves_nothing(world, capsys, monkeyp
     real_read = ReplayCamera._read
 
     def flaky(self, timeout_s):
+        if self.path != world / REC:  # another test's grabber still reading in this worker
+            return real_read(self, timeout_s)
         calls["n"] += 1
         if calls["n"] == 2:
             raise StreamTimeout("no new frame within 2 s")

@@ -148,8 +148,9 @@ def test_realtime_timeout_keeps_the_frame(tmp_path, monkeypatch):
         cam.read()
         with pytest.raises(StreamTimeout, match=r"due in 0\.050 s, after the 0\.0[12]\d s"):
             cam.read(timeout_s=0.02)
-        # (the base class hands _read the time left of the 0.02 s, by the real clock)
-        assert cam.position == 1 and clock.sleeps == [pytest.approx(0.02, abs=1e-3)]
+        # (the base class hands _read the time left of the 0.02 s, by the real clock: less
+        # than 0.02 s on a busy machine)
+        assert cam.position == 1 and len(clock.sleeps) == 1 and 0 < clock.sleeps[0] <= 0.021
         assert cam.read(timeout_s=1.0).sequence == 1
         assert sum(clock.sleeps) == pytest.approx(PERIOD_S)
 

@@ -63,6 +63,7 @@ from core.refine import METHODS, PAPER_MAX_ITERATIONS, RefineResult, prepare, re
 from core.trust import (
     calibration_problem,
     cost_reference,
+    dots_refusal,
     first_refusal,
     refusal_from_detection,
     result_checks,
@@ -282,6 +283,11 @@ def _run(args, overlay: Path | None, mesh: Path | None) -> int:
         bar.update(1)
         bar.set_postfix(cost=finite_cost(cost), refresh=False)
 
+    if det is not None and initial.kind == "cuboid" and "floor_plane" in det.extra:
+        dotless = dots_refusal(frame.ir, det)  # refused before a refinement that cannot succeed
+        if dotless is not None:
+            raise refused(dotless, args.primitive, args.frame, args.json,
+                          None if forced is None else {"calibration_forced": forced})
     if args.init and args.method == "fast":
         prepare(cal, args.primitive, background is not None)
     try:

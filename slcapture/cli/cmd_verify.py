@@ -29,6 +29,7 @@ from core.trust import (
     box_checks,
     calibration_problem,
     cost_reference,
+    dots_refusal,
     first_refusal,
     refusal_from_detection,
 )
@@ -82,6 +83,9 @@ def measure_reference(frame, calibration, roi=None) -> tuple[list[float] | None,
     except DetectionError as exc:
         r = refusal_from_detection(exc)
         return None, f"{r.code}: {r.message}"
+    dotless = dots_refusal(frame.ir, det)
+    if dotless is not None:
+        return None, f"{dotless.code}: {dotless.message}"
     try:
         res = refine(frame.ir, calibration, canonical_box(det.primitive),
                      background=det.extra["floor_plane"])

@@ -27,7 +27,13 @@ from core.overlay import BLUE, GREEN, draw_overlay, label_box
 from core.primitives import Plane
 from core.refine import RefineError, refine
 from core.sensor import Calibration
-from core.trust import box_checks, cost_reference, first_refusal, refusal_from_detection
+from core.trust import (
+    box_checks,
+    cost_reference,
+    dots_refusal,
+    first_refusal,
+    refusal_from_detection,
+)
 from core.uncertainty import match_axes, mean_image
 from drivers.base import Frame
 from drivers.storage import load_calibration
@@ -125,6 +131,10 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         if key is not None:
             _remember(_DETECTIONS, key, det, 256)
     initial = canonical_box(det.primitive)
+    dotless = dots_refusal(mean_ir([frame, *more]), det)
+    if dotless is not None:  # refused before a refinement that cannot succeed
+        return _refused(dotless, overlay_png=encode_png8(
+            draw_overlay(frame.ir, frame.camera, [(initial, BLUE)])))
     try:
         # the floor rendered behind the box, as `slcapture refine` does for a detected cuboid
         result = refine(mean_ir([frame, *more]), cal, initial, method="fast",
