@@ -15,21 +15,32 @@ from drivers.storage import load_calibration, load_recording
 from slcapture.service.devices import DeviceManager
 
 
+def _bench(fixtures_dir):
+    """A workbench device showing the fixture calibration recording's poses (``cam.pose``)."""
+    rec = load_recording(fixtures_dir / "recordings" / "calibration")
+    cam = ShotCamera([rec.load_frame(i) for i in range(8)])
+    return DeviceManager.from_cameras({"bench": cam}), cam
+
+
+def _four_shots(c, cam):
+    """A calibration session on the bench with a shot of each of the four poses, its plane
+    typed in: ``(session id, the last shot's response)``."""
+    sid = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()["id"]
+    for pose in range(4):
+        cam.pose = pose
+        plane = cam._frames[2 * pose + 1].reference_plane.to_json()  # the lit shot
+        r = c.post(f"/v1/calibration-sessions/{sid}/shots", json={"reference_plane": plane})
+        assert r.status_code == 201, r.text
+    return sid, r
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir, backend):
     """Typed-in planes for the four fixture poses → solve job → calibration near the truth."""
-    rec = load_recording(fixtures_dir / "recordings" / "calibration")
-    frames = [rec.load_frame(i) for i in range(8)]
     true = load_calibration(fixtures_dir / "recordings" / "true_calibration")
-    cam = ShotCamera(frames)
-    devices = DeviceManager.from_cameras({"bench": cam})
+    devices, cam = _bench(fixtures_dir)
     with _client(tmp_path, devices, backend) as c:
-        sid = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()["id"]
-        for pose in range(4):
-            cam.pose = pose
-            plane = frames[2 * pose + 1].reference_plane.to_json()
-            r = c.post(f"/v1/calibration-sessions/{sid}/shots", json={"reference_plane": plane})
-            assert r.status_code == 201, r.text
+        sid, r = _four_shots(c, cam)
         cov = r.json()["feedback"]["coverage"]
         assert cov["shots"] == 4 and sum(b["shots"] for b in cov["bins"]) == 4
         bad = c.post(f"/v1/calibration-sessions/{sid}/solve", json={"free": []})
@@ -81,17 +92,9 @@ def test_workbench_solve_activate_and_restart(tmp_path, fixtures_dir, backend):
 def test_solve_cancelled_through_the_api(tmp_path, fixtures_dir, backend):
     """``DELETE /v1/jobs/{id}`` right after the solve was submitted: queued, it is cancelled
     at once; running, at its next progress report; either way nothing is stored."""
-    rec = load_recording(fixtures_dir / "recordings" / "calibration")
-    frames = [rec.load_frame(i) for i in range(8)]
-    cam = ShotCamera(frames)
-    devices = DeviceManager.from_cameras({"bench": cam})
+    devices, cam = _bench(fixtures_dir)
     with _client(tmp_path, devices, backend) as c:
-        sid = c.post("/v1/calibration-sessions", json={"device_id": "bench"}).json()["id"]
-        for pose in range(4):
-            cam.pose = pose
-            plane = frames[2 * pose + 1].reference_plane.to_json()
-            assert c.post(f"/v1/calibration-sessions/{sid}/shots",
-                          json={"reference_plane": plane}).status_code == 201
+        sid, _ = _four_shots(c, cam)
         job_id = c.post(f"/v1/calibration-sessions/{sid}/solve",
                         json={"center_iterations": 3, "alternation_iterations": 0,
                               "blur_levels_px": [2.0], "stride_px": 4}).json()["id"]
