@@ -73,7 +73,7 @@ LAG_PX = 8
 """The largest lag (level pixels, each axis) of the residual's autocovariance that the
 sandwich sums: the 11 × 11 normalisation reaches 5 px, the blurs 1–3 px more."""
 
-NOISE_FACTOR = {"plane": 0.42, "sphere": 2.06, "faces": 0.60, "scene": 5.22, "cuboid": 5.22}
+NOISE_FACTOR = {"plane": 0.42, "sphere": 0.40, "faces": 0.35, "scene": 1.21, "cuboid": 1.21}
 """Per kind of level the covariance came from (``plane``: a plane's levels; ``sphere``: a
 sphere's; ``faces``: a standing box's face level, which gives its height; ``scene``: a
 standing box's scene level, which gives its footprint; ``cuboid``: a free cuboid's last
@@ -85,11 +85,13 @@ factor above 1 is what the sandwich misses — the linearisation at silhouettes 
 (spheres, a box's footprint on its scene level) and a stopping rule that ends a level
 before its minimum; below 1, that the residual it measured is partly the model's misfit,
 which does not vary from draw to draw (white walls; a box's faces). A free cuboid (no floor)
-was not measured: it takes the scene level's factor."""
+was not measured: it takes the scene level's factor. Spheres, faces and scene re-measured
+on 22 Dec after the anti-aliased scene levels (were 2.06, 0.60, 5.22: the staircase cost
+had inflated the spread of a box's footprint and a sphere's centre over noise draws)."""
 
 MODEL_FLOOR = {"plane": {"normal_deg": 0.0186, "distance_m": 6.7e-5},
-               "sphere": {"center_m": 7.2e-4, "radius_m": 6.9e-4},
-               "cuboid": {"size_lw_m": 6.8e-4, "size_h_m": 4.9e-4, "center_m": 3.6e-4}}
+               "sphere": {"center_m": 1.75e-4, "radius_m": 1.15e-4},
+               "cuboid": {"size_lw_m": 5.0e-4, "size_h_m": 4.2e-4, "center_m": 2.5e-4}}
 """The model's floor, per metre of the primitive's distance from the camera (``normal_deg``
 in degrees, not scaled): the σ of the errors no number of frames averages away — the
 refiner's bias against the simulator's independent forward model (optics, supersampling,
