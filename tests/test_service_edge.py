@@ -109,10 +109,10 @@ def test_refinement_tare_verify_are_jobs_stored_once(tmp_path, box_data, backend
         assert r.status_code == 200, r.text
         ref = r.json()
         assert c.get(f"/v1/refinements/{ref['id']}").json() == ref
-        assert c.put("/v1/stations/v1", json={}).status_code == 201
-        t = c.post("/v1/stations/v1/tare", json={"recording_id": rec_id, "roi": list(FLOOR_ROI)})
+        assert c.put("/v1/stations/st1", json={}).status_code == 201
+        t = c.post("/v1/stations/st1/tare", json={"recording_id": rec_id, "roi": list(FLOOR_ROI)})
         assert t.status_code == 200, t.text
-        v = c.post("/v1/stations/v1/verify", json={"reference_m": BOX_TRUTH_SIZE_M.tolist(),
+        v = c.post("/v1/stations/st1/verify", json={"reference_m": BOX_TRUTH_SIZE_M.tolist(),
                                                    "recording_id": rec_id,
                                                    "calibration_id": cal_id})
         assert v.status_code == 200, v.text
