@@ -209,10 +209,7 @@ def measurement_checks(
     """
     out: list[Check] = []
     if dots_per_px is not None:
-        out.append(_check("too_few_dots", dots_per_px >= MIN_DOT_DENSITY, dots_per_px,
-                          MIN_DOT_DENSITY,
-                          f"{dots_per_px:.4f} dots per pixel of the faces (at least "
-                          f"{MIN_DOT_DENSITY:g}): a dark or reflective surface, or no pattern"))
+        out.append(_dots_check(dots_per_px))
     worse = stop_reason in ("no_improvement", "moved_too_far") or cost_final > cost_initial
     out.append(_check("refinement_worse_than_start", not worse, cost_final, cost_initial,
                       f"the refinement stopped with {stop_reason!r}, cost {cost_initial:.3f} → "
@@ -269,14 +266,18 @@ def measurement_checks(
     return out
 
 
+def _dots_check(dots_per_px: float) -> Check:
+    return _check("too_few_dots", dots_per_px >= MIN_DOT_DENSITY, dots_per_px, MIN_DOT_DENSITY,
+                  f"{dots_per_px:.4f} dots per pixel of the faces (at least "
+                  f"{MIN_DOT_DENSITY:g}): a dark or reflective surface, or no pattern")
+
+
 def dots_refusal(ir: np.ndarray, detection) -> Refused | None:
     """``too_few_dots`` of a detected primitive (``detection.mask`` its pixels) before it is
     refined: the first of ``measurement_checks`` needs only the IR, so a frame without dots
     is refused at once instead of after a refinement that cannot succeed (a second or more
     of a station's CPU on a dotless frame). None when the dots are there."""
-    dots = dot_density(ir, detection.mask)[1]
-    check = measurement_checks(stop_reason="converged", cost_initial=0.0, cost_final=0.0,
-                               cost_ref=1.0, dots_per_px=dots)[0]
+    check = _dots_check(dot_density(ir, detection.mask)[1])
     return None if check.passed else Refused(check.code, check.message, detection, [check])
 
 
