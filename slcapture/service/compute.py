@@ -131,13 +131,14 @@ def measure_box(frame: Frame, calibration, roi, cache_key=None,
         if key is not None:
             _remember(_DETECTIONS, key, det, 256)
     initial = canonical_box(det.primitive)
-    dotless = dots_refusal(mean_ir([frame, *more]), det)
+    ir = mean_ir([frame, *more])
+    dotless = dots_refusal(ir, det)
     if dotless is not None:  # refused before a refinement that cannot succeed
         return _refused(dotless, overlay_png=encode_png8(
             draw_overlay(frame.ir, frame.camera, [(initial, BLUE)])))
     try:
         # the floor rendered behind the box, as `slcapture refine` does for a detected cuboid
-        result = refine(mean_ir([frame, *more]), cal, initial, method="fast",
+        result = refine(ir, cal, initial, method="fast",
                         background=det.extra.get("floor_plane"),
                         refine_projector_f=refine_projector_f)
     except RefineError as exc:
