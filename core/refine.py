@@ -505,8 +505,8 @@ class _Level:
         self.scene = scene
         self.support = None
         self._frozen_gains = None  # per-region gain fields held during a Jacobian
-        self._scene_raw = None     # (primitive, labels, ungained view, gain fields) of the
-        # last scene render (a sphere's: labels and view None, its three gains)
+        self._scene_raw = None     # (primitive, gain fields) of the last scene render (a
+        # sphere's: its three gains)
         self._wall_images = None   # a sphere's scene: the background's images
         if scene:
             if background is None or self.image_sigma <= 0:
@@ -607,7 +607,7 @@ class _Level:
         else:
             fields = _label_gain_fields(self._observed_sharp, raw, labels, self.gain_window,
                                         self._boxes(labels))
-            self._scene_raw = (primitive, labels, raw, fields)
+            self._scene_raw = (primitive, fields)
         gains = _apply_gain_fields(labels, fields)
         view = raw * gains
         k = self._supersample()
@@ -730,7 +730,7 @@ class _Level:
             # the crop's ray image and its derivatives along x and y: within a pixel the ray
             # is linear in the offset (the lens's distortion is smooth) to far below a µrad
             # (the pixel centres' rays, a border of one pixel around the crop, clamped to the
-            # image: what ``subpixel_rays`` gives at whole pixels, without its interpolation)
+            # image)
             y0, x0 = self.origin
             img = camera_rays(self.camera)
             rows = np.clip(np.arange(y0 - 1, y0 + h + 1), 0, img.shape[0] - 1)
@@ -845,7 +845,7 @@ class _Level:
                 _soft_gain(self._observed_sharp, v, wk, self.gain_window)
                 for v, wk in ((v_sph, w_sph), (v_wall, w_wall), (None, w_dark)))
             # the gains at this sphere, held while a Jacobian is taken (``evaluate_fd``)
-            self._scene_raw = (sphere, None, None, (g_sph, g_wall, g_dark))
+            self._scene_raw = (sphere, (g_sph, g_wall, g_dark))
         view = w_sph * g_sph * v_sph + w_wall * g_wall * v_wall + w_dark * g_dark
         vimg = cv2.GaussianBlur(view, (0, 0), self.virtual_sigma)
         return tr, labels, vimg
@@ -947,7 +947,7 @@ class _Level:
             if self._scene_raw is None or self._scene_raw[0] is not _unwrap(primitive):
                 self._last_view = None
                 valid, vimg = self._render_view(primitive)
-            self._frozen_gains = self._scene_raw[3]
+            self._frozen_gains = self._scene_raw[1]
         try:
             for k, h in enumerate(steps):
                 e = np.zeros(len(steps))
@@ -1140,21 +1140,19 @@ def _behind_camera(primitive: Primitive) -> bool:
     return primitive.center_m[2] <= 0.0
 
 
-def _auto_region(calibration: Calibration, primitive: Primitive,
-                 margin_px: int = _SIZE_AUTO_MARGIN_PX) -> np.ndarray:
-    """Without a mask: the initial primitive's valid pixels grown by ``margin_px`` (planes:
-    the whole image)."""
+def _auto_region(calibration: Calibration, primitive: Primitive) -> np.ndarray:
+    """Without a mask: the initial primitive's valid pixels, grown (planes: the whole image)."""
     cam = calibration.camera
     if isinstance(primitive, Plane):
         return np.ones(cam.shape, dtype=bool)
     # only the rectangle of the image that can see it
-    y0, y1, x0, x1 = _image_rect(cam, primitive, margin_px + 2)
+    y0, y1, x0, x1 = _image_rect(cam, primitive, _SIZE_AUTO_MARGIN_PX + 2)
     seen = np.zeros(cam.shape, dtype=np.uint8)
     if x1 > x0 and y1 > y0:
         tr = trace_rays(calibration, primitive, camera_rays(cam)[y0:y1, x0:x1].reshape(-1, 3),
                         gradient=False)
         seen[y0:y1, x0:x1] = tr.valid.reshape(y1 - y0, x1 - x0)
-    return _dilate_disc(seen, (y0, y1, x0, x1), margin_px)
+    return _dilate_disc(seen, (y0, y1, x0, x1), _SIZE_AUTO_MARGIN_PX)
 
 
 def _edge_band(calibration: Calibration, primitive: Sphere | Cuboid, width_px: int
@@ -2088,8 +2086,8 @@ def refine(
             param = _OnFloor(background)
             current = param.canonical(initial)
             levels = ON_FLOOR_LEVELS if levels_default else levels
-        first, last_level = current, None  # the start as the levels see it; the last level
-        # that moved more than the height
+        # the start as the levels see it; the last level that moved more than the height
+        first, last_level = current, None
         ran: list = []  # (level, parametrisation) of every level run: for the uncertainty
         for scale, sigma, image_sigma, max_it in levels:
             scene = on_floor = False

@@ -63,26 +63,6 @@ def camera_rays(camera: CameraModel) -> np.ndarray:
     return _camera_rays_cached(camera)
 
 
-def subpixel_rays(camera: CameraModel, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Rays ``(N, 3)`` (``z = 1``, camera frame) through the sub-pixel positions ``(x, y)``
-    ``(N,)`` of ``camera``'s image: the ray image interpolated bilinearly (the lens's
-    distortion is smooth over a pixel, so within a pixel this is exact to far below a
-    micro-radian). Positions beyond the outermost pixel centres take the border's rays."""
-    rays = camera_rays(camera)
-    h, w = rays.shape[:2]
-    x = np.clip(np.asarray(x, dtype=np.float64).reshape(-1), 0.0, w - 1.0)
-    y = np.clip(np.asarray(y, dtype=np.float64).reshape(-1), 0.0, h - 1.0)
-    i = np.minimum(x.astype(np.intp), w - 2)
-    j = np.minimum(y.astype(np.intp), h - 2)
-    a = (x - i)[:, None]
-    b = (y - j)[:, None]
-    top = rays[j, i] * (1.0 - a) + rays[j, i + 1] * a
-    bottom = rays[j + 1, i] * (1.0 - a) + rays[j + 1, i + 1] * a
-    out = top * (1.0 - b) + bottom * b
-    out[:, 2] = 1.0
-    return out
-
-
 def bilinear_with_gradient(
     image: np.ndarray, u: np.ndarray, v: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
