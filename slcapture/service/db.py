@@ -32,6 +32,7 @@ from sqlalchemy import (
     inspect,
     text,
 )
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 __all__ = [
@@ -302,6 +303,22 @@ class Database:
     def get(self, model: type[Base], key: str):
         with self.session() as s:
             return s.get(model, key)
+
+    def stored_once(self, model: type[Base], key: str, make):
+        """The ``result`` of ``model``'s row ``key``: the stored one if there is one, else
+        ``make()``'s, which stores that row — or, when a duplicate of the same job stored it
+        meanwhile (``make`` fails on the primary key), the duplicate's. For jobs whose row id
+        is made from the job's: a job delivered twice answers once."""
+        row = self.get(model, key)
+        if row is not None:
+            return row.result
+        try:
+            return make()
+        except IntegrityError:
+            row = self.get(model, key)
+            if row is None:
+                raise
+            return row.result
 
     def scalars(self, statement) -> list:
         with self.session() as s:

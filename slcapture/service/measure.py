@@ -578,23 +578,18 @@ def refine_job(services: Services, ctx) -> dict:
     job delivered again after it stored its refinement answers with the stored one."""
     p = ctx.params
     r_id = "ref_" + ctx.job_id.split("_", 1)[1]
-    row = services.db.get(RefinementRow, r_id)
-    if row is not None:
-        return row.result
-    frame = services.caches.frame(p["recording_id"], int(p["frame"]))
-    calibration = services.caches.calibration(p["calibration_id"])
-    mask = (None if p.get("mask_png_base64") is None
-            else decode_mask(p["mask_png_base64"], frame.camera.shape))
-    ctx.progress(0.1, "refining")
-    try:
+
+    def make() -> dict:
+        frame = services.caches.frame(p["recording_id"], int(p["frame"]))
+        calibration = services.caches.calibration(p["calibration_id"])
+        mask = (None if p.get("mask_png_base64") is None
+                else decode_mask(p["mask_png_base64"], frame.camera.shape))
+        ctx.progress(0.1, "refining")
         return _refinement(services, frame, calibration, p["kind"], p.get("init"), mask,
                            p.get("roi"), p["method"], bool(p.get("refine_projector_f")),
                            bool(p.get("mesh")), r_id=r_id)
-    except IntegrityError:  # a duplicate of this job stored it meanwhile
-        row = services.db.get(RefinementRow, r_id)
-        if row is None:
-            raise
-        return row.result
+
+    return services.db.stored_once(RefinementRow, r_id, make)
 
 
 def _write_mesh(services: Services, mesh_id: str, frame: Frame, calibration: Calibration,

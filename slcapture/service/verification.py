@@ -13,7 +13,6 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 
 from core.formats import jsonable
 from core.verify import verify_reference
@@ -81,16 +80,8 @@ def verify_job(services: Services, ctx) -> dict:
     comes from the job's, so a job delivered again after it stored the verification answers
     with the stored one."""
     v_id = "ver_" + ctx.job_id.split("_", 1)[1]
-    row = services.db.get(VerificationRow, v_id)
-    if row is not None:
-        return row.result
-    try:
-        return _verify(services, ctx.params, v_id, ctx.progress)
-    except IntegrityError:  # a duplicate of this job stored it meanwhile
-        row = services.db.get(VerificationRow, v_id)
-        if row is None:
-            raise
-        return row.result
+    return services.db.stored_once(VerificationRow, v_id,
+                                   lambda: _verify(services, ctx.params, v_id, ctx.progress))
 
 
 def _verify(services: Services, p: dict, v_id: str | None = None, progress=None) -> dict:
